@@ -1,0 +1,181 @@
+"""The `cari4d` command. Each subcommand imports its heavy modules only when it runs."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from cari4d.errors import Cari4dError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Reconstruct 4D human-object interaction from video (CARI4D).")
+
+
+def _user_errors(fn):
+    """Print user-facing errors as one line instead of a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Cari4dError as err:
+            typer.secho(f"error: {err}", fg="red", err=True)
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            typer.secho("interrupted; finished stages are cached, rerun the same command to resume.",
+                        fg="yellow", err=True)
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+def _entry(module: str, attr: str, command: str):
+    """The function implementing a subcommand; a plain message if this version does not have it."""
+    import importlib
+
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except ModuleNotFoundError as exc:
+        if exc.name and (module == exc.name or module.startswith(exc.name + ".")) and exc.name.startswith("cari4d"):
+            typer.secho(f"`cari4d {command}` is not available in this version yet ({module} is missing).",
+                        fg="yellow", err=True)
+            raise typer.Exit(2) from None
+        raise
+
+
+@app.command()
+@_user_errors
+def run(
+    seq: Path = typer.Argument(..., help="sequence folder (rgb.mp4 or rgb/, camera.json, masks/object/...)"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder (result.npz, cache/, run.json, ...)"),
+    from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
+    device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
+    fast: bool = typer.Option(False, help="fewer optimisation steps (for quick looks)"),
+    outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html"),
+) -> None:
+    """Reconstruct one sequence."""
+    run_cli = _entry("cari4d.pipeline.runner", "run_cli", "run")
+    run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast,
+            outputs=outputs)
+
+
+@app.command()
+@_user_errors
+def demo(
+    out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="output folder"),
+    frames: int = typer.Option(60, help="length of the synthetic demo sequence"),
+    seed: int = typer.Option(0, help="seed of the synthetic sequence"),
+) -> None:
+    """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""
+    run_demo = _entry("cari4d.pipeline.demo", "run_demo", "demo")
+    run_demo(out, frames=frames, seed=seed)
+
+
+@app.command()
+@_user_errors
+def synth(
+    out: Path = typer.Option(..., "--out", "-o", help="output folder (a sequence, or a split's parent folder)"),
+    frames: int = typer.Option(150, help="frames per sequence"),
+    seed: int = typer.Option(0, help="random seed"),
+    family: Optional[str] = typer.Option(None, help="object family (default: chosen by the seed)"),
+    interaction: Optional[str] = typer.Option(None, help="interaction script (default: chosen by the seed)"),
+    width: int = typer.Option(640), height: int = typer.Option(480),
+    depth: str = typer.Option("estimate", help="what goes to depth/: 'estimate' (simulated monocular) or 'true'"),
+    imperfect_masks: bool = typer.Option(False, help="noisy mask boundaries and missed frames"),
+    split: Optional[str] = typer.Option(None, help="generate a whole named split, e.g. synth-bench"),
+) -> None:
+    """Write synthetic human-object interaction sequences with ground truth."""
+    generate_sequence = _entry("cari4d.synth", "generate_sequence", "synth")
+    generate_split = _entry("cari4d.synth", "generate_split", "synth")
+    if split:
+        generate_split(split, out)
+    else:
+        generate_sequence(out, frames=frames, seed=seed, family=family, interaction=interaction,
+                          width=width, height=height, depth=depth, imperfect_masks=imperfect_masks)
+
+
+@app.command(name="eval")
+@_user_errors
+def eval_cmd(
+    pred: Path = typer.Argument(..., help="result.npz"),
+    gt: Path = typer.Argument(..., help="ground truth gt.npz"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="JSON file for the metrics"),
+    per_frame: bool = typer.Option(False, help="include per-frame values in the JSON"),
+) -> None:
+    """Evaluate a result against ground truth (CD-h/o/c, Acc-h/o, contact, ...)."""
+    run_eval_cli = _entry("cari4d.eval.report", "run_eval_cli", "eval")
+    run_eval_cli(pred, gt, out=out, per_frame=per_frame)
+
+
+@app.command()
+@_user_errors
+def benchmark(
+    split: str = typer.Argument("synth-bench", help="a named split or a folder of sequences"),
+    out: Path = typer.Option(Path("out/benchmark"), "--out", "-o"),
+    stages: str = typer.Option("full", help="ablation: init | refine | full"),
+    limit: Optional[int] = typer.Option(None, help="only the first N sequences"),
+) -> None:
+    """Run the pipeline on every sequence of a split and tabulate every metric."""
+    run_benchmark_cli = _entry("cari4d.eval.run_benchmark", "run_benchmark_cli", "benchmark")
+    run_benchmark_cli(split, out, stages=stages, limit=limit)
+
+
+@app.command()
+@_user_errors
+def view(result: Path = typer.Argument(..., help="an output folder or its result.npz")) -> None:
+    """Open the rerun recording of a result (needs the `viz` extra)."""
+    view_cli = _entry("cari4d.viz.rerun_log", "view_cli", "view")
+    view_cli(result)
+
+
+@app.command()
+@_user_errors
+def export(
+    result: Path = typer.Argument(..., help="result.npz"),
+    out: Path = typer.Option(..., "--out", "-o"),
+    format: str = typer.Option("ply", help="ply | glb | smpl"),
+) -> None:
+    """Export a result to per-frame PLY, an animated GLB, or SMPL-style parameters."""
+    export_cli = _entry("cari4d.io.export", "export_cli", "export")
+    export_cli(result, out, format)
+
+
+@app.command()
+@_user_errors
+def batch(
+    inputs: List[str] = typer.Argument(..., help="sequence folders, globs or a manifest file"),
+    out: Path = typer.Option(..., "--out", "-o"),
+    engine: str = typer.Option("ray", help="ray | local"),
+    address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start a local one)"),
+    workers: int = typer.Option(2, help="parallel sequences on a local cluster"),
+    retries: int = typer.Option(1, help="retries per failed sequence"),
+) -> None:
+    """Reconstruct many sequences on Ray (or sequentially with --engine local)."""
+    run_batch_cli = _entry("cari4d.distributed.batch", "run_batch_cli", "batch")
+    run_batch_cli(inputs, out, engine=engine, address=address, workers=workers, retries=retries)
+
+
+@app.command()
+@_user_errors
+def train(
+    out: Path = typer.Option(Path("out/coconet"), "--out", "-o"),
+    data: Optional[Path] = typer.Option(None, help="folder of synthetic sequences (default: generate)"),
+    steps: int = typer.Option(2000),
+    resume: bool = typer.Option(True),
+) -> None:
+    """Train the CoCoNet refinement and contact network on synthetic data."""
+    train_cli = _entry("cari4d.coconet.train", "train_cli", "train")
+    train_cli(out, data=data, steps=steps, resume=resume)
+
+
+def main() -> None:
+    app(prog_name="cari4d")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

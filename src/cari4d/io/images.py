@@ -1,0 +1,78 @@
+"""Image files of a sequence: colour, 16-bit millimetre depth, 8-bit masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from cari4d.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+# A depth map whose valid pixels have a median below this many millimetres is almost surely
+# stored in metres (0..8 as integers), which would silently destroy every metric result.
+_MIN_PLAUSIBLE_MEDIAN_MM = 50
+
+
+def _open_image(path: Path):
+    from PIL import Image
+
+    try:
+        img = Image.open(path)
+        img.load()
+    except FileNotFoundError:
+        raise InputError(f"Image {path} does not exist; check the sequence folder.") from None
+    except Exception as exc:
+        raise InputError(f"Image {path} cannot be read ({type(exc).__name__}); it is corrupt, "
+                         "re-export it.") from None
+    return img
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8."""
+    return np.asarray(_open_image(path).convert("RGB"))
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """(H, W) float32 metres from a 16-bit millimetre PNG (0 = invalid)."""
+    img = _open_image(path)
+    arr = np.asarray(img)
+    if path.suffix.lower() != ".png" or arr.dtype not in (np.uint16, np.int32, np.uint32) or img.mode in ("L", "RGB", "RGBA", "F"):
+        raise InputError(f"Depth image {path} is {img.mode} ({arr.dtype}); depth must be a 16-bit PNG in "
+                         "millimetres (0 = invalid): save it as (depth_m * 1000).astype(uint16).")
+    valid = arr[arr > 0]
+    if valid.size and np.median(valid) < _MIN_PLAUSIBLE_MEDIAN_MM:
+        raise InputError(f"Depth image {path} has a median of {np.median(valid):.0f} mm, which looks like "
+                         "metres stored as integers; depth PNGs must be in millimetres (depth_m * 1000).")
+    return arr.astype(np.float32) / 1000.0
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """(H, W) bool, non-zero = inside."""
+    arr = np.asarray(_open_image(path))
+    if arr.ndim == 3:
+        arr = arr[..., :3].max(-1)
+    return arr > 0
+
+
+def write_png(path: Path, arr: np.ndarray) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(arr).save(path)
+
+
+def write_depth(path: Path, depth_m: np.ndarray) -> None:
+    """Save metres as a 16-bit millimetre PNG; non-finite and out-of-range values become 0 (invalid)."""
+    mm = np.where(np.isfinite(depth_m), np.round(depth_m * 1000.0), 0)
+    mm = np.where((mm > 0) & (mm < 65535), mm, 0).astype(np.uint16)
+    write_png(path, mm)
+
+
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    write_png(path, (np.asarray(mask) > 0).astype(np.uint8) * 255)
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files of a folder in name order."""
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)

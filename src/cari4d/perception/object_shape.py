@@ -1,0 +1,244 @@
+"""Object shape: a template mesh (normalised or metric) or a watertight mesh built from frame-0 RGB-D.
+
+Backends (``ObjectShapeConfig.backend``):
+
+- ``template``: the user's mesh (obj / ply / glb through trimesh). A mesh whose longest bounding-box
+  half-extent is <= ``normalized_max_half_extent`` (1, METHOD.md section 1) is treated as normalised
+  and needs :func:`cari4d.pipeline.scale_search.search_scale`, unless ``metric=True`` says otherwise.
+- ``rgbd``: no template. Frame 0's masked depth is back-projected into a front height field; the
+  unseen back is its mirror about the silhouette depth (a sphere comes out as a sphere), kept at
+  least ``min_thickness_ratio`` x the smaller lateral extent thick (a box seen face-on keeps depth);
+  front and back are stitched along the silhouette into a closed (watertight) mesh coloured from the
+  image. The object frame is the camera frame of frame 0 shifted to the mesh's bounding-box centre,
+  so the frame-0 pose is a pure translation (``ObjectMesh.frame0_pose``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from cari4d.errors import InputError
+from cari4d.types import Camera, Frame
+
+
+@dataclass
+class ObjectMesh:
+    """Object mesh in its own frame. ``normalized`` meshes still need a metric scale."""
+
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+    vertex_colors: np.ndarray | None = None  # (V, 3) uint8
+    normalized: bool = False
+    frame0_pose: np.ndarray | None = None  # (4, 4) object -> camera at frame 0, when known (rgbd backend)
+
+    def scaled(self, scale: float) -> "ObjectMesh":
+        """The mesh with vertices multiplied by ``scale`` about the object origin, marked metric."""
+        pose = None
+        if self.frame0_pose is not None:
+            pose = self.frame0_pose.copy()
+        return replace(self, vertices=self.vertices * float(scale), normalized=False, frame0_pose=pose)
+
+    @property
+    def half_extent(self) -> float:
+        """Longest half side of the axis-aligned bounding box."""
+        return float((self.vertices.max(0) - self.vertices.min(0)).max() / 2.0)
+
+    def to_trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=self.vertex_colors, process=False)
+
+
+@dataclass
+class ObjectShapeConfig:
+    backend: str = "template"  # "template" | "rgbd"
+    metric: bool | None = None  # None: decide from the extent; True/False: the user says so
+    normalized_max_half_extent: float = 1.0  # METHOD.md 1: normalised = longest axis within [-1, 1]
+    # rgbd backend
+    grid_cells: int = 48  # the mask's longer bbox side is split into this many grid cells
+    max_depth: float = 3.8  # far plane (METHOD.md 2: 3.8 m lab, 8 m otherwise)
+    min_thickness_ratio: float = 0.5  # back at least this x smaller lateral extent behind the front
+    depth_jump: float = 0.05  # metres; grid neighbours further apart in depth are not one surface
+    erode_px_at_1m: float = 2.0  # boundary erosion radius in px at 1 m; scales as 1/depth (small objects survive)
+
+
+def load_template(path: str | Path) -> ObjectMesh:
+    """Read an obj / ply / glb mesh with trimesh (colours from vertex colours or the texture).
+
+    The mesh is not marked normalised here; :func:`build_object_mesh` decides that.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"Object mesh file {path} does not exist.")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as err:  # trimesh raises many types for corrupt files
+        raise InputError(f"Could not read the object mesh {path}: {err}.") from err
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"The object mesh {path} contains no triangles.")
+    colors = None
+    try:
+        visual = mesh.visual if mesh.visual.kind == "vertex" else mesh.visual.to_color()
+        vc = np.asarray(visual.vertex_colors)
+        if vc.shape[0] == len(mesh.vertices):
+            colors = vc[:, :3].astype(np.uint8)
+    except Exception:  # no usable texture / colours: render grey
+        colors = None
+    return ObjectMesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64), colors)
+
+
+def _as_object_mesh(template) -> ObjectMesh:
+    if isinstance(template, ObjectMesh):
+        return replace(template)
+    if isinstance(template, (str, Path)):
+        return load_template(template)
+    if hasattr(template, "vertices") and hasattr(template, "faces"):  # trimesh.Trimesh and friends
+        colors = None
+        vis = getattr(template, "visual", None)
+        if vis is not None and getattr(vis, "kind", None) == "vertex":
+            colors = np.asarray(vis.vertex_colors)[:, :3].astype(np.uint8)
+        return ObjectMesh(np.asarray(template.vertices, np.float64), np.asarray(template.faces, np.int64), colors)
+    if isinstance(template, tuple) and len(template) in (2, 3):
+        v, f = template[:2]
+        c = template[2] if len(template) == 3 else None
+        return ObjectMesh(np.asarray(v, np.float64), np.asarray(f, np.int64), c)
+    raise InputError(f"Unsupported object template of type {type(template).__name__}.")
+
+
+def build_object_mesh(frame0: Frame, camera: Camera, template=None, cfg: ObjectShapeConfig | None = None) -> ObjectMesh:
+    """The object's mesh: the template (path, trimesh, ObjectMesh or (V, F[, C])) or one built from frame 0.
+
+    ``cfg.backend == "rgbd"`` (or no template given) builds the mesh from ``frame0.depth`` and
+    ``frame0.object_mask``; the result is metric and carries ``frame0_pose``.
+    """
+    cfg = cfg or ObjectShapeConfig()
+    if template is not None and cfg.backend == "template":
+        mesh = _as_object_mesh(template)
+        if cfg.metric is None:
+            mesh.normalized = mesh.half_extent <= cfg.normalized_max_half_extent
+        else:
+            mesh.normalized = not cfg.metric
+        return mesh
+    if cfg.backend not in ("template", "rgbd"):
+        raise InputError(f"Unknown object shape backend '{cfg.backend}' (use 'template' or 'rgbd').")
+    return mesh_from_rgbd(frame0, camera, cfg)
+
+
+# ----------------------------------------------------------------------------------------------- rgbd
+
+
+def _depth_scaled_erosion(mask: np.ndarray, depth: np.ndarray, px_at_1m: float) -> np.ndarray:
+    """Erode the valid-depth mask by a radius that shrinks with distance, never to nothing."""
+    from scipy import ndimage
+
+    z = float(np.median(depth[mask])) if mask.any() else 1.0
+    r = int(round(px_at_1m / max(z, 1e-3)))
+    if r <= 0:
+        return mask
+    out = ndimage.binary_erosion(mask, iterations=r)
+    return out if out.sum() >= 0.3 * mask.sum() else mask
+
+
+def _remove_pinches(cells: np.ndarray) -> np.ndarray:
+    """Fill cells until no two cells touch only at a corner (keeps the stitched surface manifold)."""
+    cells = cells.copy()
+    for _ in range(64):
+        a, b, c, d = cells[:-1, :-1], cells[:-1, 1:], cells[1:, :-1], cells[1:, 1:]
+        diag1 = a & d & ~b & ~c
+        diag2 = b & c & ~a & ~d
+        if not (diag1.any() or diag2.any()):
+            break
+        ii, jj = np.nonzero(diag1 | diag2)
+        cells[ii, jj + 1] = True  # fill the upper-right cell of each offending 2x2 block
+        cells[ii, jj] = True
+    return cells
+
+
+def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None = None) -> ObjectMesh:
+    """Watertight mesh from frame 0's masked depth: front height field + mirrored back + side walls."""
+    import trimesh
+    from scipy import ndimage
+
+    cfg = cfg or ObjectShapeConfig()
+    if frame0.depth is None or frame0.object_mask is None:
+        raise InputError("The rgbd object shape backend needs depth and an object mask in frame 0; "
+                         "give a template mesh instead.")
+    depth = np.asarray(frame0.depth, np.float64)
+    valid = frame0.object_mask.astype(bool) & (depth > 0) & (depth < cfg.max_depth)
+    valid = _depth_scaled_erosion(valid, depth, cfg.erode_px_at_1m)
+    if valid.sum() < 16:
+        raise InputError("The object mask in frame 0 has too few pixels with valid depth to build a mesh.")
+    lab, n = ndimage.label(valid)
+    if n > 1:  # keep the largest blob: stray mask pixels would become separate shells
+        valid = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    ys, xs = np.nonzero(valid)
+    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
+    step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / cfg.grid_cells)))
+    # Grid vertices at pixel centres y0 + i*step; a cell is kept when its corners have valid depth.
+    gy = np.arange(y0, y1 + step, step)
+    gx = np.arange(x0, x1 + step, step)
+    gy, gx = gy[gy < depth.shape[0]], gx[gx < depth.shape[1]]
+    # Fill depth at grid points from the nearest valid pixel (edges of the mask have holes).
+    idx = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
+    filled = depth[idx[0], idx[1]]
+    filled = ndimage.median_filter(filled, size=3)
+    vmask = valid[np.ix_(gy, gx)]
+    zf = filled[np.ix_(gy, gx)]
+    cells = vmask[:-1, :-1] & vmask[:-1, 1:] & vmask[1:, :-1] & vmask[1:, 1:]
+    dz = np.maximum.reduce([np.abs(zf[:-1, :-1] - zf[1:, 1:]), np.abs(zf[:-1, 1:] - zf[1:, :-1])])
+    cells &= dz < cfg.depth_jump
+    cells = ndimage.binary_fill_holes(cells)
+    cells = _remove_pinches(cells)
+    if cells.sum() < 2:
+        raise InputError("The object in frame 0 is too small to build a mesh from depth.")
+    lab, n = ndimage.label(cells)
+    if n > 1:
+        cells = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+
+    used = np.zeros(vmask.shape, bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            used[di : di + cells.shape[0], dj : dj + cells.shape[1]] |= cells
+    vid = -np.ones(used.shape, np.int64)
+    vid[used] = np.arange(used.sum())
+    uu, vv = np.meshgrid(gx, gy)
+    rays = np.stack([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, np.ones_like(uu, float)], -1)
+    z_front = zf[used]
+    front = rays[used] * z_front[:, None]
+    lateral = np.ptp(front[:, :2], axis=0).min()
+    z_edge = np.percentile(z_front, 90)
+    z_back = np.maximum(2.0 * z_edge - z_front, z_front.min() + cfg.min_thickness_ratio * lateral)
+    z_back = np.maximum(z_back, z_front + 1e-3)
+    back = rays[used] * z_back[:, None]
+    nv = len(front)
+
+    ci, cj = np.nonzero(cells)
+    a, b = vid[ci, cj], vid[ci, cj + 1]
+    c, d = vid[ci + 1, cj], vid[ci + 1, cj + 1]
+    tri_front = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    tri_back = tri_front[:, ::-1] + nv
+    # Side walls along the boundary: directed edges of the front that no other front face uses.
+    e = np.concatenate([tri_front[:, [0, 1]], tri_front[:, [1, 2]], tri_front[:, [2, 0]]])
+    key = np.minimum(e[:, 0], e[:, 1]) * (2 * nv) + np.maximum(e[:, 0], e[:, 1])
+    uniq, counts = np.unique(key, return_counts=True)
+    boundary = e[np.isin(key, uniq[counts == 1])]
+    i0, i1 = boundary[:, 0], boundary[:, 1]
+    walls = np.concatenate([np.stack([i1, i0, i0 + nv], 1), np.stack([i1, i0 + nv, i1 + nv], 1)])
+    faces = np.concatenate([tri_front, tri_back, walls])
+    vertices = np.concatenate([front, back])
+
+    rgb = np.asarray(frame0.rgb)
+    col = rgb[vv[used], uu[used]][:, :3].astype(np.uint8)
+    colors = np.concatenate([col, col])
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.repair.fix_normals(mesh)
+    centre = (vertices.max(0) + vertices.min(0)) / 2.0
+    pose = np.eye(4)
+    pose[:3, 3] = centre
+    return ObjectMesh(np.asarray(mesh.vertices) - centre, np.asarray(mesh.faces, np.int64), colors,
+                      normalized=False, frame0_pose=pose)
