@@ -164,33 +164,31 @@ class Similarity:
         return self.s * (points @ self.R.T) + self.t
 
 
-def transform_track(track: HOITrack, sims: list[Similarity] | Similarity) -> HOITrack:
-    """The track with frame k moved by ``sims[k]`` (or one transform for all frames).
+def transform_track(track: HOITrack, sim: Similarity) -> HOITrack:
+    """The whole track moved by one similarity (e.g. to view an aligned prediction).
 
-    The object keeps a rigid pose: its mesh is scaled by s (one s per track; with per-frame
-    transforms of different scale the mesh gets the first one's scale and the translation absorbs
-    the rest at the object origin), rotation R R_o, translation s R t_o + t.
+    The object keeps a rigid pose: its mesh is scaled by s, its rotation becomes R R_o and its
+    translation s R t_o + t, so the posed vertices are exactly ``sim.apply`` of the originals.
     """
-    T = track.num_frames
-    sims = [sims] * T if isinstance(sims, Similarity) else list(sims)
-    s = np.array([x.s for x in sims])
-    R = np.stack([x.R for x in sims])
-    t = np.stack([x.t for x in sims])
     h, o = track.human, track.object
-    hv = (s[:, None, None] * np.einsum("tij,tvj->tvi", R, h.vertices)) + t[:, None]
-    hj = (s[:, None, None] * np.einsum("tij,tvj->tvi", R, h.joints)) + t[:, None]
     pose = np.array(o.pose, dtype=np.float64, copy=True)
-    s0 = s[0]
-    pose[:, :3, :3] = R @ o.pose[:, :3, :3]
-    pose[:, :3, 3] = s[:, None] * np.einsum("tij,tj->ti", R, o.pose[:, :3, 3]) + t
-    # Per-frame scale differences (window protocol) scale the object about its origin.
-    pose[:, :3, :3] *= (s / s0)[:, None, None]
+    pose[:, :3, :3] = sim.R @ pose[:, :3, :3]
+    pose[:, :3, 3] = sim.apply(np.asarray(o.pose)[:, :3, 3])
     return HOITrack(
         track.frames,
-        replace(o, vertices=np.asarray(o.vertices) * s0, pose=pose),
-        replace(h, vertices=hv.astype(np.float32), joints=hj),
+        replace(o, vertices=np.asarray(o.vertices, np.float64) * sim.s, pose=pose),
+        replace(h, vertices=sim.apply(np.asarray(h.vertices, np.float64)).astype(np.float32),
+                joints=sim.apply(np.asarray(h.joints, np.float64))),
         track.contacts, dict(track.extras),
     )
+
+
+def apply_per_frame(points: np.ndarray, sims: list[Similarity]) -> np.ndarray:
+    """(T, N, 3) points, frame t moved by ``sims[t]``."""
+    s = np.array([x.s for x in sims])[:, None, None]
+    R = np.stack([x.R for x in sims])
+    t = np.stack([x.t for x in sims])[:, None]
+    return s * np.einsum("tij,tnj->tni", R, np.asarray(points, np.float64)) + t
 
 
 def _procrustes(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> Similarity:
@@ -213,14 +211,14 @@ def _human_correspondence(pred: HOITrack, gt: HOITrack, cfg: EvalConfig):
     return ph.joints[:, ip], gh.joints[:, ig], f"joints ({len(ip)})"
 
 
-def align_first_frame(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[HOITrack, dict]:
+def align_first_frame(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarity], dict]:
     """Similarity of the first frame's human, applied to every frame. Tracks share frames."""
     src, dst, kind = _human_correspondence(pred, gt, cfg)
     sim = _procrustes(np.asarray(src[0], np.float64), np.asarray(dst[0], np.float64), cfg.with_scale)
-    return transform_track(pred, sim), {"alignment": "first_frame", "aligned_on": kind, "scale": sim.s}
+    return [sim] * pred.num_frames, {"alignment": "first_frame", "aligned_on": kind, "scale": sim.s}
 
 
-def align_windows(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[HOITrack, dict]:
+def align_windows(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarity], dict]:
     """One similarity per window of ``cfg.window`` frames on the combined human+object points."""
     src_h, dst_h, kind = _human_correspondence(pred, gt, cfg)
     use_obj = same_topology(pred.object.faces, gt.object.faces,
@@ -238,18 +236,18 @@ def align_windows(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[HOITra
             dst.append(dst_o[sl].reshape(-1, 3))
         sim = _procrustes(np.concatenate(src), np.concatenate(dst), cfg.with_scale)
         sims += [sim] * (sl.stop - sl.start)
-    return transform_track(pred, sims), {"alignment": "window", "window": cfg.window, "aligned_on": kind,
-                                         "scale": sims[0].s}
+    return sims, {"alignment": "window", "window": cfg.window, "aligned_on": kind,
+                  "scale": [x.s for x in sims[:: cfg.window]]}
 
 
-def align(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[HOITrack, dict]:
-    """`pred` aligned to `gt` with ``cfg.alignment``; both restricted to common frames beforehand."""
+def align(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarity], dict]:
+    """Per-frame similarities moving `pred` onto `gt` (tracks already restricted to common frames)."""
     if cfg.alignment == "first_frame":
         return align_first_frame(pred, gt, cfg)
     if cfg.alignment == "window":
         return align_windows(pred, gt, cfg)
     if cfg.alignment == "none":
-        return pred, {"alignment": "none"}
+        return [Similarity(1.0, np.eye(3), np.zeros(3))] * pred.num_frames, {"alignment": "none"}
     raise ValueError(f"unknown alignment {cfg.alignment!r}; use 'first_frame', 'window' or 'none'")
 
 
@@ -441,28 +439,31 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
     cfg = cfg or EvalConfig()
     frames, ip, ig = common_frames(pred, gt)
     pred, gt = pred.subset(ip), gt.subset(ig)
-    aligned, info = align(pred, gt, cfg)
+    sims, info = align(pred, gt, cfg)
     T = len(frames)
     chamfer_pos = np.arange(0, T, max(1, int(cfg.chamfer_stride)))
 
-    ps = surface_samples(aligned, cfg.n_samples, cfg.seed)
+    ps = surface_samples(pred, cfg.n_samples, cfg.seed)
+    ps = replace(ps, human=apply_per_frame(ps.human, sims), object=apply_per_frame(ps.object, sims))
     gs = surface_samples(gt, cfg.n_samples, cfg.seed)
     per_frame = chamfer_metrics(ps, gs, chamfer_pos)
 
-    jp, jg = shared_joints(aligned.human.joint_names, gt.human.joint_names, cfg.joint_map)
+    jp, jg = shared_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
     if len(jp):
-        pj, gj = aligned.human.joints[:, jp], gt.human.joints[:, jg]
+        pj, gj = apply_per_frame(pred.human.joints[:, jp], sims), np.asarray(gt.human.joints[:, jg], np.float64)
         per_frame["mpjpe"] = mpjpe_cm(pj, gj)
         per_frame["acc_h"] = acceleration_error(pj, gj, frames)
     pc, gc = ps.object.mean(1), gs.object.mean(1)
     per_frame["acc_o"] = acceleration_error(pc, gc, frames)
     per_frame["trans_err"] = np.linalg.norm(pc - gc, axis=-1) * M_TO_CM
-    per_frame["rot_err"] = rotation_error_deg(aligned.object.pose[:, :3, :3], gt.object.pose[:, :3, :3],
+    R_align = np.stack([x.R for x in sims])
+    per_frame["rot_err"] = rotation_error_deg(R_align @ pred.object.pose[:, :3, :3], gt.object.pose[:, :3, :3],
                                               gt.object.symmetry)
     if cfg.penetration:
         step = max(1, cfg.n_samples // max(1, cfg.penetration_samples))
+        body = apply_per_frame(pred.human.vertices, sims)
         per_frame["pen_max"], per_frame["pen_mean"] = penetration_cm(
-            ps.object[:, ::step], aligned.human.vertices, aligned.human.faces, chamfer_pos)
+            ps.object[:, ::step], body, pred.human.faces, chamfer_pos)
 
     means = {k: _nanmean(v) for k, v in per_frame.items()}
     means.update(contact_metrics(pred.contacts, gt.contacts, cfg.contact_threshold))

@@ -102,6 +102,31 @@ def union(*fs: SDF) -> SDF:
     return lambda p: np.min(np.stack([f(p) for f in fs], 0), 0)
 
 
+def smooth_union(k: float, *fs: SDF) -> SDF:
+    """Polynomial smooth minimum (blend radius ``k``): blobby unions without pinched seams."""
+
+    def f(p):
+        d = fs[0](p)
+        for g in fs[1:]:
+            e = g(p)
+            h = np.clip(0.5 + 0.5 * (e - d) / k, 0.0, 1.0)
+            d = e * (1 - h) + d * h - k * h * (1 - h)
+        return d
+
+    return f
+
+
+def smooth_difference(k: float, a: SDF, b: SDF) -> SDF:
+    """``a`` minus ``b`` with a rounded rim of radius ``k`` (no knife edges to pinch)."""
+
+    def f(p):
+        da, db = a(p), b(p)
+        h = np.clip(0.5 - 0.5 * (da + db) / k, 0.0, 1.0)
+        return da * (1 - h) - db * h + k * h * (1 - h)
+
+    return f
+
+
 def intersection(*fs: SDF) -> SDF:
     return lambda p: np.max(np.stack([f(p) for f in fs], 0), 0)
 

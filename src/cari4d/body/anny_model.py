@@ -1,0 +1,440 @@
+"""The ``anny`` body backend (Apache-2.0, assets in the wheel): compact axis-angle pose, phenotype shape.
+
+Anny's own frame is z up, the body facing -y, its left on +x. We rotate it once by
+``R_CANON = Rot_x(+90 deg)`` (anny (x, y, z) -> camera (x, -z, y)) so that the zero pose stands upright
+in the OpenCV camera frame facing the camera; see ``cari4d.body.base`` and docs/body.md.
+
+Three forward paths share one kinematic chain (no per-bone Python loop):
+    ``vertices=True``   skin all 13 718 vertices;
+    ``vertices=idx``    skin only ``idx`` (penetration points, mask samples), same numbers as the full path;
+    ``vertices=False``  bone heads + the 27 surface keypoints (mediapipe face/feet points, finger tips,
+                        palm centres): 27 skinned vertices, no full-mesh skinning.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import numpy as np
+import torch
+
+from cari4d.body.base import (
+    MEDIAPIPE_HAND_NAMES,
+    MEDIAPIPE_POSE_NAMES,
+    BodyOutput,
+    BodyParams,
+    Side,
+    params_from_numpy,
+    params_to_numpy,
+)
+
+# Anny frame -> camera frame at zero global_orient: (x, y, z) -> (x, -z, y) = Rot_x(+90 deg).
+R_CANON = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+# The bones of ``body_pose``, in order (21, as many as SMPL's body joints).
+BODY_POSE_BONES: tuple[str, ...] = (
+    "spine05", "spine03", "spine01", "neck01", "head",
+    "clavicle.L", "shoulder01.L", "upperarm01.L", "lowerarm01.L", "wrist.L",
+    "clavicle.R", "shoulder01.R", "upperarm01.R", "lowerarm01.R", "wrist.R",
+    "upperleg01.L", "lowerleg01.L", "foot.L",
+    "upperleg01.R", "lowerleg01.R", "foot.R",
+)
+
+# The bones of ``hand_pose`` per hand (suffix .L / .R added): 5 fingers x 3 phalanges, thumb first.
+HAND_POSE_BONES: tuple[str, ...] = tuple(f"finger{f}-{k}" for f in range(1, 6) for k in range(1, 4))
+
+# Shape = anny phenotype parameters, each in [0, 1] (clamped outside), 0.5 = anny's default body.
+SHAPE_NAMES: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
+
+# Surface keypoints appended after the bone heads in ``joint_names`` (".L"/".R" = the body's left/right).
+_SIDED_KEYPOINTS = ("eye_inner", "eye", "eye_outer", "ear", "mouth", "heel", "foot_index",
+                    "fingertip1", "fingertip2", "fingertip3", "fingertip4", "fingertip5", "palm")
+KEYPOINT_NAMES: tuple[str, ...] = ("kp_nose",) + tuple(
+    f"kp_{n}.{s}" for s in ("L", "R") for n in _SIDED_KEYPOINTS)
+
+# ~14 body parts for part-coloured renders (CoCoNet); a bone belongs to the first matching prefix.
+PART_NAMES: tuple[str, ...] = (
+    "head", "torso", "upperarm.L", "forearm.L", "hand.L", "upperarm.R", "forearm.R", "hand.R",
+    "thigh.L", "shin.L", "foot.L", "thigh.R", "shin.R", "foot.R",
+)
+_PART_PREFIXES = (
+    ("head", ("neck", "head", "eye")),
+    ("torso", ("root", "pelvis", "spine", "clavicle", "shoulder")),
+    ("upperarm", ("upperarm",)), ("forearm", ("lowerarm",)),
+    ("hand", ("wrist", "metacarpal", "finger")),
+    ("thigh", ("upperleg",)), ("shin", ("lowerleg",)), ("foot", ("foot", "toe")),
+)
+# Distinct colours (left and right differ so that CoCoNet can tell the sides apart).
+PART_PALETTE = np.array([
+    [230, 190, 140], [70, 110, 200], [230, 60, 60], [240, 150, 40], [250, 230, 50],
+    [60, 180, 75], [70, 220, 200], [40, 120, 60], [150, 60, 200], [240, 100, 200],
+    [128, 0, 0], [0, 128, 128], [170, 110, 40], [120, 120, 250],
+], dtype=np.uint8)
+
+_SIDE = {"left": "L", "right": "R"}
+
+
+def _side(side: Side) -> str:
+    if side not in _SIDE:
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    return _SIDE[side]
+
+
+def _quiet_warp() -> None:
+    # warp prints a banner at init; anny initialises it on import of its skinning module.
+    try:
+        import warp
+
+        warp.config.quiet = True
+    except ImportError:
+        pass
+
+
+class AnnyBody:
+    """Anny behind the ``BodyModel`` protocol (see the module and ``cari4d.body.base`` docstrings).
+
+    Args:
+        device: torch device of the model and its outputs.
+        dtype: float dtype of the computation (float32 by default: ~2x faster than anny's float64).
+        skinning: ``"dense"`` (torch, blended transforms) or ``"warp"`` (anny's warp kernel) for the
+            full-mesh path; the subset path always uses the dense torch blend.
+    """
+
+    name = "anny"
+
+    def __init__(self, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+                 skinning: str = "dense") -> None:
+        from cari4d.errors import BackendUnavailable
+
+        _quiet_warp()
+        try:
+            import anny
+        except ImportError as exc:  # pragma: no cover - anny is a core dependency
+            raise BackendUnavailable("The anny body model needs the 'anny' package: pip install anny.") from exc
+        if skinning not in ("dense", "warp"):
+            raise ValueError(f"skinning must be 'dense' or 'warp', got {skinning!r}")
+        # "lbs" keeps anny from initialising warp (and printing its banner) when we do not use it.
+        m = anny.Anny(skinning_method="warp_lbs" if skinning == "warp" else "lbs").to(device=device, dtype=dtype)
+        if m.bone_orientation != "cached" or m.pose_parameterization != "local-ref":
+            raise RuntimeError("Unsupported anny rig: expected cached bone orientations and local-ref poses.")
+        self._m = m
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.skinning = skinning
+        self.faces = m.get_triangular_faces().cpu().numpy().astype(np.int64)
+        self.bone_names: list[str] = list(m.bone_labels)
+        self.num_vertices = int(m.template_vertices.shape[0])
+        self.num_bones = len(self.bone_names)
+        self.shape_names = list(SHAPE_NAMES)
+        self.pose_joint_names = list(BODY_POSE_BONES)
+        self.hand_joint_names = list(HAND_POSE_BONES)
+        self.joint_names = self.bone_names + list(KEYPOINT_NAMES)
+        assert list(m.phenotype_labels) == self.shape_names, m.phenotype_labels
+        bone_index = {n: i for i, n in enumerate(self.bone_names)}
+        self._bone_index = bone_index
+        self._pose_bones = torch.tensor([bone_index[n] for n in BODY_POSE_BONES], device=self.device)
+        self._hand_bones = torch.tensor(
+            [[bone_index[f"{n}.{s}"] for n in HAND_POSE_BONES] for s in ("L", "R")], device=self.device)
+        self._R_canon = torch.as_tensor(R_CANON, dtype=dtype, device=self.device)
+        self._chain = (m.kinematic_chain_levels, m.kinematic_chain_indices)
+        # Dense (V, bones) skinning weights: one matmul blends the bone transforms per vertex.
+        w = torch.zeros(self.num_vertices, self.num_bones, dtype=dtype, device=self.device)
+        w.scatter_add_(1, m.vertex_bone_indices.long(), m.vertex_bone_weights.to(dtype))
+        self._weights = w
+        self._keypoint_vertices = self._find_keypoint_vertices()
+
+    # ------------------------------------------------------------------ parameters
+    def zero_params(self, T: int = 1) -> BodyParams:
+        z = lambda *s: torch.zeros(*s, dtype=self.dtype, device=self.device)  # noqa: E731
+        return BodyParams(global_orient=z(T, 3), body_pose=z(T, len(BODY_POSE_BONES), 3),
+                          shape=torch.full((1, len(SHAPE_NAMES)), 0.5, dtype=self.dtype, device=self.device),
+                          transl=z(T, 3), hand_pose=None)
+
+    def params_to_numpy(self, params: BodyParams) -> dict[str, np.ndarray]:
+        return params_to_numpy(params)
+
+    def params_from_numpy(self, d) -> BodyParams:
+        return params_from_numpy(d, device=self.device, dtype=self.dtype)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, params: BodyParams, vertices: "bool | np.ndarray" = True) -> BodyOutput:
+        """Pose the body (see ``BodyModel.forward``). Differentiable in every field of ``params``."""
+        T = params.num_frames
+        coeffs = self._shape_coeffs(params.shape)  # (1|T, K)
+        rest_poses = self._rest_bone_poses(coeffs)  # (1|T, B, 4, 4)
+        transforms, poses = self._kinematics(params, rest_poses.expand(T, -1, -1, -1))
+        heads = poses[..., :3, 3]  # (T, B, 3) camera frame
+
+        if vertices is True:
+            verts = self._skin(self._rest_vertices(coeffs, None), transforms, full=True)
+            kp = verts[:, torch.as_tensor(self._keypoint_vertices, device=self.device)]
+            return BodyOutput(verts, torch.cat([heads, kp], 1), None)
+        kp = self._skin(self._rest_vertices(coeffs, self._keypoint_vertices), transforms,
+                        index=self._keypoint_vertices)
+        joints = torch.cat([heads, kp], 1)
+        if vertices is False or vertices is None:
+            return BodyOutput(None, joints, None)
+        idx = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        verts = self._skin(self._rest_vertices(coeffs, idx), transforms, index=idx)
+        return BodyOutput(verts, joints, idx)
+
+    __call__ = forward
+
+    def _shape_coeffs(self, shape: torch.Tensor) -> torch.Tensor:
+        """(1|T, S) phenotypes -> (1|T, K) anny blendshape coefficients."""
+        shape = shape.to(self.dtype)
+        empty = shape.new_zeros(shape.shape[0], 0)
+        return self._m._get_phenotype_blendshape_coefficients(shape, empty, empty)
+
+    def _rest_bone_poses(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """(N, K) -> (N, B, 4, 4) rest bone poses; anny's cached-orientation rest model without the
+        full-mesh blendshape sum (which the joints-only path does not need)."""
+        import roma
+
+        m = self._m
+        heads = m.template_bone_heads[None] + torch.einsum("nk,kbd->nbd", coeffs, m.bone_heads_blendshapes)
+        M = m.bone_template_orientation_matrices[None] + torch.einsum(
+            "nk,kbij->nbij", coeffs, m.bone_orientation_blendshapes)
+        R = roma.special_procrustes(M)
+        if m.rest_orientation_refiner is not None:
+            R = m.rest_orientation_refiner(R, heads)
+        poses = roma.Rigid(linear=R, translation=heads).to_homogeneous()
+        if m.root_identity_orientation:
+            poses = torch.cat([roma.Rigid(torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R[:, :1]),
+                                          heads[:, :1]).to_homogeneous(), poses[:, 1:]], 1)
+        return poses
+
+    def _rest_vertices(self, coeffs: torch.Tensor, index: np.ndarray | None) -> torch.Tensor:
+        """(N, K) -> (N, V or len(index), 3) rest vertices."""
+        m = self._m
+        if index is None:
+            return m.template_vertices[None] + torch.einsum("nk,kvd->nvd", coeffs, m.blendshapes)
+        idx = torch.as_tensor(index, device=self.device)
+        return m.template_vertices[idx][None] + torch.einsum("nk,kvd->nvd", coeffs, m.blendshapes[:, idx])
+
+    def _deltas(self, params: BodyParams) -> torch.Tensor:
+        """(T, B, 3, 3) local-ref delta rotations (anny axes) from the axis-angles (canonical axes)."""
+        import roma
+
+        T = params.num_frames
+        rotvecs = torch.zeros(T, self.num_bones, 3, dtype=self.dtype, device=self.device)
+        # Canonical-frame axis a is anny-frame axis R_CANON^T a, i.e. the row vector a @ R_CANON.
+        rotvecs[:, self._pose_bones] = params.body_pose.to(self.dtype) @ self._R_canon
+        if params.hand_pose is not None:
+            rotvecs[:, self._hand_bones.reshape(-1)] = params.hand_pose.to(self.dtype).reshape(T, -1, 3) @ self._R_canon
+        return roma.rotvec_to_rotmat(rotvecs)
+
+    def _kinematics(self, params: BodyParams, rest_poses: torch.Tensor):
+        """Skinning transforms and posed bone poses, (T, B, 4, 4) each, in the camera frame."""
+        import roma
+        from anny.utils.kinematics import forward_kinematic
+
+        T = params.num_frames
+        D = torch.eye(4, dtype=self.dtype, device=self.device).repeat(T, self.num_bones, 1, 1)
+        D = torch.cat([torch.cat([self._deltas(params), D[..., :3, 3:]], -1), D[..., 3:, :]], -2)
+        transforms, poses = forward_kinematic(self._chain, rest_poses, D, "local-ref",
+                                              self._m.reference_bone_orientations)
+        # The root's identity delta puts the posed root at the anny origin; the global rigid motion
+        # (canonical rotation, global_orient about the root, transl) is applied on top.
+        G = roma.rotvec_to_rotmat(params.global_orient.to(self.dtype)) @ self._R_canon
+        A = roma.Rigid(G, params.transl.to(self.dtype)).to_homogeneous()[:, None]
+        return A @ transforms, A @ poses
+
+    def _skin(self, rest: torch.Tensor, transforms: torch.Tensor, index: np.ndarray | None = None,
+              full: bool = False) -> torch.Tensor:
+        """Linear blend skinning of (1|T, N, 3) rest vertices with (T, B, 4, 4) transforms."""
+        T = transforms.shape[0]
+        if full and self.skinning == "warp":
+            return self._m.get_skinned_vertices(rest.expand(T, -1, -1).contiguous(), transforms)
+        w = self._weights if index is None else self._weights[torch.as_tensor(index, device=self.device)]
+        # (N, B) @ (B, T*12): the per-vertex blended 3x4 transform, one BLAS call.
+        blended = (w @ transforms[..., :3, :].permute(1, 0, 2, 3).reshape(self.num_bones, -1))
+        blended = blended.reshape(-1, T, 3, 4).permute(1, 0, 2, 3)  # (T, N, 3, 4)
+        return (blended[..., :3] @ rest.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
+
+    # ------------------------------------------------------------------ keypoints and parts
+    def _rest_reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """Zero-pose vertices (V, 3) and bone heads (B, 3) of the default shape, in the anny frame."""
+        with torch.no_grad():
+            p = self.zero_params(1)
+            coeffs = self._shape_coeffs(p.shape)
+            rest = self._rest_bone_poses(coeffs)
+            tr, poses = self._kinematics(p, rest)
+            verts = self._skin(self._rest_vertices(coeffs, None), tr)
+        back = torch.as_tensor(R_CANON.T, dtype=self.dtype, device=self.device)  # camera -> anny frame
+        return ((verts[0] @ back.T).cpu().double().numpy(), (poses[0, :, :3, 3] @ back.T).cpu().double().numpy())
+
+    @cached_property
+    def _dominant_bone(self) -> np.ndarray:
+        """(V,) the bone with the largest skinning weight of each vertex."""
+        return self._weights.argmax(1).cpu().numpy()
+
+    def _bones_matching(self, *prefixes: str, side: str | None = None) -> np.ndarray:
+        return np.array([i for i, n in enumerate(self.bone_names)
+                         if n.split(".")[0].startswith(prefixes) and (side is None or n.endswith("." + side))])
+
+    def _find_keypoint_vertices(self) -> np.ndarray:
+        """(27,) vertex index of each keypoint in ``KEYPOINT_NAMES``, chosen by geometric rules on
+        the zero-pose mesh (anny frame: x = body's left, -y = front, z = up)."""
+        V, H = self._rest_reference()
+        b = self._bone_index
+        dom = self._dominant_bone
+        in_bones = lambda bones: np.isin(dom, bones)  # noqa: E731
+        head = np.flatnonzero(in_bones(self._bones_matching("head", "neck")))
+
+        def frontmost(cands):
+            return int(cands[np.argmin(V[cands, 1])])
+
+        def nearest(cands, point):
+            return int(cands[np.argmin(np.linalg.norm(V[cands] - point, axis=1))])
+
+        # Nose tip: the most frontal head vertex near the midline.
+        nose = frontmost(head[np.abs(V[head, 0]) < 0.01])
+        out = {"kp_nose": nose}
+        for s, sign in (("L", 1.0), ("R", -1.0)):
+            eye_c = H[b[f"eye.{s}"]]
+            eye_vs = np.flatnonzero(dom == b[f"eye.{s}"])
+            out[f"kp_eye.{s}"] = frontmost(eye_vs) if len(eye_vs) else nearest(head, eye_c)
+            # Eye corners: the face surface about 1.6 cm either side of the eye centre, at its height.
+            face = head[V[head, 1] < eye_c[1] + 0.01]
+            out[f"kp_eye_inner.{s}"] = nearest(face, eye_c + np.array([-sign * 0.016, -0.01, 0.0]))
+            out[f"kp_eye_outer.{s}"] = nearest(face, eye_c + np.array([sign * 0.018, -0.0, 0.0]))
+            # Ear: the widest head vertex within the ear's height band.
+            band = head[np.abs(V[head, 2] - (eye_c[2] - 0.02)) < 0.02]
+            out[f"kp_ear.{s}"] = int(band[np.argmax(sign * V[band, 0])])
+            # Mouth corner: 2.4 cm off the midline, 3.5 cm below the nose tip, on the front surface.
+            mouth_z = V[nose, 2] - 0.035
+            strip = head[(np.abs(V[head, 2] - mouth_z) < 0.01) & (np.abs(V[head, 0] - sign * 0.024) < 0.006)]
+            out[f"kp_mouth.{s}"] = frontmost(strip)
+            # Heel: the rearmost foot vertex among the lowest 3 cm; foot index: the most frontal toe vertex.
+            foot = np.flatnonzero(in_bones(self._bones_matching("foot", "toe", side=s)))
+            low = foot[V[foot, 2] < V[foot, 2].min() + 0.03]
+            out[f"kp_heel.{s}"] = int(low[np.argmax(V[low, 1])])
+            out[f"kp_foot_index.{s}"] = frontmost(foot)
+            # Finger tips: the vertex of the distal phalanx farthest along the phalanx direction.
+            for f in range(1, 6):
+                d3, d2 = H[b[f"finger{f}-3.{s}"]], H[b[f"finger{f}-2.{s}"]]
+                direction = (d3 - d2) / np.linalg.norm(d3 - d2)
+                cands = np.flatnonzero(dom == b[f"finger{f}-3.{s}"])
+                out[f"kp_fingertip{f}.{s}"] = int(cands[np.argmax((V[cands] - d3) @ direction)])
+            out[f"kp_palm.{s}"] = self._palm_vertex(V, H, s)
+        return np.array([out[n] for n in KEYPOINT_NAMES], dtype=np.int64)
+
+    def _palm_normal(self, H: np.ndarray, s: str) -> np.ndarray:
+        """Unit normal of the palm plane pointing out of the palm (anny frame, zero pose)."""
+        b = self._bone_index
+        wrist, index, pinky = H[b[f"wrist.{s}"]], H[b[f"finger2-1.{s}"]], H[b[f"finger5-1.{s}"]]
+        n = np.cross(index - wrist, pinky - wrist)
+        n /= np.linalg.norm(n)
+        # The rest fingers are slightly flexed: their distal joints lie on the palm side of the plane.
+        tips = np.stack([H[b[f"finger{f}-3.{s}"]] for f in range(2, 6)])
+        return n if ((tips - wrist) @ n).mean() > 0 else -n
+
+    def _palm_vertex(self, V: np.ndarray, H: np.ndarray, s: str) -> int:
+        """The palm-surface vertex above the palm centre (mean of wrist and knuckle centre)."""
+        b = self._bone_index
+        knuckles = np.stack([H[b[f"finger{f}-1.{s}"]] for f in range(2, 6)]).mean(0)
+        centre = 0.5 * (H[b[f"wrist.{s}"]] + knuckles)
+        n = self._palm_normal(H, s)
+        hand = np.flatnonzero(np.isin(self._dominant_bone, self._bones_matching("wrist", "metacarpal", side=s)))
+        rel = V[hand] - centre
+        along = rel @ n
+        lateral = np.linalg.norm(rel - along[:, None] * n, axis=1)
+        cands = along > 0
+        return int(hand[cands][np.argmin(lateral[cands])])
+
+    def finger_curl_axes(self) -> torch.Tensor:
+        """(2, 15, 3) unit flexion axis of each finger bone (left, right; ``hand_joint_names`` order)
+        in canonical axes: a positive rotation about it bends the finger towards the palm."""
+        _, H = self._rest_reference()
+        b = self._bone_index
+        axes = np.zeros((2, 15, 3))
+        for si, s in enumerate(("L", "R")):
+            n = self._palm_normal(H, s)
+            for f in range(1, 6):
+                d = H[b[f"finger{f}-3.{s}"]] - H[b[f"finger{f}-1.{s}"]]
+                a = np.cross(d, n)
+                axes[si, (f - 1) * 3:(f - 1) * 3 + 3] = a / np.linalg.norm(a)
+        return torch.as_tensor(axes @ R_CANON.T, dtype=self.dtype, device=self.device)
+
+    def finger_curl_to_hand_pose(self, curl: torch.Tensor) -> torch.Tensor:
+        """(T, 2, 5) curl angle per finger (radians, 0 = rest hand, ~1.2 = fist; each phalanx bends by
+        the angle) -> (T, 2, 15, 3) ``hand_pose``. Differentiable in ``curl``."""
+        per_bone = curl.to(self.dtype).repeat_interleave(3, dim=-1)  # (T, 2, 15)
+        return per_bone[..., None] * self.finger_curl_axes()[None]
+
+    def hand_point_indices(self, side: Side) -> list[int]:
+        """Joint indices: wrist, palm centre, metacarpals 1-4, finger joints (finger1-5, -1..-3) and the
+        five finger tips (26 points)."""
+        s = _side(side)
+        j = {n: i for i, n in enumerate(self.joint_names)}
+        names = ([f"wrist.{s}", f"kp_palm.{s}"] + [f"metacarpal{k}.{s}" for k in range(1, 5)]
+                 + [f"{n}.{s}" for n in HAND_POSE_BONES] + [f"kp_fingertip{f}.{s}" for f in range(1, 6)])
+        return [j[n] for n in names]
+
+    def palm_index(self, side: Side) -> int:
+        return self.joint_names.index(f"kp_palm.{_side(side)}")
+
+    def mediapipe_pose_indices(self) -> np.ndarray:
+        return np.array([self.joint_names.index(_MP_POSE_TO_ANNY[n]) for n in MEDIAPIPE_POSE_NAMES])
+
+    def mediapipe_hand_indices(self, side: Side) -> np.ndarray:
+        s = _side(side)
+        return np.array([self.joint_names.index(_MP_HAND_TO_ANNY[n].format(s=s)) for n in MEDIAPIPE_HAND_NAMES])
+
+    def mediapipe_landmarks(self, output: BodyOutput) -> torch.Tensor:
+        """(T, 33, 3) mediapipe pose landmarks of a posed body (every path returns them)."""
+        return output.joints[:, torch.as_tensor(self.mediapipe_pose_indices(), device=output.joints.device)]
+
+    def mediapipe_hand_landmarks(self, output: BodyOutput, side: Side) -> torch.Tensor:
+        """(T, 21, 3) mediapipe hand landmarks of one hand."""
+        return output.joints[:, torch.as_tensor(self.mediapipe_hand_indices(side), device=output.joints.device)]
+
+    @property
+    def part_names(self) -> list[str]:
+        return list(PART_NAMES)
+
+    @cached_property
+    def _bone_part(self) -> np.ndarray:
+        """(B,) part label of each bone."""
+        labels = np.full(self.num_bones, -1)
+        for i, n in enumerate(self.bone_names):
+            base, _, s = n.partition(".")
+            for part, prefixes in _PART_PREFIXES:
+                if base.startswith(prefixes):
+                    labels[i] = PART_NAMES.index(part if part in ("head", "torso") else f"{part}.{s}")
+                    break
+        assert (labels >= 0).all(), [n for n, l in zip(self.bone_names, labels) if l < 0]
+        return labels
+
+    def vertex_part_labels(self) -> np.ndarray:
+        return self._bone_part[self._dominant_bone]
+
+    def part_colors(self) -> np.ndarray:
+        return PART_PALETTE[self.vertex_part_labels()]
+
+
+_MP_POSE_TO_ANNY = {
+    "nose": "kp_nose",
+    **{f"{side}_{n}": f"kp_{k}.{s}" for side, s in (("left", "L"), ("right", "R")) for n, k in (
+        ("eye_inner", "eye_inner"), ("eye", "eye"), ("eye_outer", "eye_outer"), ("ear", "ear"),
+        ("heel", "heel"), ("foot_index", "foot_index"))},
+    "mouth_left": "kp_mouth.L", "mouth_right": "kp_mouth.R",
+    # BlazePose: pinky and index = first knuckle (MCP), thumb = second knuckle (IP).
+    **{f"{side}_{n}": f"{b}.{s}" for side, s in (("left", "L"), ("right", "R")) for n, b in (
+        ("shoulder", "upperarm01"), ("elbow", "lowerarm01"), ("wrist", "wrist"), ("pinky", "finger5-1"),
+        ("index", "finger2-1"), ("thumb", "finger1-3"), ("hip", "upperleg01"), ("knee", "lowerleg01"),
+        ("ankle", "foot"))},
+}
+
+_MP_HAND_TO_ANNY = {
+    "wrist": "wrist.{s}",
+    "thumb_cmc": "finger1-1.{s}", "thumb_mcp": "finger1-2.{s}", "thumb_ip": "finger1-3.{s}",
+    "thumb_tip": "kp_fingertip1.{s}",
+    **{f"{name}_{j}": f"finger{f}-{k}.{{s}}" for f, name in ((2, "index"), (3, "middle"), (4, "ring"),
+                                                            (5, "pinky"))
+       for k, j in ((1, "mcp"), (2, "pip"), (3, "dip"))},
+    **{f"{name}_tip": f"kp_fingertip{f}.{{s}}" for f, name in ((2, "index"), (3, "middle"), (4, "ring"),
+                                                             (5, "pinky"))},
+}

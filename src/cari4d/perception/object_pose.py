@@ -1,0 +1,576 @@
+"""Object 6-DoF pose hypotheses: the generator protocol and the builtin CPU backend.
+
+A :class:`PoseHypothesisGenerator` returns K ranked ``(pose, score)`` hypotheses (best first) for
+one observation, either from scratch (``register``) or around a previous pose (``track``). Both
+work in RGB-D mode (``obs.depth`` set) and RGB-only mode (``obs.depth is None``).
+
+The builtin generator (FoundationPose-style, no learned parts, METHOD.md section 2):
+
+1. rotations: ``n_views`` view directions x ``n_inplane`` spins (40 x 6 = 240), clustered at 30 deg;
+2. translation: ray through the mask centre at the median masked depth (RGB-D) or at the distance
+   where the mesh's extent matches the mask's size (RGB-only);
+3. render-and-compare: every hypothesis is rendered in a small crop around the mask (``roi_size``
+   px); its translation is corrected so that the rendered mask centre (and median depth, or area in
+   RGB-only mode) matches the observation;
+4. RGB-D: point-to-plane ICP of the masked depth points against the front-facing model surface
+   (scipy cKDTree in the object frame, batched over hypotheses); RGB-only: a local random search
+   over small rotations of the best hypotheses scored by render-and-compare;
+5. score = mask IoU - w_depth x clipped depth residual - w_color x chromaticity difference
+   (pixels covered by the human mask are ignored), ranked, clustered (10 deg, 0.1 m), top K.
+
+Tracking refines the previous pose and ``track_perturbations`` random perturbations of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+from cari4d.types import Camera, Frame
+
+
+# --------------------------------------------------------------------------------------- data types
+
+
+@dataclass
+class PoseObservation:
+    """What a generator sees of one frame. ``depth is None`` means RGB-only mode."""
+
+    camera: Camera
+    rgb: np.ndarray  # (H, W, 3) uint8
+    mask: np.ndarray  # (H, W) bool, observed object mask
+    depth: np.ndarray | None = None  # (H, W) float metres, 0 = invalid
+    human_mask: np.ndarray | None = None  # (H, W) bool, pixels where the human may hide the object
+
+    @classmethod
+    def from_frame(cls, frame: Frame, camera: Camera, use_depth: bool = True, human_mask=None) -> "PoseObservation":
+        mask = frame.object_mask
+        if mask is None:
+            mask = np.zeros(camera.size, bool)
+        hm = human_mask if human_mask is not None else frame.human_mask
+        depth = frame.depth if use_depth else None
+        return cls(camera, frame.rgb, np.asarray(mask, bool), depth, None if hm is None else np.asarray(hm, bool))
+
+    def rgb_only(self) -> "PoseObservation":
+        return PoseObservation(self.camera, self.rgb, self.mask, None, self.human_mask)
+
+    @property
+    def mode(self) -> str:
+        return "rgbd" if self.depth is not None else "rgb"
+
+
+@dataclass
+class PoseHypotheses:
+    """K hypotheses ranked best first. ``poses (K, 4, 4)`` object -> camera, ``scores (K,)`` higher = better."""
+
+    poses: np.ndarray
+    scores: np.ndarray
+    mode: np.ndarray | None = None  # (K,) str, "rgbd" / "rgb" / "track", where each one came from
+
+    def __post_init__(self):
+        self.poses = np.asarray(self.poses, np.float64).reshape(-1, 4, 4)
+        self.scores = np.asarray(self.scores, np.float64).reshape(-1)
+        if self.mode is None:
+            self.mode = np.array([""] * len(self.scores), dtype=object)
+        self.mode = np.asarray(self.mode, dtype=object).reshape(-1)
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, float]]:
+        return iter(zip(self.poses, self.scores.tolist()))
+
+    @classmethod
+    def empty(cls) -> "PoseHypotheses":
+        return cls(np.zeros((0, 4, 4)), np.zeros(0))
+
+    def ranked(self) -> "PoseHypotheses":
+        order = np.argsort(-self.scores, kind="stable")
+        return PoseHypotheses(self.poses[order], self.scores[order], self.mode[order])
+
+    def top(self, k: int) -> "PoseHypotheses":
+        return PoseHypotheses(self.poses[:k], self.scores[:k], self.mode[:k])
+
+    @staticmethod
+    def concat(items: list["PoseHypotheses"]) -> "PoseHypotheses":
+        items = [h for h in items if len(h)]
+        if not items:
+            return PoseHypotheses.empty()
+        return PoseHypotheses(np.concatenate([h.poses for h in items]), np.concatenate([h.scores for h in items]),
+                              np.concatenate([h.mode for h in items]))
+
+
+@runtime_checkable
+class PoseHypothesisGenerator(Protocol):
+    """Backends: ``builtin`` (this module), ``foundationpose`` (:mod:`cari4d.perception.foundationpose`)."""
+
+    name: str
+
+    def register(self, obs: PoseObservation, mesh, seed: int = 0) -> PoseHypotheses:
+        """K ranked hypotheses from scratch; ``seed`` varies the search for re-registration."""
+
+    def track(self, obs: PoseObservation, mesh, previous: np.ndarray) -> PoseHypotheses:
+        """K ranked hypotheses near ``previous (4, 4)``; the first is the tracked pose."""
+
+
+# ----------------------------------------------------------------------------------------- helpers
+
+
+def cluster_poses(poses: np.ndarray, order: np.ndarray | None = None, angle_deg: float = 10.0,
+                  dist: float = 0.1) -> np.ndarray:
+    """Greedy non-maximum suppression: indices of poses (in ``order``) with no earlier kept pose within
+    ``angle_deg`` AND ``dist`` metres. poses (N, 4, 4) -> (M,) int indices into poses."""
+    n = len(poses)
+    order = np.arange(n) if order is None else np.asarray(order)
+    if n == 0:
+        return order[:0]
+    R = poses[order, :3, :3]
+    t = poses[order, :3, 3]
+    cos_thr = np.cos(np.radians(angle_deg))
+    # trace(R_i^T R_j) = 1 + 2 cos(angle)
+    tr = np.einsum("iab,jab->ij", R, R)
+    close = ((tr - 1.0) / 2.0 > cos_thr) & (np.linalg.norm(t[:, None] - t[None], axis=-1) < dist)
+    keep = np.zeros(len(order), bool)
+    suppressed = np.zeros(len(order), bool)
+    for i in range(len(order)):  # N is at most a few hundred hypotheses
+        if suppressed[i]:
+            continue
+        keep[i] = True
+        suppressed |= close[i]
+    return order[keep]
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle -> (..., 3, 3) via roma."""
+    import roma
+    import torch
+
+    rv = np.asarray(rv, np.float64)
+    return roma.rotvec_to_rotmat(torch.from_numpy(rv.reshape(-1, 3))).numpy().reshape(*rv.shape[:-1], 3, 3)
+
+
+def mask_roi(mask: np.ndarray, margin: float, min_side: float = 8.0) -> tuple[float, float, float, float] | None:
+    """Square ``(x0, y0, x1, y1)`` around the mask's bbox, enlarged by ``margin``; None for an empty mask."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    cx, cy = (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0
+    side = max(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1, min_side) * margin
+    return (cx - side / 2 + 0.5, cy - side / 2 + 0.5, cx + side / 2 + 0.5, cy + side / 2 + 0.5)
+
+
+def sample_into_roi(img: np.ndarray, roi, size: int, fill=0) -> np.ndarray:
+    """Nearest-neighbour resample of a full image into the (size, size) crop ``roi`` (Camera.crop grid)."""
+    x0, y0, x1, y1 = roi
+    s = (np.arange(size) + 0.5) / size
+    u = np.round(x0 + s * (x1 - x0) - 0.5).astype(np.int64)
+    v = np.round(y0 + s * (y1 - y0) - 0.5).astype(np.int64)
+    H, W = img.shape[:2]
+    ok = (v[:, None] >= 0) & (v[:, None] < H) & (u[None] >= 0) & (u[None] < W)
+    out = img[v.clip(0, H - 1)][:, u.clip(0, W - 1)]
+    out = np.where(ok.reshape(ok.shape + (1,) * (out.ndim - 2)), out, fill)
+    return out.astype(img.dtype)
+
+
+def filter_depth(depth: np.ndarray, mask: np.ndarray, radius: int = 2, sigma_range: float = 0.02,
+                 erode_px_at_1m: float = 2.0, max_depth: float = 3.8) -> np.ndarray:
+    """Eroded (radius shrinking with distance, so small far objects survive) and bilateral-filtered
+    depth restricted to ``mask``; (H, W) -> (H, W) with 0 = invalid. Works on the mask's bbox only."""
+    from scipy import ndimage
+
+    out = np.zeros(depth.shape, np.float64)
+    valid = mask & (depth > 0) & (depth < max_depth)
+    if not valid.any():
+        return out
+    ys, xs = np.nonzero(valid)
+    y0, y1 = max(ys.min() - radius - 1, 0), min(ys.max() + radius + 2, depth.shape[0])
+    x0, x1 = max(xs.min() - radius - 1, 0), min(xs.max() + radius + 2, depth.shape[1])
+    d = depth[y0:y1, x0:x1].astype(np.float64)
+    v = valid[y0:y1, x0:x1]
+    r_er = int(round(erode_px_at_1m / max(float(np.median(d[v])), 1e-3)))
+    if r_er > 0:
+        ve = ndimage.binary_erosion(v, iterations=r_er)
+        if ve.sum() >= 0.3 * v.sum():
+            v = ve
+    dz = np.where(v, d, 0.0)
+    num = np.zeros_like(d)
+    den = np.zeros_like(d)
+    pad = np.pad(dz, radius)
+    h, w = d.shape
+    sig_s = max(radius / 2.0, 0.5)
+    for oy in range(-radius, radius + 1):  # (2r+1)^2 shifted copies, not a per-pixel loop
+        for ox in range(-radius, radius + 1):
+            nb = pad[radius + oy : radius + oy + h, radius + ox : radius + ox + w]
+            wgt = np.exp(-(ox * ox + oy * oy) / (2 * sig_s**2)) * np.exp(-((nb - dz) ** 2) / (2 * sigma_range**2))
+            wgt = wgt * (nb > 0)
+            num += wgt * nb
+            den += wgt
+    filt = np.where(v & (den > 0), num / np.maximum(den, 1e-12), 0.0)
+    out[y0:y1, x0:x1] = filt
+    return out
+
+
+# ------------------------------------------------------------------------------------------ builtin
+
+
+@dataclass
+class BuiltinPoseConfig:
+    n_views: int = 40  # icosphere / Fibonacci view directions (METHOD.md 2: >= 40)
+    n_inplane: int = 6  # in-plane spins (60 degree steps)
+    grid_cluster_deg: float = 30.0  # the rotation grid is clustered at this angle
+    num_output: int = 16  # K hypotheses returned
+    output_cluster_deg: float = 10.0  # METHOD.md 2: cluster (10 deg, 0.1 m)
+    output_cluster_dist: float = 0.1
+    roi_size: int = 64  # render-and-compare crop side in px
+    roi_margin: float = 1.5  # crop = mask bbox x this
+    align_iters: int = 2  # translation corrections from rendered mask centre / depth / area
+    icp_iters: int = 10
+    icp_points: int = 400  # observed depth points used by ICP
+    model_points: int = 2000  # model surface samples (KD-tree in the object frame)
+    icp_max_corr_start: float = 0.5  # correspondence cut-off, x object diameter, first iteration
+    icp_max_corr_end: float = 0.05  # ... last iteration
+    icp_huber: float = 0.01  # metres, robust weight threshold of point-to-plane residuals
+    icp_refine_top: int = 0  # 0 = ICP on all hypotheses, else only the best this many after render
+    rgb_refine_top: int = 8  # RGB-only: hypotheses refined by local rotation search
+    rgb_refine_iters: int = 4
+    rgb_refine_samples: int = 8
+    rgb_refine_deg: float = 12.0  # first perturbation scale; halves every iteration
+    w_depth: float = 1.0
+    w_color: float = 1.0
+    depth_clip: float = 0.03  # metres; per-pixel depth residual is clipped here, then normalised
+    depth_radius: int = 2  # bilateral filter radius (METHOD.md 1)
+    depth_sigma: float = 0.02
+    erode_px_at_1m: float = 2.0
+    max_depth: float = 3.8  # METHOD.md 2 far plane (8 m in the wild)
+    min_mask_px: int = 10  # fewer observed pixels than this: no registration possible
+    track_perturbations: int = 15
+    track_rot_deg: float = 8.0
+    track_trans: float = 0.02  # metres
+    track_output: int = 8
+    seed: int = 0
+
+
+@dataclass
+class _Model:
+    diameter: float
+    points: np.ndarray  # (N, 3) object frame
+    normals: np.ndarray  # (N, 3)
+    tree: object
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None
+
+
+@dataclass
+class _RoiObs:
+    camera: Camera  # crop camera
+    roi: tuple
+    scale: float  # crop px per full-image px
+    mask: np.ndarray  # (S, S) bool, observed object pixels not covered by the human
+    free: np.ndarray  # (S, S) bool, pixels not covered by the human
+    depth: np.ndarray | None  # (S, S) filtered depth, 0 invalid
+    chroma: np.ndarray  # (S, S, 3)
+    points: np.ndarray | None  # (N, 3) observed camera-frame points for ICP
+    area: float
+    centroid: np.ndarray  # (2,) crop px
+    median_depth: float
+
+
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    c = rgb.astype(np.float64) + 1.0
+    return c / c.sum(-1, keepdims=True)
+
+
+class BuiltinPoseGenerator:
+    """Render-and-compare + ICP pose hypotheses on the CPU (see the module docstring)."""
+
+    name = "builtin"
+
+    def __init__(self, cfg: BuiltinPoseConfig | None = None):
+        self.cfg = cfg or BuiltinPoseConfig()
+        self._models: dict[int, tuple[object, _Model]] = {}
+        self._grid: np.ndarray | None = None
+
+    # ---- setup
+    def _model(self, mesh) -> _Model:
+        key = id(mesh.vertices)
+        hit = self._models.get(key)
+        if hit is not None and hit[0] is mesh.vertices:
+            return hit[1]
+        from scipy.spatial import cKDTree
+
+        from cari4d.geometry.sampling import sample_surface
+
+        V = np.asarray(mesh.vertices, np.float64)
+        F = np.asarray(mesh.faces, np.int64)
+        pts, fidx, _ = sample_surface(V, F, self.cfg.model_points, seed=0)
+        tri = V[F[fidx]]
+        nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        diam = float(np.linalg.norm(V.max(0) - V.min(0)))
+        colors = getattr(mesh, "vertex_colors", None)
+        m = _Model(diam, pts, nrm, cKDTree(pts), V, F, None if colors is None else np.asarray(colors, np.uint8))
+        if len(self._models) > 64:
+            self._models.clear()
+        self._models[key] = (mesh.vertices, m)
+        return m
+
+    def rotation_grid(self, seed: int = 0) -> np.ndarray:
+        """(N, 3, 3) clustered object->camera rotations; ``seed`` > 0 rotates the whole grid randomly
+        by up to half a grid step (a different sampling for re-registration)."""
+        from cari4d.geometry.rotations import view_rotations
+
+        if self._grid is None:
+            R = view_rotations(self.cfg.n_views, self.cfg.n_inplane)
+            P = np.tile(np.eye(4), (len(R), 1, 1))
+            P[:, :3, :3] = R
+            keep = cluster_poses(P, angle_deg=self.cfg.grid_cluster_deg, dist=np.inf)
+            self._grid = R[np.sort(keep)]
+        if seed == 0:
+            return self._grid
+        rng = np.random.default_rng(seed)
+        ax = rng.standard_normal(3)
+        ax /= np.linalg.norm(ax)
+        ang = np.radians(self.cfg.grid_cluster_deg) * (0.25 + 0.25 * rng.random())
+        return np.einsum("ij,njk->nik", self._grid, rotvec_to_matrix(ax * ang))
+
+    # ---- observation in the crop
+    def _roi_obs(self, obs: PoseObservation, model: _Model) -> _RoiObs | None:
+        cfg = self.cfg
+        free_full = np.ones(obs.mask.shape, bool) if obs.human_mask is None else ~obs.human_mask
+        vis_mask = obs.mask & free_full
+        if vis_mask.sum() < cfg.min_mask_px:
+            return None
+        # Crop around the full object mask (human pixels included) so occluded parts stay inside.
+        roi = mask_roi(obs.mask, cfg.roi_margin)
+        S = cfg.roi_size
+        cam = obs.camera.crop(roi, (S, S))
+        scale = S / (roi[2] - roi[0])
+        m = sample_into_roi(vis_mask, roi, S, False)
+        free = sample_into_roi(free_full, roi, S, True)
+        chroma = _chroma(sample_into_roi(np.asarray(obs.rgb)[..., :3], roi, S, 0))
+        depth = points = None
+        med = float("nan")
+        if obs.depth is not None:
+            dfilt = filter_depth(np.asarray(obs.depth, np.float64), vis_mask, cfg.depth_radius, cfg.depth_sigma,
+                                 cfg.erode_px_at_1m, cfg.max_depth)
+            if (dfilt > 0).sum() >= cfg.min_mask_px:
+                depth = sample_into_roi(dfilt, roi, S, 0.0)
+                vs, us = np.nonzero(dfilt > 0)
+                rng = np.random.default_rng(cfg.seed)
+                if len(vs) > cfg.icp_points:
+                    sel = rng.choice(len(vs), cfg.icp_points, replace=False)
+                    vs, us = vs[sel], us[sel]
+                z = dfilt[vs, us]
+                c = obs.camera
+                points = np.stack([(us - c.cx) / c.fx * z, (vs - c.cy) / c.fy * z, z], -1)
+                med = float(np.median(dfilt[dfilt > 0]))
+        ys, xs = np.nonzero(m)
+        if len(xs) == 0:
+            return None
+        return _RoiObs(cam, roi, scale, m, free, depth, chroma, points, float(len(xs)),
+                       np.array([xs.mean(), ys.mean()]), med)
+
+    # ---- render-and-compare
+    def _render(self, cam: Camera, model: _Model, poses: np.ndarray):
+        from cari4d.geometry.render import render_object_poses
+
+        return render_object_poses(cam, model.vertices, model.faces, poses, vertex_colors=model.colors)
+
+    def _evaluate(self, ro: _RoiObs, model: _Model, poses: np.ndarray) -> dict:
+        """Render poses (K, 4, 4) in the crop; per-hypothesis stats and score."""
+        cfg = self.cfg
+        out = self._render(ro.camera, model, poses)
+        rend = (out.instance >= 0) & ro.free[None]  # (K, S, S)
+        inter = (rend & ro.mask[None]).sum((1, 2))
+        union = (rend | ro.mask[None]).sum((1, 2))
+        iou = inter / np.maximum(union, 1)
+        area = rend.sum((1, 2)).astype(np.float64)
+        vv, uu = np.mgrid[0 : rend.shape[1], 0 : rend.shape[2]]
+        cen = np.stack([(rend * uu).sum((1, 2)), (rend * vv).sum((1, 2))], -1) / np.maximum(area, 1)[:, None]
+        both = rend & ro.mask[None]
+        depth_term = np.zeros(len(poses))
+        med_r = np.full(len(poses), np.nan)
+        rdepth = out.depth.astype(np.float64)
+        if ro.depth is not None:
+            ok = both & (ro.depth[None] > 0) & (rdepth > 0)
+            res = np.clip(np.abs(rdepth - ro.depth[None]), 0, cfg.depth_clip) / cfg.depth_clip
+            n_ok = ok.sum((1, 2))
+            depth_term = np.where(n_ok > 0, (res * ok).sum((1, 2)) / np.maximum(n_ok, 1), 1.0)
+            for k in np.nonzero(area > 0)[0]:  # median per hypothesis: K small calls on crop pixels
+                med_r[k] = np.median(rdepth[k][rend[k] & (rdepth[k] > 0)]) if (rend[k] & (rdepth[k] > 0)).any() else np.nan
+        color_term = np.zeros(len(poses))
+        if model.colors is not None and cfg.w_color > 0:
+            diff = np.abs(_chroma(out.rgb[..., :3]) - ro.chroma[None]).sum(-1) / (2.0 / 3.0)
+            nb = both.sum((1, 2))
+            color_term = np.where(nb > 0, (diff * both).sum((1, 2)) / np.maximum(nb, 1), 1.0)
+        score = iou - cfg.w_depth * depth_term - cfg.w_color * color_term
+        return dict(iou=iou, area=area, centroid=cen, median_depth=med_r, depth_term=depth_term,
+                    color_term=color_term, score=score)
+
+    def _align_translation(self, ro: _RoiObs, model: _Model, poses: np.ndarray, rgbd: bool) -> np.ndarray:
+        """Shift translations so rendered mask centre, and median depth (RGB-D) or area (RGB), match."""
+        poses = poses.copy()
+        cam = ro.camera
+        for _ in range(self.cfg.align_iters):
+            ev = self._evaluate(ro, model, poses)
+            seen = ev["area"] > 0
+            t = poses[:, :3, 3]
+            z = t[:, 2].copy()
+            if rgbd and np.isfinite(ro.median_depth):
+                dz = np.where(seen & np.isfinite(ev["median_depth"]), ro.median_depth - ev["median_depth"], 0.0)
+                z_new = z + dz
+            else:
+                ratio = np.sqrt(np.maximum(ev["area"], 1.0) / ro.area)
+                z_new = np.where(seen, z * ratio, z)
+            # Object centre's pixel moves by the mask-centre offset; re-cast through the new depth.
+            u_c = cam.fx * t[:, 0] / z + cam.cx + np.where(seen, ro.centroid[0] - ev["centroid"][:, 0], 0.0)
+            v_c = cam.fy * t[:, 1] / z + cam.cy + np.where(seen, ro.centroid[1] - ev["centroid"][:, 1], 0.0)
+            z_new = np.clip(z_new, 0.05, None)
+            poses[:, 0, 3] = (u_c - cam.cx) / cam.fx * z_new
+            poses[:, 1, 3] = (v_c - cam.cy) / cam.fy * z_new
+            poses[:, 2, 3] = z_new
+        return poses
+
+    def _icp(self, ro: _RoiObs, model: _Model, poses: np.ndarray) -> np.ndarray:
+        """Batched point-to-plane ICP of observed points against front-facing model points."""
+        cfg = self.cfg
+        P = ro.points  # (N, 3) camera frame
+        poses = poses.copy()
+        K = len(poses)
+        n_it = cfg.icp_iters
+        for it in range(n_it):
+            frac = it / max(n_it - 1, 1)
+            max_d = model.diameter * (cfg.icp_max_corr_start * (1 - frac) + cfg.icp_max_corr_end * frac)
+            R, t = poses[:, :3, :3], poses[:, :3, 3]
+            q = np.einsum("kji,knj->kni", R, P[None] - t[:, None])  # object frame (K, N, 3)
+            # k nearest model points, then prefer the first front-facing one (visible side only).
+            dist, idx = model.tree.query(q.reshape(-1, 3), k=4)
+            idx = idx.reshape(K, -1, 4)
+            dist = dist.reshape(K, -1, 4)
+            m_obj = model.points[idx]  # (K, N, 4, 3)
+            n_obj = model.normals[idx]
+            m_cam = np.einsum("kij,knaj->knai", R, m_obj) + t[:, None, None]
+            n_cam = np.einsum("kij,knaj->knai", R, n_obj)
+            front = (n_cam * m_cam).sum(-1) < 0
+            first = np.argmax(front, axis=-1)  # 0 when none front-facing (then rejected below)
+            take = lambda a: np.take_along_axis(a, first[..., None, None], axis=2)[:, :, 0]  # noqa: E731
+            mc, nc = take(m_cam), take(n_cam)
+            d = np.take_along_axis(dist, first[..., None], axis=2)[..., 0]
+            ok = np.take_along_axis(front, first[..., None], axis=2)[..., 0] & (d < max_d)
+            r = ((P[None] - mc) * nc).sum(-1)  # (K, N)
+            w = ok * np.where(np.abs(r) < cfg.icp_huber, 1.0, cfg.icp_huber / np.maximum(np.abs(r), 1e-12))
+            arm = mc - t[:, None]
+            J = np.concatenate([np.cross(arm, nc), nc], -1)  # (K, N, 6)
+            A = np.einsum("kn,kni,knj->kij", w, J, J) + 1e-6 * np.eye(6)
+            b = np.einsum("kn,kni,kn->ki", w, J, r)
+            enough = ok.sum(1) >= 6
+            x = np.linalg.solve(A, b[..., None])[..., 0]
+            x[~enough] = 0.0
+            dR = rotvec_to_matrix(x[:, :3])
+            poses[:, :3, :3] = np.einsum("kij,kjl->kil", dR, R)
+            poses[:, :3, 3] = t + x[:, 3:]
+        return poses
+
+    def _rgb_refine(self, ro: _RoiObs, model: _Model, poses: np.ndarray, scores: np.ndarray, rng) -> tuple:
+        """Local random search over small rotations (and re-aligned translation) by render-and-compare."""
+        cfg = self.cfg
+        best, best_s = poses.copy(), scores.copy()
+        ang = np.radians(cfg.rgb_refine_deg)
+        M, S = len(poses), cfg.rgb_refine_samples
+        for _ in range(cfg.rgb_refine_iters):
+            rv = rng.standard_normal((M, S, 3)) * ang / np.sqrt(3)
+            dR = rotvec_to_matrix(rv)
+            cand = np.repeat(best[:, None], S, 1).copy()
+            cand[:, :, :3, :3] = np.einsum("msij,mjk->msik", dR, best[:, :3, :3])
+            cand = cand.reshape(-1, 4, 4)
+            cand = self._align_translation(ro, model, cand, rgbd=False)
+            sc = self._evaluate(ro, model, cand)["score"].reshape(M, S)
+            j = sc.argmax(1)
+            better = sc[np.arange(M), j] > best_s
+            best[better] = cand.reshape(M, S, 4, 4)[np.arange(M), j][better]
+            best_s[better] = sc[np.arange(M), j][better]
+            ang /= 2.0
+        return best, best_s
+
+    def _finish(self, poses: np.ndarray, scores: np.ndarray, mode: str, k: int) -> PoseHypotheses:
+        order = np.argsort(-scores, kind="stable")
+        keep = cluster_poses(poses, order, self.cfg.output_cluster_deg, self.cfg.output_cluster_dist)[:k]
+        return PoseHypotheses(poses[keep], scores[keep], np.array([mode] * len(keep), dtype=object))
+
+    # ---- protocol
+    def register(self, obs: PoseObservation, mesh, seed: int = 0) -> PoseHypotheses:
+        cfg = self.cfg
+        model = self._model(mesh)
+        ro = self._roi_obs(obs, model)
+        if ro is None:
+            return PoseHypotheses.empty()
+        rgbd = ro.points is not None
+        R = self.rotation_grid(seed)
+        K = len(R)
+        poses = np.tile(np.eye(4), (K, 1, 1))
+        poses[:, :3, :3] = R
+        cam = obs.camera
+        u = ro.roi[0] + (ro.centroid[0] + 0.5) / ro.scale - 0.5
+        v = ro.roi[1] + (ro.centroid[1] + 0.5) / ro.scale - 0.5
+        if rgbd:
+            z0 = ro.median_depth + 0.25 * model.diameter  # centre lies behind the visible surface
+        else:
+            # Mesh extent vs mask size: a sphere of the model's diameter covering the mask's area.
+            px = np.sqrt(ro.area / np.pi) * 2.0 / ro.scale
+            z0 = cam.fx * model.diameter * 0.8 / max(px, 1.0)
+        poses[:, :3, 3] = [(u - cam.cx) / cam.fx * z0, (v - cam.cy) / cam.fy * z0, z0]
+        poses = self._align_translation(ro, model, poses, rgbd)
+        if rgbd:
+            sel = np.arange(K)
+            if cfg.icp_refine_top:
+                sel = np.argsort(-self._evaluate(ro, model, poses)["score"])[: cfg.icp_refine_top]
+                poses = poses[sel]
+            poses = self._icp(ro, model, poses)
+            scores = self._evaluate(ro, model, poses)["score"]
+        else:
+            scores = self._evaluate(ro, model, poses)["score"]
+            top = np.argsort(-scores)[: cfg.rgb_refine_top]
+            rng = np.random.default_rng(cfg.seed + seed)
+            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top], rng)
+        return self._finish(poses, scores, obs.mode, cfg.num_output)
+
+    def track(self, obs: PoseObservation, mesh, previous: np.ndarray) -> PoseHypotheses:
+        cfg = self.cfg
+        previous = np.asarray(previous, np.float64)
+        model = self._model(mesh)
+        ro = self._roi_obs(obs, model)
+        if ro is None:  # nothing observed (e.g. fully occluded): the pose is held
+            return PoseHypotheses(previous[None], np.zeros(1), np.array(["track"], dtype=object))
+        rng = np.random.default_rng(cfg.seed + int(abs(previous[:3, 3]).sum() * 1e4) % 100000)
+        n = cfg.track_perturbations
+        poses = np.repeat(previous[None], n + 1, 0)
+        rv = rng.standard_normal((n, 3))
+        rv *= (np.radians(cfg.track_rot_deg) * rng.random((n, 1))) / np.linalg.norm(rv, axis=-1, keepdims=True)
+        poses[1:, :3, :3] = np.einsum("kij,jl->kil", rotvec_to_matrix(rv), previous[:3, :3])
+        poses[1:, :3, 3] += rng.uniform(-1, 1, (n, 3)) * cfg.track_trans
+        rgbd = ro.points is not None
+        poses = self._align_translation(ro, model, poses, rgbd)
+        if rgbd:
+            poses = self._icp(ro, model, poses)
+            scores = self._evaluate(ro, model, poses)["score"]
+        else:
+            scores = self._evaluate(ro, model, poses)["score"]
+            top = np.argsort(-scores)[: max(1, cfg.rgb_refine_top // 2)]
+            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top], rng)
+        return self._finish(poses, scores, "track", cfg.track_output)
+
+
+def make_pose_generator(name: str = "builtin", cfg=None) -> PoseHypothesisGenerator:
+    """Pose generator by backend name: ``builtin`` or ``foundationpose`` (needs the user's install)."""
+    if name == "builtin":
+        return BuiltinPoseGenerator(cfg if isinstance(cfg, BuiltinPoseConfig) else None)
+    if name == "foundationpose":
+        from cari4d.perception.foundationpose import FoundationPoseConfig, FoundationPoseGenerator
+
+        return FoundationPoseGenerator(cfg if isinstance(cfg, FoundationPoseConfig) else None)
+    from cari4d.errors import InputError
+
+    raise InputError(f"Unknown object pose backend '{name}' (use 'builtin' or 'foundationpose').")

@@ -1,0 +1,190 @@
+"""Orchestrates the stages of one sequence: I/O, caching, resuming, progress and run.json.
+
+Stages are pure functions of typed inputs (see each stage module); this file is the only place
+that reads the sequence, the cache and the config. Order:
+
+    human_observe -> object_shape -> scale -> object_track -> human_fit -> human_align
+    -> refine (CoCoNet, when a checkpoint is available) -> contacts -> joint_opt -> result
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cari4d.config import RunConfig, config_as_dict, load_config
+from cari4d.errors import InputError
+from cari4d.io.results import save_result
+from cari4d.io.sequence import SequenceReader, open_sequence
+from cari4d.pipeline.cache import StageCache, atomic_write_bytes, input_fingerprint, stage_key
+from cari4d.pipeline.resources import measure
+from cari4d.types import HOITrack
+
+STAGES = ("human_observe", "object_shape", "scale", "object_track", "human_fit", "human_align",
+          "refine", "contacts", "joint_opt")
+# Which earlier stages each stage reads (its cache key includes theirs).
+DEPENDS = {
+    "human_observe": (),
+    "object_shape": (),
+    "scale": ("object_shape",),
+    "object_track": ("scale", "human_observe"),
+    "human_fit": ("human_observe",),
+    "human_align": ("human_fit",),
+    "refine": ("object_track", "human_align", "human_observe"),
+    "contacts": ("refine",),
+    "joint_opt": ("refine", "contacts", "human_observe"),
+}
+
+
+@dataclass
+class RunContext:
+    """Everything a stage wrapper may read; `outputs` fills up as stages finish."""
+
+    reader: SequenceReader
+    cfg: RunConfig
+    out: Path
+    progress: Callable[[int, int], None]
+    outputs: dict[str, Any] = field(default_factory=dict)
+    _body: Any = None
+
+    @property
+    def camera(self):
+        return self.reader.camera
+
+    @property
+    def body(self):
+        if self._body is None:
+            from cari4d.body import load_body_model
+
+            self._body = load_body_model(self.cfg.body_model, device=self.cfg.device)
+        return self._body
+
+
+class ProgressDisplay:
+    """A rich progress bar per stage (or silence)."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self._progress = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(TextColumn("{task.description:<14}"), BarColumn(), MofNCompleteColumn(),
+                                      TimeElapsedColumn(), transient=False)
+            self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+
+    def stage(self, name: str) -> Callable[[int, int], None]:
+        if self._progress is None:
+            return lambda done, total: None
+        task = self._progress.add_task(name, total=None)
+
+        def update(done: int, total: int) -> None:
+            self._progress.update(task, completed=done, total=total)
+
+        return update
+
+    def note(self, name: str, message: str) -> None:
+        if self._progress is not None:
+            self._progress.console.print(f"[dim]{name:<14}[/] {message}")
+
+
+def run_sequence(
+    seq: str | Path,
+    out: str | Path,
+    cfg: RunConfig | None = None,
+    from_stage: str | None = None,
+    show_progress: bool = True,
+    outputs: bool = True,
+) -> HOITrack:
+    """Reconstruct one sequence into ``out`` (result.npz, run.json, cache/ and the visual outputs)."""
+    from cari4d.pipeline import stages
+
+    cfg = cfg or RunConfig()
+    if from_stage is not None and from_stage not in STAGES:
+        raise InputError(f"--from {from_stage!r} is not a stage; choose one of {', '.join(STAGES)}.")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reader = open_sequence(seq)
+    stages.check_inputs(reader, cfg)
+    cache = StageCache(out / "cache")
+    fingerprint = input_fingerprint(reader.path)
+    keys: dict[str, str] = {}
+    records: dict[str, dict] = {}
+    forced = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
+    t_start = time.perf_counter()
+    with ProgressDisplay(show_progress) as display:
+        ctx = RunContext(reader, cfg, out, progress=lambda d, t: None)
+        for name in STAGES:
+            keys[name] = stage_key(name, cfg.stage_config(name), [keys[d] for d in DEPENDS[name]], fingerprint)
+            record = records[name] = {"cached": False}
+            value = None if name in forced else cache.load(name, keys[name])
+            if value is not None:
+                record["cached"] = True
+                display.note(name, "cached")
+            else:
+                ctx.progress = display.stage(name)
+                with measure(record):
+                    value = getattr(stages, name)(ctx)
+                cache.save(name, keys[name], value)
+            ctx.outputs[name] = value
+        track = stages.assemble_result(ctx)
+        save_result(out / "result.npz", track)
+        metrics = stages.evaluate_if_gt(ctx, track)
+        run_info = _run_info(reader, cfg, records, time.perf_counter() - t_start, metrics)
+        atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
+        if outputs:
+            ctx.progress = display.stage("outputs")
+            with measure(records.setdefault("outputs", {})):
+                stages.write_outputs(ctx, track, run_info, metrics)
+            run_info["stages"]["outputs"] = records["outputs"]
+            atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
+    return track
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("cari4d", "torch", "numpy", "anny", "mediapipe", "trimesh", "av", "warp-lang", "embreex"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _run_info(reader, cfg: RunConfig, records: dict, total_s: float, metrics) -> dict:
+    return {
+        "sequence": str(reader.path), "frames": len(reader), "camera": reader.camera.to_dict(),
+        "config": config_as_dict(cfg), "backends": cfg.backends(), "versions": _versions(),
+        "stages": records, "total_seconds": round(total_s, 3), "metrics": metrics,
+    }
+
+
+def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True) -> None:
+    from rich.console import Console
+
+    cfg = load_config(config_path, device=device, fast=fast)
+    track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
+    Console().print(f"[green]done[/]: {track.num_frames} frames -> {out / 'result.npz'}")

@@ -1,0 +1,246 @@
+"""Metrics on constructed cases with hand-computed answers."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cari4d.eval import metrics as M
+from cari4d.types import HOITrack, HumanTrack, ObjectTrack
+
+JOINTS = ["pelvis", "left_wrist", "right_wrist", "head", "left_knee"]
+
+
+def box_mesh(half=(0.2, 0.4, 0.1)):
+    """Closed box centred at 0 (12 triangles, outward normals)."""
+    import trimesh
+
+    m = trimesh.creation.box(extents=2 * np.asarray(half))
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def plane_mesh(size=1.0):
+    """Square in the z = 0 plane of the object frame, normal +z."""
+    h = size / 2
+    v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float64)
+    return v, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def make_track(T=6, human=None, obj=None, pose=None, joint_names=JOINTS, frames=None, contacts=None,
+               symmetry="none"):
+    hv, hf = human if human is not None else box_mesh()
+    ov, of = obj if obj is not None else plane_mesh(0.3)
+    hv = np.broadcast_to(hv, (T, *hv.shape)).copy() if hv.ndim == 2 else hv
+    J = len(joint_names)
+    joints = hv[:, :J].copy()  # corners of the box: not collinear
+    if pose is None:
+        pose = np.tile(np.eye(4), (T, 1, 1))
+        pose[:, :3, 3] = [0.5, 0.0, 0.2]
+    return HOITrack(
+        frames=np.arange(T) if frames is None else np.asarray(frames),
+        object=ObjectTrack(ov, of, pose, symmetry=symmetry),
+        human=HumanTrack(hv.astype(np.float32), hf, joints, list(joint_names), body_model="test"),
+        contacts=np.zeros((T, 2)) if contacts is None else contacts,
+    )
+
+
+def moved(track: HOITrack, s, R, t) -> HOITrack:
+    sim = M.Similarity(s, R, np.asarray(t, np.float64))
+    return M.transform_track(track, sim)
+
+
+NO_PEN = M.EvalConfig(penetration=False, n_samples=3000)
+
+
+def test_identical_tracks_give_zero_errors():
+    gt = make_track()
+    r = M.evaluate(gt, gt, NO_PEN)
+    for k in ("cd_h", "cd_o", "cd_c", "mpjpe", "acc_h", "acc_o", "rot_err", "trans_err"):
+        assert r.means[k] == pytest.approx(0.0, abs=1e-6), k
+    assert r.info["aligned_on"] == "vertices"
+
+
+def test_object_offset_along_plane_normal_gives_twice_the_offset():
+    # Same topology and samples: each sample's nearest neighbour is its own copy, 2 cm away.
+    gt = make_track()
+    pose = gt.object.pose.copy()
+    pose[:, 2, 3] += 0.02
+    pred = make_track(pose=pose)
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert r.means["cd_o"] == pytest.approx(4.0, abs=1e-6)
+    assert r.means["cd_h"] == pytest.approx(0.0, abs=1e-6)
+    assert r.means["trans_err"] == pytest.approx(2.0, abs=1e-6)
+    # Combined: area-weighted union; human samples match exactly, the object part adds its share.
+    assert 0.0 < r.means["cd_c"] < 4.0
+
+
+def test_global_similarity_of_prediction_is_undone_by_first_frame_alignment():
+    gt = make_track()
+    R = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    pred = moved(gt, 1.3, R, [0.4, -0.2, 1.1])
+    raw = M.evaluate(pred, gt, M.EvalConfig(alignment="none", penetration=False, n_samples=3000))
+    assert raw.means["cd_c"] > 10.0
+    r = M.evaluate(pred, gt, NO_PEN)
+    for k in ("cd_h", "cd_o", "cd_c", "mpjpe", "rot_err", "trans_err"):
+        assert r.means[k] == pytest.approx(0.0, abs=1e-5), k
+    assert r.info["scale"] == pytest.approx(1 / 1.3)
+
+
+def test_alignment_on_shared_joints_when_topologies_differ():
+    # gt is "SMPL-named", the prediction "anny-named" with another mesh topology.
+    import trimesh
+
+    gt = make_track()
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.3)
+    T = gt.num_frames
+    names = ["root", "wrist.L", "wrist.R", "head", "lowerleg01.L"]
+    pred = make_track(human=(np.asarray(sphere.vertices), np.asarray(sphere.faces)), joint_names=names)
+    pred.human.joints[:] = gt.human.joints  # same joint positions, different body surface
+    R = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    pred = moved(pred, 0.8, R, [1.0, 0.0, 0.0])
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert r.info["aligned_on"] == "joints (5)"
+    assert r.info["shared_joints"] == 5
+    assert r.means["cd_o"] == pytest.approx(0.0, abs=1e-5)
+    assert r.means["mpjpe"] == pytest.approx(0.0, abs=1e-5)
+    assert T == 6
+
+
+def test_too_few_shared_joints_is_a_clear_error():
+    gt = make_track()
+    pred = make_track(human=plane_mesh(0.5) if False else box_mesh((0.1, 0.1, 0.1)),
+                      joint_names=["a", "b", "head", "c", "d"])
+    pred.human.faces[:] = pred.human.faces[:, ::-1]  # other topology
+    with pytest.raises(ValueError, match="share 1 joints"):
+        M.evaluate(pred, gt, NO_PEN)
+
+
+def test_window_alignment_undoes_a_different_transform_per_window():
+    # Scale 1.2 in both windows (one object mesh), a different rotation + translation in each.
+    gt = make_track(T=8)
+    a = moved(gt.subset(np.arange(4)), 1.2, Rotation.from_euler("y", 30, degrees=True).as_matrix(), [0.1, 0, 0])
+    b = moved(gt.subset(np.arange(4, 8)), 1.2, Rotation.from_euler("x", -25, degrees=True).as_matrix(), [0, 0.3, 0])
+    pred = make_track(T=8, obj=(a.object.vertices, gt.object.faces),
+                      pose=np.concatenate([a.object.pose, b.object.pose]))
+    pred.human.vertices[:] = np.concatenate([a.human.vertices, b.human.vertices])
+    pred.human.joints[:] = np.concatenate([a.human.joints, b.human.joints])
+    win = M.evaluate(pred, gt, M.EvalConfig(alignment="window", window=4, penetration=False, n_samples=3000))
+    assert win.info["aligned_on"] == "vertices + object vertices"
+    for k in ("cd_h", "cd_o", "cd_c"):
+        assert np.nanmax(win.per_frame[k]) == pytest.approx(0.0, abs=1e-5), k
+    first = M.evaluate(pred, gt, NO_PEN)
+    assert np.nanmax(first.per_frame["cd_h"][:4]) == pytest.approx(0.0, abs=1e-5)
+    assert np.nanmin(first.per_frame["cd_h"][4:]) > 5.0
+
+
+def test_constant_acceleration_gives_known_acc_error():
+    T, a = 7, np.array([0.0, 0.03, 0.04])  # |a| = 5 cm / frame^2
+    gt = make_track(T=T)
+    t = np.arange(T, dtype=np.float64)
+    shift = 0.5 * t[:, None] ** 2 * a
+    pose = gt.object.pose.copy()
+    pose[:, :3, 3] += shift
+    hv = gt.human.vertices + shift[:, None].astype(np.float32)
+    pred = make_track(T=T, human=(hv.astype(np.float64), gt.human.faces), pose=pose)
+    r = M.evaluate(pred, gt, NO_PEN)  # frame 0 is unshifted, so the alignment is the identity
+    assert r.per_frame["acc_o"][1:-1] == pytest.approx(np.full(T - 2, 5.0), abs=1e-6)
+    assert np.isnan(r.per_frame["acc_o"][[0, -1]]).all()
+    assert r.means["acc_h"] == pytest.approx(5.0, abs=1e-4)
+    assert r.means["acc_o"] == pytest.approx(5.0, abs=1e-6)
+
+
+def test_acceleration_only_over_consecutive_frames():
+    x = np.zeros((6, 3))
+    g = np.zeros((6, 3))
+    x[:, 0] = [0, 1, 4, 9, 16, 25]  # a = 2 m per frame^2 where consecutive
+    err = M.acceleration_error(x, g, np.array([0, 1, 2, 4, 5, 6]))
+    assert np.isnan(err[[0, 2, 3, 5]]).all()
+    assert err[1] == pytest.approx(200.0)
+    assert err[4] == pytest.approx(200.0)
+
+
+def test_frames_are_matched_by_index():
+    gt = make_track(T=3, frames=[0, 30, 60])
+    pred = make_track(T=61)
+    pose = pred.object.pose.copy()
+    pose[30, 2, 3] += 0.05
+    pred.object.pose = pose
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert list(r.frames) == [0, 30, 60]
+    assert r.per_frame["cd_o"] == pytest.approx([0.0, 10.0, 0.0], abs=1e-6)
+    assert np.isnan(r.means["acc_o"])
+
+
+def test_contact_scores_on_hand_made_labels():
+    pred = np.array([[1, 0], [1, 0], [0, 0], [0, 0], [1, 0], [0, 0.9]], float)
+    gt = np.array([[1, 0], [0, 0], [0, 0], [1, 0], [1, 0], [0, 1]], float)
+    c = M.contact_metrics(pred, gt)
+    # left: tp 2, fp 1, fn 1, tn 2
+    assert c["contact_acc_left"] == pytest.approx(4 / 6)
+    assert c["contact_precision_left"] == pytest.approx(2 / 3)
+    assert c["contact_recall_left"] == pytest.approx(2 / 3)
+    assert c["contact_f1_left"] == pytest.approx(2 / 3)
+    # right: tp 1, all else negative
+    assert c["contact_f1_right"] == pytest.approx(1.0)
+    # both hands pooled: tp 3, fp 1, fn 1, tn 7
+    assert c["contact_acc_both"] == pytest.approx(10 / 12)
+    assert c["contact_f1_both"] == pytest.approx(0.75)
+    none = M.binary_scores(np.zeros(4, bool), np.ones(4, bool))
+    assert (none["precision"], none["recall"], none["f1"]) == (0.0, 0.0, 0.0)
+
+
+def test_rotation_error_respects_symmetry():
+    Rg = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()[None]
+    spin = Rotation.from_euler("z", 70, degrees=True).as_matrix()
+    tilt = Rotation.from_euler("x", 20, degrees=True).as_matrix()
+    Rp = Rg @ spin  # spin about the object's own z axis
+    assert M.rotation_error_deg(Rp, Rg, "none")[0] == pytest.approx(70.0, abs=1e-6)
+    assert M.rotation_error_deg(Rp, Rg, "continuous:z")[0] == pytest.approx(0.0, abs=1e-5)
+    assert M.rotation_error_deg(Rg @ tilt @ spin, Rg, "continuous:z")[0] == pytest.approx(20.0, abs=1e-5)
+    Rp4 = Rg @ Rotation.from_euler("z", 100, degrees=True).as_matrix()
+    assert M.rotation_error_deg(Rp4, Rg, "discrete:4:z")[0] == pytest.approx(10.0, abs=1e-5)
+    assert M.rotation_error_deg(Rp4, Rg, "discrete:2:x")[0] == pytest.approx(100.0, abs=1e-5)
+    with pytest.raises(ValueError, match="symmetry"):
+        M.rotation_error_deg(Rp, Rg, "cyl:z")
+
+
+def test_evaluate_uses_declared_symmetry_for_rotation_error():
+    gt = make_track(symmetry="continuous:z")
+    pose = gt.object.pose.copy()
+    pose[:, :3, :3] = Rotation.from_euler("z", 45, degrees=True).as_matrix()
+    pred = make_track(pose=pose)
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert r.means["rot_err"] == pytest.approx(0.0, abs=1e-5)
+    gt_none = make_track()
+    assert M.evaluate(pred, gt_none, NO_PEN).means["rot_err"] == pytest.approx(45.0, abs=1e-5)
+
+
+def test_shared_joints_by_alias_and_explicit_map():
+    ip, ig = M.shared_joints(["wrist.L", "root", "spine03"], ["pelvis", "left_wrist", "neck"])
+    assert list(zip(ip, ig)) == [(0, 1), (1, 0)]
+    ip, ig = M.shared_joints(["a", "b"], ["x", "y"], joint_map={"a": "y", "b": "x"})
+    assert list(zip(ip, ig)) == [(0, 1), (1, 0)]
+
+
+def test_per_frame_json_and_chamfer_stride():
+    gt = make_track(T=5)
+    r = M.evaluate(gt, gt, M.EvalConfig(penetration=False, n_samples=500, chamfer_stride=2))
+    assert np.isfinite(r.per_frame["cd_h"][[0, 2, 4]]).all()
+    assert np.isnan(r.per_frame["cd_h"][[1, 3]]).all()
+    d = r.to_dict(per_frame=True)
+    assert d["units"]["acc_h"] == "cm/frame^2"
+    assert d["per_frame"]["cd_h"][1] is None
+    assert d["num_frames"] == 5
+
+
+def test_penetration_depth_of_object_inside_the_body():
+    pytest.importorskip("cari4d.geometry.mesh_query")
+    # Body: box with half extents (0.2, 0.4, 0.1) at the origin. Object: small square at z = 0.06,
+    # inside the box, 4 cm below its top face (the nearest face: the sides are >= 0.15 m away).
+    pose = np.tile(np.eye(4), (3, 1, 1))
+    pose[:, :3, 3] = [0.0, 0.0, 0.06]
+    pose[2, :3, 3] = [0.0, 0.0, 0.5]  # outside in the last frame
+    gt = make_track(T=3, obj=plane_mesh(0.05), pose=pose)
+    r = M.evaluate(gt, gt, M.EvalConfig(n_samples=2000, penetration_samples=500))
+    assert r.per_frame["pen_max"][:2] == pytest.approx([4.0, 4.0], abs=0.05)
+    assert r.per_frame["pen_mean"][:2] == pytest.approx([4.0, 4.0], abs=0.05)
+    assert r.per_frame["pen_max"][2] == 0.0
