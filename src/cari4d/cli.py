@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -10,6 +11,10 @@ from typing import List, Optional
 import typer
 
 from cari4d.errors import Cari4dError
+
+# mediapipe's C++ logging (glog/absl) floods the console with per-graph notices.
+os.environ.setdefault("GLOG_minloglevel", "2")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Reconstruct 4D human-object interaction from video (CARI4D).")

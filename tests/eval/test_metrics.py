@@ -91,7 +91,6 @@ def test_alignment_on_shared_joints_when_topologies_differ():
 
     gt = make_track()
     sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.3)
-    T = gt.num_frames
     names = ["root", "wrist.L", "wrist.R", "head", "lowerleg01.L"]
     pred = make_track(human=(np.asarray(sphere.vertices), np.asarray(sphere.faces)), joint_names=names)
     pred.human.joints[:] = gt.human.joints  # same joint positions, different body surface
@@ -102,16 +101,33 @@ def test_alignment_on_shared_joints_when_topologies_differ():
     assert r.info["shared_joints"] == 5
     assert r.means["cd_o"] == pytest.approx(0.0, abs=1e-5)
     assert r.means["mpjpe"] == pytest.approx(0.0, abs=1e-5)
-    assert T == 6
 
 
-def test_too_few_shared_joints_is_a_clear_error():
+def _other_topology_track(names):
+    import trimesh
+
+    v, f = box_mesh()
+    v2, f2 = trimesh.remesh.subdivide(v, f)  # same surface, other topology
+    return make_track(human=(np.asarray(v2), np.asarray(f2)), joint_names=names)
+
+
+def test_too_few_shared_joints_is_a_clear_error_without_surface_fallback():
     gt = make_track()
-    pred = make_track(human=plane_mesh(0.5) if False else box_mesh((0.1, 0.1, 0.1)),
-                      joint_names=["a", "b", "head", "c", "d"])
-    pred.human.faces[:] = pred.human.faces[:, ::-1]  # other topology
+    pred = _other_topology_track(["a", "b", "head", "c", "d"])
     with pytest.raises(ValueError, match="share 1 joints"):
-        M.evaluate(pred, gt, NO_PEN)
+        M.evaluate(pred, gt, M.EvalConfig(penetration=False, n_samples=500, surface_fallback=False))
+
+
+def test_surface_icp_fallback_aligns_bodies_without_shared_joints():
+    gt = make_track()
+    pred = _other_topology_track(["a", "b", "c", "d", "e"])
+    R = Rotation.from_euler("xyz", [6, -4, 8], degrees=True).as_matrix()
+    pred = moved(pred, 1.1, R, [0.05, -0.03, 0.1])
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert r.info["aligned_on"].startswith("surface ICP")
+    assert r.info["scale"] == pytest.approx(1 / 1.1, abs=0.01)
+    assert r.means["cd_o"] < 0.3  # cm; the object rides on the recovered transform
+    assert np.isnan(r.means.get("mpjpe", np.nan))
 
 
 def test_window_alignment_undoes_a_different_transform_per_window():

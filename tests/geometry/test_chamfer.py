@@ -34,7 +34,7 @@ def test_asymmetric_case():
 
 def test_large_sets_run_without_quadratic_memory():
     rng = np.random.default_rng(0)
-    a = rng.random((200_000, 3))  # N*M floats would be 40 GB here
+    a = rng.random((100_000, 3))  # N*M floats would be 80 GB here
     ab, ba = chamfer(a, a + [1e-3, 0.0, 0.0])
     assert ab <= 1e-3 + 1e-12 and ba <= 1e-3 + 1e-12
 

@@ -81,6 +81,10 @@ def test_batched_frames_refit_matches_per_frame():
         np.testing.assert_allclose(d[b], signed_distance(POINTS, v + shifts[b], f), atol=1e-5)
     c, dist = closest_points_torch(pts, verts, f)
     np.testing.assert_allclose(dist.numpy(), np.abs(d), atol=1e-5)
+    # A reused index (built on other vertices) gives the same answers.
+    index = MeshIndex(v * 3.0, f)
+    for _ in range(2):
+        np.testing.assert_allclose(signed_distance_torch(pts, verts, f, index=index).numpy(), d, atol=1e-6)
 
 
 def test_on_surface_points_have_finite_gradients():

@@ -13,7 +13,6 @@ Three forward paths share one kinematic chain (no per-bone Python loop):
 
 from __future__ import annotations
 
-import math
 from functools import cached_property
 
 import numpy as np
@@ -22,11 +21,15 @@ import torch
 from cari4d.body.base import (
     MEDIAPIPE_HAND_NAMES,
     MEDIAPIPE_POSE_NAMES,
+    PART_NAMES,
+    PART_PALETTE,
     BodyOutput,
     BodyParams,
     Side,
+    _as_index,
     params_from_numpy,
     params_to_numpy,
+    side_suffix,
 )
 
 # Anny frame -> camera frame at zero global_orient: (x, y, z) -> (x, -z, y) = Rot_x(+90 deg).
@@ -53,11 +56,7 @@ _SIDED_KEYPOINTS = ("eye_inner", "eye", "eye_outer", "ear", "mouth", "heel", "fo
 KEYPOINT_NAMES: tuple[str, ...] = ("kp_nose",) + tuple(
     f"kp_{n}.{s}" for s in ("L", "R") for n in _SIDED_KEYPOINTS)
 
-# ~14 body parts for part-coloured renders (CoCoNet); a bone belongs to the first matching prefix.
-PART_NAMES: tuple[str, ...] = (
-    "head", "torso", "upperarm.L", "forearm.L", "hand.L", "upperarm.R", "forearm.R", "hand.R",
-    "thigh.L", "shin.L", "foot.L", "thigh.R", "shin.R", "foot.R",
-)
+# Bone-name prefixes of each part; a bone belongs to the first matching prefix.
 _PART_PREFIXES = (
     ("head", ("neck", "head", "eye")),
     ("torso", ("root", "pelvis", "spine", "clavicle", "shoulder")),
@@ -65,27 +64,24 @@ _PART_PREFIXES = (
     ("hand", ("wrist", "metacarpal", "finger")),
     ("thigh", ("upperleg",)), ("shin", ("lowerleg",)), ("foot", ("foot", "toe")),
 )
-# Distinct colours (left and right differ so that CoCoNet can tell the sides apart).
-PART_PALETTE = np.array([
-    [230, 190, 140], [70, 110, 200], [230, 60, 60], [240, 150, 40], [250, 230, 50],
-    [60, 180, 75], [70, 220, 200], [40, 120, 60], [150, 60, 200], [240, 100, 200],
-    [128, 0, 0], [0, 128, 128], [170, 110, 40], [120, 120, 250],
-], dtype=np.uint8)
-
-_SIDE = {"left": "L", "right": "R"}
+# Below this many vertices the dense blend beats the warp kernel's per-call overhead.
+_WARP_MIN_VERTICES = 512
 
 
-def _side(side: Side) -> str:
-    if side not in _SIDE:
-        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-    return _SIDE[side]
+def _warp_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("warp") is not None
 
 
 def _quiet_warp() -> None:
-    # warp prints a banner at init; anny initialises it on import of its skinning module.
+    # warp prints a banner (and kernel-load lines) at init; anny initialises it when its skinning
+    # module is imported. warp >= 1.10 reads log_level, older versions read quiet.
     try:
         import warp
 
+        if hasattr(warp, "LOG_WARNING") and hasattr(warp.config, "log_level"):
+            warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
         warp.config.quiet = True
     except ImportError:
         pass
@@ -97,14 +93,15 @@ class AnnyBody:
     Args:
         device: torch device of the model and its outputs.
         dtype: float dtype of the computation (float32 by default: ~2x faster than anny's float64).
-        skinning: ``"dense"`` (torch, blended transforms) or ``"warp"`` (anny's warp kernel) for the
-            full-mesh path; the subset path always uses the dense torch blend.
+        skinning: ``"warp"`` (anny's sparse warp kernel, CPU and CUDA), ``"dense"`` (torch only: blended
+            transforms, one matmul) or ``"auto"`` (warp when importable). Small vertex sets (the
+            keypoints) always use the dense blend.
     """
 
     name = "anny"
 
     def __init__(self, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
-                 skinning: str = "dense") -> None:
+                 skinning: str = "auto") -> None:
         from cari4d.errors import BackendUnavailable
 
         _quiet_warp()
@@ -112,10 +109,12 @@ class AnnyBody:
             import anny
         except ImportError as exc:  # pragma: no cover - anny is a core dependency
             raise BackendUnavailable("The anny body model needs the 'anny' package: pip install anny.") from exc
-        if skinning not in ("dense", "warp"):
-            raise ValueError(f"skinning must be 'dense' or 'warp', got {skinning!r}")
-        # "lbs" keeps anny from initialising warp (and printing its banner) when we do not use it.
-        m = anny.Anny(skinning_method="warp_lbs" if skinning == "warp" else "lbs").to(device=device, dtype=dtype)
+        if skinning not in ("auto", "dense", "warp"):
+            raise ValueError(f"skinning must be 'auto', 'dense' or 'warp', got {skinning!r}")
+        if skinning == "auto":
+            skinning = "warp" if _warp_available() else "dense"
+        # We call the skinning kernels ourselves; "lbs" keeps anny from initialising warp eagerly.
+        m = anny.Anny(skinning_method="lbs").to(device=device, dtype=dtype)
         if m.bone_orientation != "cached" or m.pose_parameterization != "local-ref":
             raise RuntimeError("Unsupported anny rig: expected cached bone orientations and local-ref poses.")
         self._m = m
@@ -127,6 +126,7 @@ class AnnyBody:
         self.num_vertices = int(m.template_vertices.shape[0])
         self.num_bones = len(self.bone_names)
         self.shape_names = list(SHAPE_NAMES)
+        self.shape_bounds = np.tile([0.0, 1.0], (len(SHAPE_NAMES), 1))  # (S, 2); clamped outside
         self.pose_joint_names = list(BODY_POSE_BONES)
         self.hand_joint_names = list(HAND_POSE_BONES)
         self.joint_names = self.bone_names + list(KEYPOINT_NAMES)
@@ -142,7 +142,24 @@ class AnnyBody:
         w = torch.zeros(self.num_vertices, self.num_bones, dtype=dtype, device=self.device)
         w.scatter_add_(1, m.vertex_bone_indices.long(), m.vertex_bone_weights.to(dtype))
         self._weights = w
-        self._keypoint_vertices = self._find_keypoint_vertices()
+        V, H = self._rest_reference()
+        self._keypoint_vertices = self._find_keypoint_vertices(V, H)
+        self._curl_axes = self._compute_curl_axes(H)
+
+    def to(self, device: str | torch.device | None = None, dtype: torch.dtype | None = None) -> "AnnyBody":
+        """A copy on another device / dtype (no reload of anny's data)."""
+        import copy
+
+        new = copy.copy(self)
+        new.device = torch.device(device) if device is not None else self.device
+        new.dtype = dtype or self.dtype
+        new._m = copy.deepcopy(self._m).to(device=new.device, dtype=new.dtype)
+        for name in ("_pose_bones", "_hand_bones"):
+            setattr(new, name, getattr(self, name).to(new.device))
+        new._R_canon = self._R_canon.to(new.device, new.dtype)
+        new._chain = (new._m.kinematic_chain_levels, new._m.kinematic_chain_indices)
+        new._weights = self._weights.to(new.device, new.dtype)
+        return new
 
     # ------------------------------------------------------------------ parameters
     def zero_params(self, T: int = 1) -> BodyParams:
@@ -160,11 +177,8 @@ class AnnyBody:
     # ------------------------------------------------------------------ forward
     def forward(self, params: BodyParams, vertices: "bool | np.ndarray" = True) -> BodyOutput:
         """Pose the body (see ``BodyModel.forward``). Differentiable in every field of ``params``."""
-        T = params.num_frames
         coeffs = self._shape_coeffs(params.shape)  # (1|T, K)
-        rest_poses = self._rest_bone_poses(coeffs)  # (1|T, B, 4, 4)
-        transforms, poses = self._kinematics(params, rest_poses.expand(T, -1, -1, -1))
-        heads = poses[..., :3, 3]  # (T, B, 3) camera frame
+        transforms, heads = self._kinematics(params, *self._rest_skeleton(coeffs))
 
         if vertices is True:
             verts = self._skin(self._rest_vertices(coeffs, None), transforms, full=True)
@@ -175,7 +189,7 @@ class AnnyBody:
         joints = torch.cat([heads, kp], 1)
         if vertices is False or vertices is None:
             return BodyOutput(None, joints, None)
-        idx = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        idx = _as_index(vertices)
         verts = self._skin(self._rest_vertices(coeffs, idx), transforms, index=idx)
         return BodyOutput(verts, joints, idx)
 
@@ -187,9 +201,9 @@ class AnnyBody:
         empty = shape.new_zeros(shape.shape[0], 0)
         return self._m._get_phenotype_blendshape_coefficients(shape, empty, empty)
 
-    def _rest_bone_poses(self, coeffs: torch.Tensor) -> torch.Tensor:
-        """(N, K) -> (N, B, 4, 4) rest bone poses; anny's cached-orientation rest model without the
-        full-mesh blendshape sum (which the joints-only path does not need)."""
+    def _rest_skeleton(self, coeffs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, K) -> rest bone orientations (N, B, 3, 3) and heads (N, B, 3): anny's cached-orientation
+        rest model without the full-mesh blendshape sum (which the joints-only path does not need)."""
         import roma
 
         m = self._m
@@ -199,11 +213,9 @@ class AnnyBody:
         R = roma.special_procrustes(M)
         if m.rest_orientation_refiner is not None:
             R = m.rest_orientation_refiner(R, heads)
-        poses = roma.Rigid(linear=R, translation=heads).to_homogeneous()
         if m.root_identity_orientation:
-            poses = torch.cat([roma.Rigid(torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R[:, :1]),
-                                          heads[:, :1]).to_homogeneous(), poses[:, 1:]], 1)
-        return poses
+            R = torch.cat([torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R[:, :1]), R[:, 1:]], 1)
+        return R, heads
 
     def _rest_vertices(self, coeffs: torch.Tensor, index: np.ndarray | None) -> torch.Tensor:
         """(N, K) -> (N, V or len(index), 3) rest vertices."""
@@ -213,43 +225,79 @@ class AnnyBody:
         idx = torch.as_tensor(index, device=self.device)
         return m.template_vertices[idx][None] + torch.einsum("nk,kvd->nvd", coeffs, m.blendshapes[:, idx])
 
-    def _deltas(self, params: BodyParams) -> torch.Tensor:
-        """(T, B, 3, 3) local-ref delta rotations (anny axes) from the axis-angles (canonical axes)."""
+    def _posed_bones_and_rotations(self, params: BodyParams) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bones with a delta rotation (P,) and those rotations (T, P, 3, 3) in anny axes."""
         import roma
 
         T = params.num_frames
-        rotvecs = torch.zeros(T, self.num_bones, 3, dtype=self.dtype, device=self.device)
         # Canonical-frame axis a is anny-frame axis R_CANON^T a, i.e. the row vector a @ R_CANON.
-        rotvecs[:, self._pose_bones] = params.body_pose.to(self.dtype) @ self._R_canon
+        rotvecs = [params.body_pose.to(self.dtype) @ self._R_canon]
+        bones = [self._pose_bones]
         if params.hand_pose is not None:
-            rotvecs[:, self._hand_bones.reshape(-1)] = params.hand_pose.to(self.dtype).reshape(T, -1, 3) @ self._R_canon
-        return roma.rotvec_to_rotmat(rotvecs)
+            rotvecs.append(params.hand_pose.to(self.dtype).reshape(T, -1, 3) @ self._R_canon)
+            bones.append(self._hand_bones.reshape(-1))
+        return torch.cat(bones), roma.rotvec_to_rotmat(torch.cat(rotvecs, 1))
 
-    def _kinematics(self, params: BodyParams, rest_poses: torch.Tensor):
-        """Skinning transforms and posed bone poses, (T, B, 4, 4) each, in the camera frame."""
+    def _kinematics(self, params: BodyParams, R: torch.Tensor, h: torch.Tensor):
+        """Forward kinematics in anny's 'local-ref' parameterisation (``anny.utils.kinematics``) with
+        zero root delta, then the global rigid motion; 3x3 matmuls instead of anny's 4x4 broadcast sums.
+
+        Args:
+            R, h: (1|T, B, 3, 3) rest bone orientations and (1|T, B, 3) heads.
+        Returns:
+            (T, B, 3, 4) skinning transforms and (T, B, 3) posed bone heads, camera frame.
+        """
         import roma
-        from anny.utils.kinematics import forward_kinematic
 
         T = params.num_frames
-        D = torch.eye(4, dtype=self.dtype, device=self.device).repeat(T, self.num_bones, 1, 1)
-        D = torch.cat([torch.cat([self._deltas(params), D[..., :3, 3:]], -1), D[..., 3:, :]], -2)
-        transforms, poses = forward_kinematic(self._chain, rest_poses, D, "local-ref",
-                                              self._m.reference_bone_orientations)
-        # The root's identity delta puts the posed root at the anny origin; the global rigid motion
-        # (canonical rotation, global_orient about the root, transl) is applied on top.
-        G = roma.rotvec_to_rotmat(params.global_orient.to(self.dtype)) @ self._R_canon
-        A = roma.Rigid(G, params.transl.to(self.dtype)).to_homogeneous()[:, None]
-        return A @ transforms, A @ poses
+        levels, (local, order, inverse, parent) = self._chain
+        U = self._m.reference_bone_orientations  # (B, 3, 3)
+        # Rest-dependent parts of K_c = [U_p^T D_c U_c | U_p^T A_p (h_c - h_p)], A_p = U_p R_p^T (A_0 = I).
+        A = U @ R.transpose(-1, -2)
+        A = torch.cat([torch.eye(3, dtype=A.dtype, device=A.device).expand_as(A[:, :1]), A[:, 1:]], 1)
+        U_pt = U[parent].transpose(-1, -2)
+        k_t = (U_pt @ A[:, parent] @ (h - h[:, parent]).unsqueeze(-1)).squeeze(-1)  # (1|T, B, 3)
+        bones, D = self._posed_bones_and_rotations(params)
+        K_R = (U_pt @ U).expand(T, -1, -1, -1).clone()
+        K_R[:, bones] = U_pt[bones] @ D @ U[bones]
+        k_t = k_t.expand(T, -1, -1)
+        # W_c = W_p K_c level by level; the root's W_0 = I (its delta is the identity).
+        K_R, k_t = K_R[:, order], k_t[:, order]
+        WR = [torch.eye(3, dtype=self.dtype, device=self.device).expand(T, 1, 3, 3)]
+        Wt = [k_t.new_zeros(T, 1, 3)]
+        for first, last in levels[1:]:
+            pR, pt = WR[-1][:, local[first:last]], Wt[-1][:, local[first:last]]
+            WR.append(pR @ K_R[:, first:last])
+            Wt.append((pR @ k_t[:, first:last].unsqueeze(-1)).squeeze(-1) + pt)
+        WR, Wt = torch.cat(WR, 1)[:, inverse], torch.cat(Wt, 1)[:, inverse]
+        # Global motion: canonical rotation, global_orient about the root, transl.
+        G = (roma.rotvec_to_rotmat(params.global_orient.to(self.dtype)) @ self._R_canon)[:, None]
+        transl = params.transl.to(self.dtype)[:, None]
+        heads = (G @ Wt.unsqueeze(-1)).squeeze(-1) + transl
+        TR = G @ WR @ R.transpose(-1, -2)  # skinning transform T_c = W_c P_c^-1
+        Tt = heads - (TR @ h.unsqueeze(-1)).squeeze(-1)
+        return torch.cat([TR, Tt.unsqueeze(-1)], -1), heads
 
     def _skin(self, rest: torch.Tensor, transforms: torch.Tensor, index: np.ndarray | None = None,
               full: bool = False) -> torch.Tensor:
-        """Linear blend skinning of (1|T, N, 3) rest vertices with (T, B, 4, 4) transforms."""
+        """Linear blend skinning of (1|T, N, 3) rest vertices (all, or ``index``) with (T, B, 3, 4)
+        transforms. Large sets go through anny's sparse warp kernel (about 3x faster than the dense
+        blend for the full mesh with backward), small ones through one dense matmul."""
         T = transforms.shape[0]
-        if full and self.skinning == "warp":
-            return self._m.get_skinned_vertices(rest.expand(T, -1, -1).contiguous(), transforms)
+        n = self.num_vertices if index is None else len(index)
+        if self.skinning == "warp" and n > _WARP_MIN_VERTICES:
+            from anny.skinning.warp_skinning import linear_blend_skinning
+
+            sel = slice(None) if index is None else torch.as_tensor(index, device=self.device)
+            bottom = transforms.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*transforms.shape[:2], 1, 4)
+            return linear_blend_skinning(
+                rest.expand(T, -1, -1).contiguous(),
+                bone_weights=self._m.vertex_bone_weights[sel].unsqueeze(0).contiguous(),
+                bone_indices=self._m.vertex_bone_indices[sel].unsqueeze(0).contiguous(),
+                bone_transforms=torch.cat([transforms, bottom], -2).contiguous())
         w = self._weights if index is None else self._weights[torch.as_tensor(index, device=self.device)]
         # (N, B) @ (B, T*12): the per-vertex blended 3x4 transform, one BLAS call.
-        blended = (w @ transforms[..., :3, :].permute(1, 0, 2, 3).reshape(self.num_bones, -1))
+        blended = (w @ transforms.permute(1, 0, 2, 3).reshape(self.num_bones, -1))
         blended = blended.reshape(-1, T, 3, 4).permute(1, 0, 2, 3)  # (T, N, 3, 4)
         return (blended[..., :3] @ rest.unsqueeze(-1)).squeeze(-1) + blended[..., 3]
 
@@ -259,11 +307,10 @@ class AnnyBody:
         with torch.no_grad():
             p = self.zero_params(1)
             coeffs = self._shape_coeffs(p.shape)
-            rest = self._rest_bone_poses(coeffs)
-            tr, poses = self._kinematics(p, rest)
+            tr, heads = self._kinematics(p, *self._rest_skeleton(coeffs))
             verts = self._skin(self._rest_vertices(coeffs, None), tr)
         back = torch.as_tensor(R_CANON.T, dtype=self.dtype, device=self.device)  # camera -> anny frame
-        return ((verts[0] @ back.T).cpu().double().numpy(), (poses[0, :, :3, 3] @ back.T).cpu().double().numpy())
+        return ((verts[0] @ back.T).cpu().double().numpy(), (heads[0] @ back.T).cpu().double().numpy())
 
     @cached_property
     def _dominant_bone(self) -> np.ndarray:
@@ -274,10 +321,9 @@ class AnnyBody:
         return np.array([i for i, n in enumerate(self.bone_names)
                          if n.split(".")[0].startswith(prefixes) and (side is None or n.endswith("." + side))])
 
-    def _find_keypoint_vertices(self) -> np.ndarray:
+    def _find_keypoint_vertices(self, V: np.ndarray, H: np.ndarray) -> np.ndarray:
         """(27,) vertex index of each keypoint in ``KEYPOINT_NAMES``, chosen by geometric rules on
-        the zero-pose mesh (anny frame: x = body's left, -y = front, z = up)."""
-        V, H = self._rest_reference()
+        the zero-pose mesh ``V`` with bone heads ``H`` (anny frame: x = body's left, -y = front, z = up)."""
         b = self._bone_index
         dom = self._dominant_bone
         in_bones = lambda bones: np.isin(dom, bones)  # noqa: E731
@@ -347,7 +393,9 @@ class AnnyBody:
     def finger_curl_axes(self) -> torch.Tensor:
         """(2, 15, 3) unit flexion axis of each finger bone (left, right; ``hand_joint_names`` order)
         in canonical axes: a positive rotation about it bends the finger towards the palm."""
-        _, H = self._rest_reference()
+        return torch.as_tensor(self._curl_axes, dtype=self.dtype, device=self.device)
+
+    def _compute_curl_axes(self, H: np.ndarray) -> np.ndarray:
         b = self._bone_index
         axes = np.zeros((2, 15, 3))
         for si, s in enumerate(("L", "R")):
@@ -356,7 +404,7 @@ class AnnyBody:
                 d = H[b[f"finger{f}-3.{s}"]] - H[b[f"finger{f}-1.{s}"]]
                 a = np.cross(d, n)
                 axes[si, (f - 1) * 3:(f - 1) * 3 + 3] = a / np.linalg.norm(a)
-        return torch.as_tensor(axes @ R_CANON.T, dtype=self.dtype, device=self.device)
+        return axes @ R_CANON.T
 
     def finger_curl_to_hand_pose(self, curl: torch.Tensor) -> torch.Tensor:
         """(T, 2, 5) curl angle per finger (radians, 0 = rest hand, ~1.2 = fist; each phalanx bends by
@@ -367,20 +415,20 @@ class AnnyBody:
     def hand_point_indices(self, side: Side) -> list[int]:
         """Joint indices: wrist, palm centre, metacarpals 1-4, finger joints (finger1-5, -1..-3) and the
         five finger tips (26 points)."""
-        s = _side(side)
+        s = side_suffix(side)
         j = {n: i for i, n in enumerate(self.joint_names)}
         names = ([f"wrist.{s}", f"kp_palm.{s}"] + [f"metacarpal{k}.{s}" for k in range(1, 5)]
                  + [f"{n}.{s}" for n in HAND_POSE_BONES] + [f"kp_fingertip{f}.{s}" for f in range(1, 6)])
         return [j[n] for n in names]
 
     def palm_index(self, side: Side) -> int:
-        return self.joint_names.index(f"kp_palm.{_side(side)}")
+        return self.joint_names.index(f"kp_palm.{side_suffix(side)}")
 
     def mediapipe_pose_indices(self) -> np.ndarray:
         return np.array([self.joint_names.index(_MP_POSE_TO_ANNY[n]) for n in MEDIAPIPE_POSE_NAMES])
 
     def mediapipe_hand_indices(self, side: Side) -> np.ndarray:
-        s = _side(side)
+        s = side_suffix(side)
         return np.array([self.joint_names.index(_MP_HAND_TO_ANNY[n].format(s=s)) for n in MEDIAPIPE_HAND_NAMES])
 
     def mediapipe_landmarks(self, output: BodyOutput) -> torch.Tensor:
@@ -410,6 +458,10 @@ class AnnyBody:
 
     def vertex_part_labels(self) -> np.ndarray:
         return self._bone_part[self._dominant_bone]
+
+    def part_vertex_indices(self, *parts: str) -> np.ndarray:
+        """Vertex indices of the named parts (``part_names``), e.g. ``("hand.L", "forearm.L")``."""
+        return np.flatnonzero(np.isin(self.vertex_part_labels(), [PART_NAMES.index(p) for p in parts]))
 
     def part_colors(self) -> np.ndarray:
         return PART_PALETTE[self.vertex_part_labels()]

@@ -43,6 +43,25 @@ MEDIAPIPE_HAND_NAMES: tuple[str, ...] = (
     "ring_pip", "ring_dip", "ring_tip", "pinky_mcp", "pinky_pip", "pinky_dip", "pinky_tip",
 )
 
+# The ~14 body parts of ``vertex_part_labels`` (".L"/".R" = the body's left/right), shared by the backends.
+PART_NAMES: tuple[str, ...] = (
+    "head", "torso", "upperarm.L", "forearm.L", "hand.L", "upperarm.R", "forearm.R", "hand.R",
+    "thigh.L", "shin.L", "foot.L", "thigh.R", "shin.R", "foot.R",
+)
+# Distinct colours per part (left and right differ so that CoCoNet can tell the sides apart).
+PART_PALETTE = np.array([
+    [230, 190, 140], [70, 110, 200], [230, 60, 60], [240, 150, 40], [250, 230, 50],
+    [60, 180, 75], [70, 220, 200], [40, 120, 60], [150, 60, 200], [240, 100, 200],
+    [128, 0, 0], [0, 128, 128], [170, 110, 40], [120, 120, 250],
+], dtype=np.uint8)
+
+
+def side_suffix(side: Side) -> str:
+    """``"left"`` -> ``"L"``, ``"right"`` -> ``"R"`` (the joint-name suffixes)."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    return "L" if side == "left" else "R"
+
 
 @dataclass
 class BodyParams:
@@ -93,7 +112,8 @@ class BodyParams:
             return t[index]
         return replace(self, **{k: take(k, v) for k, v in self.tensors().items()})
 
-    def requires_grad_(self, names=("global_orient", "body_pose", "shape", "transl", "hand_pose")) -> "BodyParams":
+    def requires_grad_(self, names=("global_orient", "body_pose", "shape", "transl", "hand_pose")
+                       ) -> "BodyParams":
         """Marks the named fields as leaves requiring gradients (in place); returns self."""
         for name in names:
             t = getattr(self, name)
@@ -170,6 +190,13 @@ class BodyModel(Protocol):
     def params_from_numpy(self, d: dict[str, np.ndarray]) -> BodyParams:
         """Inverse of ``params_to_numpy`` (accepts keys with or without the ``body_params_`` prefix)."""
         ...
+
+
+def _as_index(vertices) -> np.ndarray:
+    """Vertex indices given as a sequence, numpy array or torch tensor (any device) -> (N,) int64."""
+    if hasattr(vertices, "detach"):
+        vertices = vertices.detach().cpu().numpy()
+    return np.asarray(vertices, dtype=np.int64).reshape(-1)
 
 
 def _gather_joints(joints, idx: np.ndarray):

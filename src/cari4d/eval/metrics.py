@@ -82,6 +82,8 @@ class EvalConfig:
     penetration: bool = True
     penetration_samples: int = 2_000  # object surface points tested against the body per frame
     joint_map: dict[str, str] | None = None  # explicit pred joint name -> gt joint name
+    # Different topologies and < 3 shared joints: align frame 0 by similarity ICP of the surfaces.
+    surface_fallback: bool = True
 
 
 @dataclass
@@ -204,16 +206,47 @@ def _human_correspondence(pred: HOITrack, gt: HOITrack, cfg: EvalConfig):
     if same_topology(ph.faces, gh.faces, ph.vertices.shape[1], gh.vertices.shape[1]):
         return ph.vertices, gh.vertices, "vertices"
     ip, ig = shared_joints(ph.joint_names, gh.joint_names, cfg.joint_map)
-    if len(ip) < 3:
+    if len(ip) >= 3:
+        return ph.joints[:, ip], gh.joints[:, ig], f"joints ({len(ip)})"
+    if not cfg.surface_fallback:
         raise ValueError(f"the predicted ({ph.body_model}) and ground-truth ({gh.body_model}) bodies "
                          f"share {len(ip)} joints by name, at least 3 are needed to align them; "
-                         "pass EvalConfig.joint_map")
-    return ph.joints[:, ip], gh.joints[:, ig], f"joints ({len(ip)})"
+                         "pass EvalConfig.joint_map or allow surface_fallback")
+    return None, None, f"surface ICP (shared joints: {len(ip)})"
+
+
+def surface_icp(src: np.ndarray, dst: np.ndarray, with_scale: bool = True, iters: int = 30) -> Similarity:
+    """Similarity ICP of point set ``src`` (N, 3) onto ``dst`` (M, 3) (no correspondences).
+
+    Starts from matching centroids and RMS radii (the rotation from the identity: both bodies are
+    in camera frames that roughly agree), then alternates nearest neighbours and Procrustes.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(dst)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    s0 = np.sqrt(((dst - mu_d) ** 2).sum(1).mean() / ((src - mu_s) ** 2).sum(1).mean()) if with_scale else 1.0
+    sim = Similarity(float(s0), np.eye(3), mu_d - s0 * mu_s)
+    for _ in range(iters):
+        moved = sim.apply(src)
+        _, idx = tree.query(moved)
+        new = _procrustes(src, dst[idx], with_scale)
+        if np.abs(new.apply(src) - moved).max() < 1e-7:
+            return new
+        sim = new
+    return sim
 
 
 def align_first_frame(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarity], dict]:
     """Similarity of the first frame's human, applied to every frame. Tracks share frames."""
     src, dst, kind = _human_correspondence(pred, gt, cfg)
+    if src is None:
+        from cari4d.geometry.sampling import sample_surface
+
+        a = sample_surface(np.asarray(pred.human.vertices[0], np.float64), pred.human.faces, 5000, cfg.seed)[0]
+        b = sample_surface(np.asarray(gt.human.vertices[0], np.float64), gt.human.faces, 5000, cfg.seed)[0]
+        sim = surface_icp(a, b, cfg.with_scale)
+        return [sim] * pred.num_frames, {"alignment": "first_frame", "aligned_on": kind, "scale": sim.s}
     sim = _procrustes(np.asarray(src[0], np.float64), np.asarray(dst[0], np.float64), cfg.with_scale)
     return [sim] * pred.num_frames, {"alignment": "first_frame", "aligned_on": kind, "scale": sim.s}
 
@@ -221,6 +254,9 @@ def align_first_frame(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[li
 def align_windows(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarity], dict]:
     """One similarity per window of ``cfg.window`` frames on the combined human+object points."""
     src_h, dst_h, kind = _human_correspondence(pred, gt, cfg)
+    if src_h is None:
+        raise ValueError("window alignment needs corresponding human points (same topology or >= 3 "
+                         "shared joints)")
     use_obj = same_topology(pred.object.faces, gt.object.faces,
                             len(pred.object.vertices), len(gt.object.vertices))
     if use_obj:
@@ -257,26 +293,38 @@ def align(pred: HOITrack, gt: HOITrack, cfg: EvalConfig) -> tuple[list[Similarit
 
 @dataclass
 class SurfaceSamples:
-    """Surface samples of a track, posed in every frame: human (T, n, 3), object (T, n, 3)."""
+    """Surface samples of a track posed at some frame positions, and the object centroid everywhere."""
 
-    human: np.ndarray
-    object: np.ndarray
+    human: np.ndarray  # (K, n, 3) at the requested positions
+    object: np.ndarray  # (K, n, 3) at the requested positions
+    object_centroid: np.ndarray  # (T, 3) mean of the object samples in every frame
     human_area: float
     object_area: float
 
 
-def surface_samples(track: HOITrack, n: int, seed: int = 0) -> SurfaceSamples:
-    """Sample the template topologies once (human on its first frame) and pose them everywhere."""
+def surface_samples(track: HOITrack, n: int, seed: int = 0, positions: np.ndarray | None = None,
+                    sims: list[Similarity] | None = None) -> SurfaceSamples:
+    """Sample the template topologies once (human on its first frame) and pose them at ``positions``.
+
+    ``sims`` (one per frame) moves the posed samples, e.g. by the evaluation alignment.
+    """
     from cari4d.geometry.sampling import face_areas, points_from_barycentric, sample_surface
 
     h, o = track.human, track.object
+    T = track.num_frames
+    pos = np.arange(T) if positions is None else np.asarray(positions)
     v0 = np.asarray(h.vertices[0], np.float64)
     _, fi, bary = sample_surface(v0, h.faces, n, seed=seed)
-    human = points_from_barycentric(np.asarray(h.vertices, np.float64), h.faces, fi, bary)
+    human = points_from_barycentric(np.asarray(h.vertices[pos], np.float64), h.faces, fi, bary)
     obj_local, _, _ = sample_surface(np.asarray(o.vertices, np.float64), o.faces, n, seed=seed + 1)
     P = np.asarray(o.pose, np.float64)
-    obj = np.einsum("tij,nj->tni", P[:, :3, :3], obj_local) + P[:, None, :3, 3]
-    return SurfaceSamples(human, obj, float(face_areas(v0, h.faces).sum()),
+    obj = np.einsum("tij,nj->tni", P[pos, :3, :3], obj_local) + P[pos, None, :3, 3]
+    centroid = P[:, :3, :3] @ obj_local.mean(0) + P[:, :3, 3]
+    if sims is not None:
+        human = apply_per_frame(human, [sims[i] for i in pos])
+        obj = apply_per_frame(obj, [sims[i] for i in pos])
+        centroid = apply_per_frame(centroid[:, None], sims)[:, 0]
+    return SurfaceSamples(human, obj, centroid, float(face_areas(v0, h.faces).sum()),
                           float(face_areas(o.vertices, o.faces).sum()))
 
 
@@ -297,13 +345,13 @@ def _combined(s: SurfaceSamples, t: int) -> np.ndarray:
 
 
 def chamfer_metrics(pred_s: SurfaceSamples, gt_s: SurfaceSamples, frame_pos: np.ndarray) -> dict[str, np.ndarray]:
-    """CD-h, CD-o, CD-c (cm) at positions ``frame_pos``; NaN elsewhere."""
-    T = pred_s.human.shape[0]
+    """CD-h, CD-o, CD-c (cm) at positions ``frame_pos`` (where the samples were placed); NaN elsewhere."""
+    T = pred_s.object_centroid.shape[0]
     out = {k: np.full(T, np.nan) for k in ("cd_h", "cd_o", "cd_c")}
-    for t in frame_pos:
-        out["cd_h"][t] = chamfer_cm(pred_s.human[t], gt_s.human[t])
-        out["cd_o"][t] = chamfer_cm(pred_s.object[t], gt_s.object[t])
-        out["cd_c"][t] = chamfer_cm(_combined(pred_s, t), _combined(gt_s, t))
+    for k, t in enumerate(frame_pos):
+        out["cd_h"][t] = chamfer_cm(pred_s.human[k], gt_s.human[k])
+        out["cd_o"][t] = chamfer_cm(pred_s.object[k], gt_s.object[k])
+        out["cd_c"][t] = chamfer_cm(_combined(pred_s, k), _combined(gt_s, k))
     return out
 
 
@@ -408,17 +456,20 @@ def contact_metrics(pred_contacts: np.ndarray, gt_contacts: np.ndarray, threshol
 
 
 def penetration_cm(object_points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                   frame_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame (max, mean) depth in cm of object points inside the body; NaN at skipped frames.
+                   frame_pos: np.ndarray, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame (max, mean) depth in cm of object points inside the body; NaN at other frames.
 
-    object_points (T, n, 3), body_vertices (T, V, 3). The mean is over the inside points, 0 if none.
+    object_points (K, n, 3) and body_vertices (K, V, 3) at the K positions ``frame_pos``.
+    The mean is over the inside points, 0 if none is inside.
     """
     from cari4d.geometry.mesh_query import signed_distance
 
-    T = object_points.shape[0]
-    pmax, pmean = np.full(T, np.nan), np.full(T, np.nan)
-    for t in frame_pos:
-        sd = np.asarray(signed_distance(object_points[t], body_vertices[t], body_faces))
+    pmax, pmean = np.full(num_frames, np.nan), np.full(num_frames, np.nan)
+    for k, t in enumerate(frame_pos):
+        pts, body = object_points[k], body_vertices[k]
+        # Points outside the body's bounding box cannot be inside it: skip the SDF query for them.
+        near = np.all((pts >= body.min(0)) & (pts <= body.max(0)), axis=1)
+        sd = np.asarray(signed_distance(pts[near], body, body_faces)) if near.any() else np.zeros(0)
         depth = -sd[sd < 0]
         pmax[t] = depth.max() * M_TO_CM if depth.size else 0.0
         pmean[t] = depth.mean() * M_TO_CM if depth.size else 0.0
@@ -443,9 +494,8 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
     T = len(frames)
     chamfer_pos = np.arange(0, T, max(1, int(cfg.chamfer_stride)))
 
-    ps = surface_samples(pred, cfg.n_samples, cfg.seed)
-    ps = replace(ps, human=apply_per_frame(ps.human, sims), object=apply_per_frame(ps.object, sims))
-    gs = surface_samples(gt, cfg.n_samples, cfg.seed)
+    ps = surface_samples(pred, cfg.n_samples, cfg.seed, chamfer_pos, sims)
+    gs = surface_samples(gt, cfg.n_samples, cfg.seed, chamfer_pos)
     per_frame = chamfer_metrics(ps, gs, chamfer_pos)
 
     jp, jg = shared_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
@@ -453,7 +503,7 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
         pj, gj = apply_per_frame(pred.human.joints[:, jp], sims), np.asarray(gt.human.joints[:, jg], np.float64)
         per_frame["mpjpe"] = mpjpe_cm(pj, gj)
         per_frame["acc_h"] = acceleration_error(pj, gj, frames)
-    pc, gc = ps.object.mean(1), gs.object.mean(1)
+    pc, gc = ps.object_centroid, gs.object_centroid
     per_frame["acc_o"] = acceleration_error(pc, gc, frames)
     per_frame["trans_err"] = np.linalg.norm(pc - gc, axis=-1) * M_TO_CM
     R_align = np.stack([x.R for x in sims])
@@ -461,9 +511,9 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
                                               gt.object.symmetry)
     if cfg.penetration:
         step = max(1, cfg.n_samples // max(1, cfg.penetration_samples))
-        body = apply_per_frame(pred.human.vertices, sims)
+        body = apply_per_frame(pred.human.vertices[chamfer_pos], [sims[i] for i in chamfer_pos])
         per_frame["pen_max"], per_frame["pen_mean"] = penetration_cm(
-            ps.object[:, ::step], body, pred.human.faces, chamfer_pos)
+            ps.object[:, ::step], body, pred.human.faces, chamfer_pos, T)
 
     means = {k: _nanmean(v) for k, v in per_frame.items()}
     means.update(contact_metrics(pred.contacts, gt.contacts, cfg.contact_threshold))

@@ -18,6 +18,7 @@ import numpy as np
 
 _TRIANGLE, _INDEX, _VERTEX = 0, 0, 1
 _FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
+_QUALITY = {"low": 0, "medium": 1, "high": 2}
 
 
 @functools.cache
@@ -48,6 +49,7 @@ def _fast_api():
         lib.rtcCommitGeometry.argtypes = [vp]
         lib.rtcAttachGeometry.restype, lib.rtcAttachGeometry.argtypes = ctypes.c_uint, [vp, vp]
         lib.rtcReleaseGeometry.argtypes = [vp]
+        lib.rtcSetSceneBuildQuality.argtypes = [vp, ctypes.c_int]
         dev = _device()
         probe = rs.EmbreeScene(dev)
         device_ptr = _check_layout(lib, probe, dev)
@@ -78,11 +80,16 @@ def _check_layout(lib, scene, dev):
 
 
 class RayScene:
-    """An embree scene over one triangle soup (vertices (V, 3), faces (F, 3)) for first-hit queries."""
+    """An embree scene over one triangle soup (vertices (V, 3), faces (F, 3)) for first-hit queries.
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fast: bool = True):
+    ``quality``: embree's BVH build quality ("low" builds fastest; applies to the direct path).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fast: bool = True, quality: str = "medium"):
         import embreex.rtcore_scene as rs
 
+        if quality not in _QUALITY:
+            raise ValueError(f"quality must be one of {sorted(_QUALITY)}, got {quality!r}")
         v = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
         f = np.ascontiguousarray(faces, np.int32).reshape(-1, 3)
         self.num_faces = len(f)
@@ -94,6 +101,9 @@ class RayScene:
             mc.TriangleMesh(self._scene, v, f)
         else:
             self._attach(api, v, f)
+            # "low" (Morton) builds several times faster and traces a little slower: better for
+            # a BVH that serves one frame of rays.
+            api[0].rtcSetSceneBuildQuality(ctypes.c_void_p(_scene_words(self._scene)[2]), _QUALITY[quality])
 
     def _attach(self, api, v, f):
         lib, device_ptr = api

@@ -138,18 +138,20 @@ def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     return s * np.linalg.norm(points - closest, axis=-1)
 
 
-def _closest_torch(points, vertices, faces, sign: str):
+def _closest_torch(points, vertices, faces, sign: str, index: "MeshIndex | None" = None):
     """Shared core of the torch queries: (B, N, 3), (B, V, 3) -> (closest (B, N, 3), sign (B, N))."""
     import torch
 
     B, N = points.shape[0], points.shape[1]
-    index = MeshIndex(vertices[0].detach().cpu().numpy(), faces, sign=sign)
+    p_np, v_np = points.detach().cpu().numpy(), vertices.detach().cpu().numpy()
+    fresh = index is None
+    if fresh:
+        index = MeshIndex(v_np[0], faces, sign=sign)
     face = np.empty((B, N), np.int64)
     bary = np.empty((B, N, 3))
     sgn = np.empty((B, N))
-    p_np, v_np = points.detach().cpu().numpy(), vertices.detach().cpu().numpy()
     for b in range(B):  # one refit per frame: the topology is shared
-        if b:
+        if b or not fresh:
             index.update(v_np[b])
         face[b], bary[b], sgn[b] = index.query(p_np[b])
     dev = vertices.device
@@ -165,24 +167,25 @@ def _safe_norm(x, eps: float = 1e-12):
     return (x * x).sum(-1).clamp(min=eps * eps).sqrt()
 
 
-def closest_points_torch(points, vertices, faces):
+def closest_points_torch(points, vertices, faces, index: MeshIndex | None = None):
     """(B, N, 3), (B, V, 3), faces (F, 3) -> ``(closest (B, N, 3), dist (B, N))`` differentiable in
-    ``points`` and ``vertices``."""
-    closest, _ = _closest_torch(points, vertices, faces, "normal")
+    ``points`` and ``vertices``. ``index``: a MeshIndex of this topology to reuse across calls."""
+    closest, _ = _closest_torch(points, vertices, faces, "normal", index)
     return closest, _safe_norm(points - closest)
 
 
-def signed_distance_torch(points, vertices, faces, sign: str = "normal"):
+def signed_distance_torch(points, vertices, faces, sign: str = "normal", index: MeshIndex | None = None):
     """(B, N, 3) points, (B, V, 3) vertices per frame, faces (F, 3) -> (B, N) signed distance,
     negative inside, differentiable with respect to ``points`` and ``vertices``.
 
-    Unbatched (N, 3) / (V, 3) inputs give (N,).
+    Unbatched (N, 3) / (V, 3) inputs give (N,). ``index``: a MeshIndex built once for this topology
+    (and sign method) and reused across optimisation steps, saving the BVH build per call.
     """
     squeeze = points.ndim == 2
     if squeeze:
         points, vertices = points[None], vertices[None]
     if vertices.shape[0] != points.shape[0]:
         vertices = vertices.expand(points.shape[0], -1, -1)
-    closest, s = _closest_torch(points, vertices, faces, sign)
+    closest, s = _closest_torch(points, vertices, faces, sign if index is None else index.sign_method, index)
     d = s * _safe_norm(points - closest.to(points.dtype))
     return d[0] if squeeze else d

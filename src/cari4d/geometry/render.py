@@ -5,9 +5,9 @@ One ray per pixel centre (``Camera.pixel_rays``), so what is drawn in pixel (u, 
 (round(u), round(v)). Depth is the z of the hit point (not the ray length). Several meshes in one
 frame are concatenated into one BVH (mutual occlusion for free) and ``instance`` maps each pixel
 back to its mesh. Pose hypotheses of one object share one BVH in the object frame: the rays are
-moved by each inverse pose and all K*H*W rays are cast at once. Only pixels inside the projected
-bounding box of the geometry are cast (exact: a mesh in front of the camera projects inside the
-projection of its bounding box). ROI rendering: pass ``camera.crop(roi, out_size)``.
+moved by each inverse pose and all K*H*W rays are cast at once. Only pixels that can be covered are
+cast (exact, not an approximation): for a frame, the union of the faces' projected bounding boxes;
+for pose hypotheses, the projected bounding box of the object under each pose. ROI rendering: pass ``camera.crop(roi, out_size)``.
 """
 
 from __future__ import annotations
@@ -110,6 +110,36 @@ def _pixel_window(camera: Camera, corners: np.ndarray) -> np.ndarray:
     return win
 
 
+def _covered_pixels(camera: Camera, vertices: np.ndarray, faces: np.ndarray, tile: int = 8):
+    """Which rays can hit and which faces can be hit -> ``(pixels, faces_kept)``.
+
+    pixels: flat indices (into H*W) of the union of the faces' pixel bounding boxes, rounded out to
+    ``tile`` x ``tile`` tiles (a summed difference grid). faces_kept: (F,) bool, False for faces whose
+    bounding box holds no pixel centre of the image (sub-pixel or off-screen faces no ray can hit).
+    Every pixel and every face when a vertex is at or behind the camera plane, where projections
+    are unbounded.
+    """
+    H, W = camera.height, camera.width
+    if (vertices[:, 2] <= 1e-6).any():
+        return np.arange(H * W), np.ones(len(faces), bool)
+    uv = camera.project(vertices.astype(np.float64)).astype(np.float32)
+    a, b, c = uv[faces[:, 0]], uv[faces[:, 1]], uv[faces[:, 2]]
+    # Pixel centres inside the box; 1e-3 px of slack so that embree's float32 edge tests can never
+    # hit a pixel the boxes leave out.
+    lo = np.ceil(np.minimum(np.minimum(a, b), c) - 1e-3).clip(0, None).astype(np.int64)
+    hi = np.minimum(np.floor(np.maximum(np.maximum(a, b), c) + 1e-3), [W - 1, H - 1]).astype(np.int64)
+    keep = (hi >= lo).all(1)
+    lo, hi = lo[keep] // tile, hi[keep] // tile + 1
+    th, tw = -(-H // tile), -(-W // tile)
+    (x0, y0), (x1, y1) = lo.T, hi.T
+    idx = np.concatenate([y0 * (tw + 1) + x0, y0 * (tw + 1) + x1, y1 * (tw + 1) + x0, y1 * (tw + 1) + x1])
+    sign = np.repeat(np.array([1, -1, -1, 1]), len(lo))
+    diff = np.bincount(idx, sign, minlength=(th + 1) * (tw + 1)).reshape(th + 1, tw + 1)
+    tiles = diff.cumsum(0).cumsum(1)[:th, :tw] > 0.5
+    pixels = np.repeat(np.repeat(tiles, tile, 0), tile, 1)[:H, :W]
+    return np.flatnonzero(pixels), keep
+
+
 def _window_mask(camera: Camera, win: np.ndarray) -> np.ndarray:
     """(K, 4) pixel windows -> (K, H*W) bool."""
     u = np.arange(camera.width)
@@ -119,24 +149,29 @@ def _window_mask(camera: Camera, win: np.ndarray) -> np.ndarray:
     return (mv[:, :, None] & mu[:, None, :]).reshape(len(win), -1)
 
 
-def _face_normals(tri: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) triangles -> (..., 3) unit normals, right-handed in the vertex order."""
-    n = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
-    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)
+MAPS = ("instance", "depth", "xyz", "normal", "rgb", "face")
+
+
+def _check_maps(maps) -> frozenset:
+    maps = frozenset(MAPS if maps is None else maps)
+    if not maps <= set(MAPS):
+        raise ValueError(f"unknown maps {sorted(maps - set(MAPS))}; choose from {MAPS}")
+    return maps
+
+
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3), (F, 3) -> (F, 3) float32 unit normals, right-handed in the vertex order."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3), (F, 3) -> (V, 3) area-weighted unit vertex normals."""
+    """(V, 3), (F, 3) -> (V, 3) float32 area-weighted unit vertex normals."""
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area: area weighting
     vn = np.stack([np.bincount(faces.ravel(), np.repeat(fn[:, c], 3), minlength=len(vertices)) for c in range(3)], -1)
-    return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-20)
-
-
-def _shade(colors: np.ndarray, normal: np.ndarray, view_dir: np.ndarray, ambient: float) -> np.ndarray:
-    """Lambert with a light at the camera. colors (N, 3) float, normal (N, 3), view_dir (N, 3) camera->point."""
-    cos = np.abs((normal * view_dir).sum(-1)) / np.maximum(np.linalg.norm(view_dir, axis=-1), 1e-20)
-    return np.clip(colors * (ambient + (1.0 - ambient) * cos)[:, None], 0, 255).round().astype(np.uint8)
+    return (vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
 
 
 @dataclass
@@ -145,7 +180,7 @@ class _Geometry:
 
     vertices: np.ndarray  # (V, 3) float32
     faces: np.ndarray  # (F, 3) int64
-    colors: np.ndarray  # (V, 3) float32
+    colors: np.ndarray | None  # (V, 3) float32, None = all grey
     face_mesh: np.ndarray  # (F,) int16 mesh index per face
     face_offset: np.ndarray  # (M,) int64 first face of each mesh
 
@@ -160,85 +195,120 @@ class _Geometry:
             f = np.asarray(m.faces, np.int64).reshape(-1, 3)
             if len(f) and (f.min() < 0 or f.max() >= len(v)):
                 raise ValueError(f"mesh {i}: face indices out of range for {len(v)} vertices")
-            c = np.broadcast_to(np.asarray(GREY, np.float32), v.shape) if m.vertex_colors is None \
-                else np.asarray(m.vertex_colors, np.float32).reshape(-1, 3)
-            if len(c) != len(v):
-                raise ValueError(f"mesh {i}: {len(c)} vertex colours for {len(v)} vertices")
-            vs.append(v), fs.append(f + nv), cs.append(c), ids.append(np.full(len(f), i, np.int16)), offs.append(nf)
+            if m.vertex_colors is not None and len(m.vertex_colors) != len(v):
+                raise ValueError(f"mesh {i}: {len(m.vertex_colors)} vertex colours for {len(v)} vertices")
+            vs.append(v), fs.append(f + nv), ids.append(np.full(len(f), i, np.int16)), offs.append(nf)
+            cs.append(m.vertex_colors)
             nv, nf = nv + len(v), nf + len(f)
-        return cls(np.concatenate(vs), np.concatenate(fs), np.concatenate(cs), np.concatenate(ids),
-                   np.asarray(offs, np.int64))
+        colors = None
+        if any(c is not None for c in cs):
+            colors = np.concatenate([np.broadcast_to(np.asarray(GREY, np.float32), v.shape) if c is None
+                                     else np.asarray(c, np.float32).reshape(-1, 3) for c, v in zip(cs, vs)])
+        return cls(np.concatenate(vs), np.concatenate(fs), colors, np.concatenate(ids), np.asarray(offs, np.int64))
 
 
 def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndarray, t: np.ndarray,
-          u: np.ndarray, v: np.ndarray, dirs_cam: np.ndarray, rot: np.ndarray | None,
-          smooth: bool, ambient: float) -> None:
+          u: np.ndarray, v: np.ndarray, dirs: np.ndarray, dirs_cam: np.ndarray, smooth: bool,
+          ambient: float, maps: frozenset) -> None:
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
-    face/t/u/v from the ray cast; dirs_cam (N, 3) camera-frame directions (z = 1); rot (N, 3, 3)
-    object->camera rotations for the hit rays or None when the geometry is in the camera frame.
+    face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
+    same rays in the camera frame (z = 1). Normals are written in the geometry's frame (the caller
+    rotates them for object-frame geometry); shading uses |n . d|, which rotations keep.
     """
     hit = face >= 0
-    idx, face, t, u, v, dirs_cam = flat_idx[hit], face[hit].astype(np.int64), t[hit], u[hit], v[hit], dirs_cam[hit]
-    corners = geo.faces[face]  # (N, 3)
-    w = np.stack([1.0 - u - v, u, v], -1).astype(np.float32)  # embree's barycentrics
+    idx, face = flat_idx[hit], face[hit].astype(np.int64)
+    t, dirs_cam = t[hit], dirs_cam[hit]
+    mesh = geo.face_mesh[face]
+    if "instance" in maps:
+        out.instance.reshape(-1)[idx] = mesh
+    if "face" in maps:
+        out.face.reshape(-1)[idx] = face - geo.face_offset[mesh]
+    if "depth" in maps:
+        out.depth.reshape(-1)[idx] = t  # direction z = 1, so the ray parameter is the hit's z
+    if "xyz" in maps:
+        out.xyz.reshape(-1, 3)[idx] = dirs_cam * t[:, None]
+    if not maps & {"normal", "rgb"}:
+        return
+    w = None
+    if smooth or geo.colors is not None:
+        w = np.stack([1.0 - u[hit] - v[hit], u[hit], v[hit]], -1)[..., None]  # embree's barycentrics
+        corners = geo.faces[face]
     if smooth:
-        vn = _vertex_normals(geo.vertices, geo.faces)
-        n = (vn[corners] * w[..., None]).sum(1)
+        n = (_vertex_normals(geo.vertices, geo.faces)[corners] * w).sum(1)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)
     else:
-        n = _face_normals(geo.vertices[corners])
-    if rot is not None:
-        n = np.einsum("nij,nj->ni", rot[hit], n)
-    col = (geo.colors[corners] * w[..., None]).sum(1)
-    mesh = geo.face_mesh[face]
-    out.instance.reshape(-1)[idx] = mesh
-    out.face.reshape(-1)[idx] = face - geo.face_offset[mesh]
-    out.depth.reshape(-1)[idx] = t  # direction z = 1, so the ray parameter is the hit's z
-    out.xyz.reshape(-1, 3)[idx] = dirs_cam * t[:, None]
-    out.normal.reshape(-1, 3)[idx] = n
-    out.rgb.reshape(-1, 3)[idx] = _shade(col, n, dirs_cam, ambient)
+        n = _face_normals(geo.vertices, geo.faces)[face]
+    if "normal" in maps:
+        out.normal.reshape(-1, 3)[idx] = n
+    if "rgb" in maps:
+        d = dirs[hit]
+        cos = np.abs((n * d).sum(-1)) / np.maximum(np.linalg.norm(d, axis=-1), 1e-20)
+        shade = (ambient + (1.0 - ambient) * cos)[:, None]
+        col = np.float32(GREY) if geo.colors is None else (geo.colors[corners] * w).sum(1)
+        out.rgb.reshape(-1, 3)[idx] = np.clip(col * shade + 0.5, 0, 255).astype(np.uint8)
 
 
-def render(camera: Camera, meshes: list[MeshInstance], smooth: bool = False, ambient: float = 0.3) -> RenderOutput:
+def _ray_scene(vertices: np.ndarray, faces: np.ndarray, device: str, quality: str):
+    """embree on the CPU; warp's BVH on a CUDA device."""
+    if device == "cpu":
+        from cari4d.geometry._embree import RayScene
+
+        return RayScene(vertices, faces, quality=quality)
+    if not str(device).startswith("cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {device!r}")
+    from cari4d.geometry._warp_rays import WarpRayScene
+
+    return WarpRayScene(vertices, faces, device=device)
+
+
+def render(camera: Camera, meshes: list[MeshInstance], smooth: bool = False, ambient: float = 0.3,
+           maps=None, device: str = "cpu") -> RenderOutput:
     """Render camera-frame meshes into one frame with mutual occlusion -> RenderOutput with B = 1.
 
     ``smooth`` interpolates area-weighted vertex normals (normals and shading) instead of face
-    normals; ``ambient`` is the shading floor (fraction of the vertex colour on grazing surfaces).
+    normals; ``ambient`` is the shading floor (fraction of the vertex colour on grazing surfaces);
+    ``maps`` (a subset of ``MAPS``, None = all) skips the maps not asked for (left as background);
+    ``device="cuda"`` casts the rays with warp on the GPU (embree on the CPU otherwise).
     """
-    from cari4d.geometry._embree import RayScene
+    maps = _check_maps(maps)
 
     geo = _Geometry.from_meshes(meshes)
     out = _empty(1, camera.height, camera.width)
     if len(geo.faces) == 0:
         return out
-    box = _box_corners(geo.vertices.min(0), geo.vertices.max(0))[None].astype(np.float64)
-    sel = np.flatnonzero(_window_mask(camera, _pixel_window(camera, box))[0])
+    sel, kept = _covered_pixels(camera, geo.vertices, geo.faces)
+    kept = np.flatnonzero(kept)
     dirs = _rays(camera)[sel]
-    face, t, u, v = RayScene(geo.vertices, geo.faces).first_hit(np.zeros_like(dirs), dirs)
-    _fill(out, sel, geo, face, t, u, v, dirs, None, smooth, ambient)
+    # A per-frame BVH serves few rays: the fast (Morton) build wins over a better-traced tree.
+    scene = _ray_scene(geo.vertices, geo.faces[kept], device, quality="low")
+    face, t, u, v = scene.first_hit(np.zeros_like(dirs), dirs)
+    face = np.where(face >= 0, kept[face.clip(0)], -1)
+    _fill(out, sel, geo, face, t, u, v, dirs, dirs, smooth, ambient, maps)
     return out
 
 
 def render_frames(camera: Camera, frames: list[list[MeshInstance]], smooth: bool = False,
-                  ambient: float = 0.3) -> RenderOutput:
+                  ambient: float = 0.3, maps=None, device: str = "cpu") -> RenderOutput:
     """Render a batch of frames (each a list of camera-frame meshes) -> RenderOutput with B = len(frames)."""
     if not frames:
         return _empty(0, camera.height, camera.width)
-    return RenderOutput.concatenate([render(camera, f, smooth, ambient) for f in frames])
+    return RenderOutput.concatenate([render(camera, f, smooth, ambient, maps, device) for f in frames])
 
 
 def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray, poses: np.ndarray,
                         vertex_colors: np.ndarray | None = None, smooth: bool = False,
-                        ambient: float = 0.3) -> RenderOutput:
+                        ambient: float = 0.3, maps=None, device: str = "cpu",
+                        max_rays: int = 4_000_000) -> RenderOutput:
     """Render one object (vertices (V, 3) in the object frame, faces (F, 3)) under K pose hypotheses
     ``poses`` (K, 4, 4) object->camera -> RenderOutput with B = K (instance 0 = the object).
 
     One BVH in the object frame; each pose's pixel rays are moved into the object frame by the
-    inverse pose and all K*H*W rays are cast at once.
+    inverse pose and all K*H*W rays are cast at once. ``maps``: as in :func:`render`; asking only
+    for ``("instance",)`` or ``("instance", "depth")`` is the fast path for hypothesis scoring.
+    ``max_rays`` caps the rays cast per call to embree (poses are processed in chunks).
     """
-    from cari4d.geometry._embree import RayScene
-
+    maps = _check_maps(maps)
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     K, H, W = len(poses), camera.height, camera.width
     geo = _Geometry.from_meshes([MeshInstance(vertices, faces, vertex_colors)])
@@ -247,13 +317,19 @@ def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray,
         return out
     R, tr = poses[:, :3, :3], poses[:, :3, 3]
     box = _box_corners(geo.vertices.min(0).astype(np.float64), geo.vertices.max(0).astype(np.float64))
-    box_cam = np.einsum("kij,cj->kci", R, box) + tr[:, None]
-    k_idx, pix = np.nonzero(_window_mask(camera, _pixel_window(camera, box_cam)))
-    dirs_cam = _rays(camera)[pix]
-    Rk = R[k_idx].astype(np.float32)
+    windows = _pixel_window(camera, np.einsum("kij,cj->kci", R, box) + tr[:, None])
     # Object frame: origin -R^T t, direction R^T d (a rigid map keeps the ray parameter t).
-    origins = -np.einsum("nji,nj->ni", Rk, tr[k_idx].astype(np.float32))
-    dirs = np.einsum("nji,nj->ni", Rk, dirs_cam)
-    face, t, u, v = RayScene(geo.vertices, geo.faces).first_hit(origins, dirs)
-    _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs_cam, Rk, smooth, ambient)
+    R32 = R.astype(np.float32)
+    origins_k = -np.einsum("kji,kj->ki", R, tr).astype(np.float32)
+    scene = _ray_scene(geo.vertices, geo.faces, device, "medium")
+    chunk = max(1, max_rays // (H * W))  # bounds the (chunk, H*W, 3) ray arrays
+    for k0 in range(0, K, chunk):
+        k_idx, pix = np.nonzero(_window_mask(camera, windows[k0:k0 + chunk]))
+        k_idx += k0
+        dirs = np.matmul(_rays(camera)[None], R32[k0:k0 + chunk])  # row d @ R = (R^T d)^T
+        dirs = dirs[k_idx - k0, pix]
+        face, t, u, v = scene.first_hit(origins_k[k_idx], dirs)
+        _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs, _rays(camera)[pix], smooth, ambient, maps)
+    if "normal" in maps:
+        out.normal = np.matmul(out.normal.reshape(K, H * W, 3), R32.transpose(0, 2, 1)).reshape(K, H, W, 3)
     return out

@@ -23,7 +23,7 @@ Tracking refines the previous pose and ``track_perturbations`` random perturbati
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
@@ -231,12 +231,14 @@ class BuiltinPoseConfig:
     model_points: int = 2000  # model surface samples (KD-tree in the object frame)
     icp_max_corr_start: float = 0.5  # correspondence cut-off, x object diameter, first iteration
     icp_max_corr_end: float = 0.05  # ... last iteration
+    icp_polish_iters: int = 4
     icp_huber: float = 0.01  # metres, robust weight threshold of point-to-plane residuals
-    icp_refine_top: int = 0  # 0 = ICP on all hypotheses, else only the best this many after render
+    icp_coarse_iters: int = 4  # every hypothesis gets this many ICP iterations on icp_coarse_points
+    icp_coarse_points: int = 150
+    icp_refine_top: int = 24  # the best this many then get icp_iters iterations on icp_points
     rgb_refine_top: int = 8  # RGB-only: hypotheses refined by local rotation search
-    rgb_refine_iters: int = 4
-    rgb_refine_samples: int = 8
-    rgb_refine_deg: float = 12.0  # first perturbation scale; halves every iteration
+    rgb_refine_iters: int = 8
+    rgb_refine_deg: float = 16.0  # first pattern-search step; shrinks when no step improves
     w_depth: float = 1.0
     w_color: float = 1.0
     depth_clip: float = 0.03  # metres; per-pixel depth residual is clipped here, then normalised
@@ -249,6 +251,8 @@ class BuiltinPoseConfig:
     track_rot_deg: float = 8.0
     track_trans: float = 0.02  # metres
     track_output: int = 8
+    track_align_iters: int = 1  # the previous pose is close: one correction is enough
+    track_icp_iters: int = 8
     seed: int = 0
 
 
@@ -334,7 +338,7 @@ class BuiltinPoseGenerator:
         ax = rng.standard_normal(3)
         ax /= np.linalg.norm(ax)
         ang = np.radians(self.cfg.grid_cluster_deg) * (0.25 + 0.25 * rng.random())
-        return np.einsum("ij,njk->nik", self._grid, rotvec_to_matrix(ax * ang))
+        return np.matmul(self._grid, rotvec_to_matrix(ax * ang))
 
     # ---- observation in the crop
     def _roi_obs(self, obs: PoseObservation, model: _Model) -> _RoiObs | None:
@@ -410,11 +414,12 @@ class BuiltinPoseGenerator:
         return dict(iou=iou, area=area, centroid=cen, median_depth=med_r, depth_term=depth_term,
                     color_term=color_term, score=score)
 
-    def _align_translation(self, ro: _RoiObs, model: _Model, poses: np.ndarray, rgbd: bool) -> np.ndarray:
+    def _align_translation(self, ro: _RoiObs, model: _Model, poses: np.ndarray, rgbd: bool,
+                           iters: int | None = None) -> np.ndarray:
         """Shift translations so rendered mask centre, and median depth (RGB-D) or area (RGB), match."""
         poses = poses.copy()
         cam = ro.camera
-        for _ in range(self.cfg.align_iters):
+        for _ in range(self.cfg.align_iters if iters is None else iters):
             ev = self._evaluate(ro, model, poses)
             seen = ev["area"] > 0
             t = poses[:, :3, 3]
@@ -434,65 +439,69 @@ class BuiltinPoseGenerator:
             poses[:, 2, 3] = z_new
         return poses
 
-    def _icp(self, ro: _RoiObs, model: _Model, poses: np.ndarray) -> np.ndarray:
+    def _icp(self, ro: _RoiObs, model: _Model, poses: np.ndarray, iters: int | None = None,
+             n_points: int | None = None) -> np.ndarray:
         """Batched point-to-plane ICP of observed points against front-facing model points."""
         cfg = self.cfg
-        P = ro.points  # (N, 3) camera frame
+        P = ro.points if n_points is None else ro.points[:n_points]  # (N, 3) camera frame, random order
         poses = poses.copy()
         K = len(poses)
-        n_it = cfg.icp_iters
+        n_it = cfg.icp_iters if iters is None else iters
+        kn = 4
         for it in range(n_it):
             frac = it / max(n_it - 1, 1)
             max_d = model.diameter * (cfg.icp_max_corr_start * (1 - frac) + cfg.icp_max_corr_end * frac)
             R, t = poses[:, :3, :3], poses[:, :3, 3]
-            q = np.einsum("kji,knj->kni", R, P[None] - t[:, None])  # object frame (K, N, 3)
-            # k nearest model points, then prefer the first front-facing one (visible side only).
-            dist, idx = model.tree.query(q.reshape(-1, 3), k=4)
-            idx = idx.reshape(K, -1, 4)
-            dist = dist.reshape(K, -1, 4)
-            m_obj = model.points[idx]  # (K, N, 4, 3)
-            n_obj = model.normals[idx]
-            m_cam = np.einsum("kij,knaj->knai", R, m_obj) + t[:, None, None]
-            n_cam = np.einsum("kij,knaj->knai", R, n_obj)
+            q = np.matmul(P[None] - t[:, None], R)  # object frame (K, N, 3): R^T (p - t)
+            # k nearest model points; the first front-facing one is used (the camera sees one side).
+            dist, idx = model.tree.query(q.reshape(-1, 3), k=kn)
+            idx = idx.reshape(K, -1, kn)
+            dist = dist.reshape(K, -1, kn)
+            Rt = R.transpose(0, 2, 1)[:, None]  # (K, 1, 3, 3) for row-vector products
+            m_cam = np.matmul(model.points[idx], Rt) + t[:, None, None]  # (K, N, kn, 3)
+            n_cam = np.matmul(model.normals[idx], Rt)
             front = (n_cam * m_cam).sum(-1) < 0
-            first = np.argmax(front, axis=-1)  # 0 when none front-facing (then rejected below)
-            take = lambda a: np.take_along_axis(a, first[..., None, None], axis=2)[:, :, 0]  # noqa: E731
-            mc, nc = take(m_cam), take(n_cam)
-            d = np.take_along_axis(dist, first[..., None], axis=2)[..., 0]
-            ok = np.take_along_axis(front, first[..., None], axis=2)[..., 0] & (d < max_d)
+            first = np.argmax(front, axis=-1)[..., None]  # 0 when none is front-facing (rejected below)
+            mc = np.take_along_axis(m_cam, first[..., None], axis=2)[:, :, 0]
+            nc = np.take_along_axis(n_cam, first[..., None], axis=2)[:, :, 0]
+            d = np.take_along_axis(dist, first, axis=2)[..., 0]
+            ok = np.take_along_axis(front, first, axis=2)[..., 0] & (d < max_d)
             r = ((P[None] - mc) * nc).sum(-1)  # (K, N)
             w = ok * np.where(np.abs(r) < cfg.icp_huber, 1.0, cfg.icp_huber / np.maximum(np.abs(r), 1e-12))
-            arm = mc - t[:, None]
-            J = np.concatenate([np.cross(arm, nc), nc], -1)  # (K, N, 6)
-            A = np.einsum("kn,kni,knj->kij", w, J, J) + 1e-6 * np.eye(6)
-            b = np.einsum("kn,kni,kn->ki", w, J, r)
-            enough = ok.sum(1) >= 6
+            J = np.concatenate([np.cross(mc - t[:, None], nc), nc], -1)  # (K, N, 6)
+            Jw = J * w[..., None]
+            A = np.matmul(Jw.transpose(0, 2, 1), J) + 1e-6 * np.eye(6)
+            b = np.matmul(Jw.transpose(0, 2, 1), r[..., None])[..., 0]
             x = np.linalg.solve(A, b[..., None])[..., 0]
-            x[~enough] = 0.0
+            x[ok.sum(1) < 6] = 0.0
             dR = rotvec_to_matrix(x[:, :3])
-            poses[:, :3, :3] = np.einsum("kij,kjl->kil", dR, R)
+            poses[:, :3, :3] = np.matmul(dR, R)
             poses[:, :3, 3] = t + x[:, 3:]
         return poses
 
-    def _rgb_refine(self, ro: _RoiObs, model: _Model, poses: np.ndarray, scores: np.ndarray, rng) -> tuple:
-        """Local random search over small rotations (and re-aligned translation) by render-and-compare."""
+    def _rgb_refine(self, ro: _RoiObs, model: _Model, poses: np.ndarray, scores: np.ndarray) -> tuple:
+        """Pattern search over rotations about the object centre (+-step about each camera axis, step
+        halving) scored by render-and-compare; translations re-aligned to the mask after each step."""
         cfg = self.cfg
         best, best_s = poses.copy(), scores.copy()
         ang = np.radians(cfg.rgb_refine_deg)
-        M, S = len(poses), cfg.rgb_refine_samples
+        M = len(poses)
+        axes = np.concatenate([np.eye(3), -np.eye(3)])  # (6, 3)
         for _ in range(cfg.rgb_refine_iters):
-            rv = rng.standard_normal((M, S, 3)) * ang / np.sqrt(3)
-            dR = rotvec_to_matrix(rv)
-            cand = np.repeat(best[:, None], S, 1).copy()
-            cand[:, :, :3, :3] = np.einsum("msij,mjk->msik", dR, best[:, :3, :3])
+            dR = rotvec_to_matrix(axes * ang)  # (6, 3, 3)
+            cand = np.repeat(best[:, None], 6, 1).copy()
+            cand[:, :, :3, :3] = np.matmul(dR[None], best[:, None, :3, :3])
             cand = cand.reshape(-1, 4, 4)
-            cand = self._align_translation(ro, model, cand, rgbd=False)
-            sc = self._evaluate(ro, model, cand)["score"].reshape(M, S)
+            sc = self._evaluate(ro, model, cand)["score"].reshape(M, 6)
             j = sc.argmax(1)
             better = sc[np.arange(M), j] > best_s
-            best[better] = cand.reshape(M, S, 4, 4)[np.arange(M), j][better]
-            best_s[better] = sc[np.arange(M), j][better]
-            ang /= 2.0
+            best[better] = cand.reshape(M, 6, 4, 4)[np.arange(M), j][better]
+            if better.any():
+                best[better] = self._align_translation(ro, model, best[better], rgbd=False)
+                best_s[better] = self._evaluate(ro, model, best[better])["score"]
+            else:
+                ang /= 2.0
+            ang = ang if better.all() else ang / 1.5
         return best, best_s
 
     def _finish(self, poses: np.ndarray, scores: np.ndarray, mode: str, k: int) -> PoseHypotheses:
@@ -524,17 +533,18 @@ class BuiltinPoseGenerator:
         poses[:, :3, 3] = [(u - cam.cx) / cam.fx * z0, (v - cam.cy) / cam.fy * z0, z0]
         poses = self._align_translation(ro, model, poses, rgbd)
         if rgbd:
-            sel = np.arange(K)
-            if cfg.icp_refine_top:
-                sel = np.argsort(-self._evaluate(ro, model, poses)["score"])[: cfg.icp_refine_top]
-                poses = poses[sel]
-            poses = self._icp(ro, model, poses)
+            # Coarse ICP on every hypothesis, then a full ICP on the best few.
+            poses = self._icp(ro, model, poses, cfg.icp_coarse_iters, cfg.icp_coarse_points)
             scores = self._evaluate(ro, model, poses)["score"]
+            top = np.argsort(-scores)[: cfg.icp_refine_top]
+            poses[top] = self._icp(ro, model, poses[top])
+            # ICP on flat faces can stall sliding along them: re-centre on the mask, then polish.
+            poses[top] = self._icp(ro, model, self._align_translation(ro, model, poses[top], True), cfg.icp_polish_iters)
+            scores[top] = self._evaluate(ro, model, poses[top])["score"]
         else:
             scores = self._evaluate(ro, model, poses)["score"]
             top = np.argsort(-scores)[: cfg.rgb_refine_top]
-            rng = np.random.default_rng(cfg.seed + seed)
-            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top], rng)
+            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top])
         return self._finish(poses, scores, obs.mode, cfg.num_output)
 
     def track(self, obs: PoseObservation, mesh, previous: np.ndarray) -> PoseHypotheses:
@@ -544,7 +554,7 @@ class BuiltinPoseGenerator:
         ro = self._roi_obs(obs, model)
         if ro is None:  # nothing observed (e.g. fully occluded): the pose is held
             return PoseHypotheses(previous[None], np.zeros(1), np.array(["track"], dtype=object))
-        rng = np.random.default_rng(cfg.seed + int(abs(previous[:3, 3]).sum() * 1e4) % 100000)
+        rng = np.random.default_rng(cfg.seed)
         n = cfg.track_perturbations
         poses = np.repeat(previous[None], n + 1, 0)
         rv = rng.standard_normal((n, 3))
@@ -552,14 +562,14 @@ class BuiltinPoseGenerator:
         poses[1:, :3, :3] = np.einsum("kij,jl->kil", rotvec_to_matrix(rv), previous[:3, :3])
         poses[1:, :3, 3] += rng.uniform(-1, 1, (n, 3)) * cfg.track_trans
         rgbd = ro.points is not None
-        poses = self._align_translation(ro, model, poses, rgbd)
+        poses = self._align_translation(ro, model, poses, rgbd, cfg.track_align_iters)
         if rgbd:
-            poses = self._icp(ro, model, poses)
+            poses = self._icp(ro, model, poses, cfg.track_icp_iters)
             scores = self._evaluate(ro, model, poses)["score"]
         else:
             scores = self._evaluate(ro, model, poses)["score"]
             top = np.argsort(-scores)[: max(1, cfg.rgb_refine_top // 2)]
-            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top], rng)
+            poses[top], scores[top] = self._rgb_refine(ro, model, poses[top], scores[top])
         return self._finish(poses, scores, "track", cfg.track_output)
 
 

@@ -6,8 +6,9 @@ Backends (``ObjectShapeConfig.backend``):
   half-extent is <= ``normalized_max_half_extent`` (1, METHOD.md section 1) is treated as normalised
   and needs :func:`cari4d.pipeline.scale_search.search_scale`, unless ``metric=True`` says otherwise.
 - ``rgbd``: no template. Frame 0's masked depth is back-projected into a front height field; the
-  unseen back is its mirror about the silhouette depth (a sphere comes out as a sphere), kept at
-  least ``min_thickness_ratio`` x the smaller lateral extent thick (a box seen face-on keeps depth);
+  unseen back is the front mirrored about a plane at the silhouette's depth or, deeper, at
+  ``z_min + thickness_ratio x (smaller lateral extent) / 2`` (a sphere comes out as a sphere, a box seen
+  face-on as deep as it is narrow);
   front and back are stitched along the silhouette into a closed (watertight) mesh coloured from the
   image. The object frame is the camera frame of frame 0 shifted to the mesh's bounding-box centre,
   so the frame-0 pose is a pure translation (``ObjectMesh.frame0_pose``).
@@ -60,7 +61,7 @@ class ObjectShapeConfig:
     # rgbd backend
     grid_cells: int = 48  # the mask's longer bbox side is split into this many grid cells
     max_depth: float = 3.8  # far plane (METHOD.md 2: 3.8 m lab, 8 m otherwise)
-    min_thickness_ratio: float = 0.5  # back at least this x smaller lateral extent behind the front
+    thickness_ratio: float = 1.0  # assumed depth extent, x the smaller lateral extent (at least)
     depth_jump: float = 0.05  # metres; grid neighbours further apart in depth are not one surface
     erode_px_at_1m: float = 2.0  # boundary erosion radius in px at 1 m; scales as 1/depth (small objects survive)
 
@@ -169,14 +170,15 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
         raise InputError("The rgbd object shape backend needs depth and an object mask in frame 0; "
                          "give a template mesh instead.")
     depth = np.asarray(frame0.depth, np.float64)
-    valid = frame0.object_mask.astype(bool) & (depth > 0) & (depth < cfg.max_depth)
-    valid = _depth_scaled_erosion(valid, depth, cfg.erode_px_at_1m)
-    if valid.sum() < 16:
+    support = frame0.object_mask.astype(bool) & (depth > 0) & (depth < cfg.max_depth)
+    if support.sum() < 16:
         raise InputError("The object mask in frame 0 has too few pixels with valid depth to build a mesh.")
-    lab, n = ndimage.label(valid)
+    lab, n = ndimage.label(support)
     if n > 1:  # keep the largest blob: stray mask pixels would become separate shells
-        valid = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
-    ys, xs = np.nonzero(valid)
+        support = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    # The outline comes from the mask; depth values only from the eroded interior (no flying pixels).
+    valid = _depth_scaled_erosion(support, depth, cfg.erode_px_at_1m)
+    ys, xs = np.nonzero(support)
     y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
     step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / cfg.grid_cells)))
     # Grid vertices at pixel centres y0 + i*step; a cell is kept when its corners have valid depth.
@@ -187,7 +189,7 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     idx = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
     filled = depth[idx[0], idx[1]]
     filled = ndimage.median_filter(filled, size=3)
-    vmask = valid[np.ix_(gy, gx)]
+    vmask = support[np.ix_(gy, gx)]
     zf = filled[np.ix_(gy, gx)]
     cells = vmask[:-1, :-1] & vmask[:-1, 1:] & vmask[1:, :-1] & vmask[1:, 1:]
     dz = np.maximum.reduce([np.abs(zf[:-1, :-1] - zf[1:, 1:]), np.abs(zf[:-1, 1:] - zf[1:, :-1])])
@@ -211,10 +213,14 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     z_front = zf[used]
     front = rays[used] * z_front[:, None]
     lateral = np.ptp(front[:, :2], axis=0).min()
-    z_edge = np.percentile(z_front, 90)
-    z_back = np.maximum(2.0 * z_edge - z_front, z_front.min() + cfg.min_thickness_ratio * lateral)
-    z_back = np.maximum(z_back, z_front + 1e-3)
-    back = rays[used] * z_back[:, None]
+    # Mirror plane: the silhouette's depth, or deeper where the object is assumed about as deep as
+    # its smaller lateral extent (the eroded rim of a round object lies in front of its centre).
+    z_mirror = max(np.percentile(z_front, 90), z_front.min() + 0.5 * cfg.thickness_ratio * lateral)
+    z_back = np.maximum(2.0 * z_mirror - z_front, z_front + 1e-3)
+    # Extrude parallel to the ray through the object's centre (rays through each pixel would fan out
+    # and make the back larger than the silhouette).
+    axis = front.mean(0) / front.mean(0)[2]
+    back = front + (z_back - z_front)[:, None] * axis
     nv = len(front)
 
     ci, cj = np.nonzero(cells)

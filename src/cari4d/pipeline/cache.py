@@ -86,5 +86,15 @@ class StageCache:
     def save(self, stage: str, key: str, value: Any) -> None:
         atomic_write_bytes(self._path(stage), pickle.dumps((key, value), protocol=pickle.HIGHEST_PROTOCOL))
 
+    def save_record(self, stage: str, record: dict) -> None:
+        """Timing of the run that computed a stage, reported again when the stage is served from cache."""
+        atomic_write_bytes(self.root / f"{stage}.json", json.dumps(record).encode())
+
+    def load_record(self, stage: str) -> dict:
+        try:
+            return json.loads((self.root / f"{stage}.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+
     def invalidate(self, stage: str) -> None:
         self._path(stage).unlink(missing_ok=True)

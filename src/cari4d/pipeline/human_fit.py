@@ -11,8 +11,8 @@ all frames at once on the body model's joints-only path (no skinning inside the 
 
 Weights from METHOD.md: 2D weight 0.01 on keypoints with confidence >= 0.4, acceleration weight
 1e4, 1 000 Adam steps at lr 1e-3 with a cosine schedule. The reference starts those steps from a
-network estimate (NLF); ours starts from the rest pose, so a first stage (``init_steps`` at
-``init_lr``) brings the pose near the landmarks before the METHOD.md refinement.
+network estimate (NLF); ours starts from the rest pose, so a first stage (``init_iters`` at
+``init_lr``, shape held) brings the pose near the landmarks before the METHOD.md refinement.
 
 Initialisation: per-frame root orientation from a rigid registration of the model's torso
 landmarks to the 3D world landmarks; depth of the hip centre from the 2D size of the torso
@@ -57,10 +57,17 @@ _TORSO = (MP_LEFT_SHOULDER, MP_RIGHT_SHOULDER, MP_LEFT_HIP, MP_RIGHT_HIP)
 class HumanFitConfig:
     """Whole-sequence body fitting (defaults from METHOD.md section 3 where it gives them)."""
 
-    steps: int = 1000  # METHOD.md: 1 000 Adam steps
-    lr: float = 1e-3  # METHOD.md: lr 1e-3, cosine
-    init_steps: int = 250  # ours: from the rest pose to near the landmarks
-    init_lr: float = 0.03
+    # METHOD.md: 1 000 Adam steps at lr 1e-3, cosine. One step costs ~3 ms per frame here (anny
+    # joints-only forward + backward on 2 CPU cores), so 1 000 steps would be ~3 s per frame; the
+    # default refinement is shorter (docs/human_track.md), set steps=1000 for the reference setting.
+    steps: int = 100
+    lr: float = 1e-3
+    # Ours: the reference refines a network estimate; we start from the rest pose, so a first
+    # stage at a high learning rate brings the pose onto the landmarks.
+    init_iters: int = 150
+    init_lr: float = 0.05
+    init_acc_scale: float = 0.0  # frames first reach their own landmarks (smoothness from the start traps them near rest)
+    shape_lr_scale: float = 0.2  # shape learning rate relative to the pose's in stage 1
     w_2d: float = 0.01  # METHOD.md: 2D joint weight (px^2)
     conf_2d: float = 0.4  # METHOD.md: keypoints with confidence >= 0.4
     conf_3d: float = 0.4
@@ -110,22 +117,25 @@ def cosine_lr(step: int, total: int, lr: float) -> float:
 def hinge_limit_loss(body_pose, hinge_info, margin: float, w_abd: float, w_twist: float):
     """Penalty on knee/elbow rotations that bend the wrong way or sideways.
 
-    body_pose (T, P, 3); hinge_info = list of (bone index, flex axis (3,), bone axis (3,)) torch.
+    body_pose (T, P, 3); hinge_info = list of (bone index, flex axis (3,), bone axis (3,), min_flex)
+    with min_flex <= 0 the flexion (radians, relative to the rest pose) of a straight limb.
     """
     import torch
 
     loss = body_pose.new_zeros(())
-    for bone, flex_axis, bone_axis in hinge_info:
+    for bone, flex_axis, bone_axis, min_flex in hinge_info:
         r = body_pose[:, bone]  # (T, 3)
         flex = r @ flex_axis
         twist = r @ bone_axis
         abd = r @ torch.linalg.cross(flex_axis, bone_axis)
-        loss = loss + (torch.relu(-flex - margin) ** 2).mean() + w_abd * (abd**2).mean() + w_twist * (twist**2).mean()
+        loss = loss + (torch.relu(min_flex - margin - flex) ** 2).mean() + w_abd * (abd**2).mean() \
+            + w_twist * (twist**2).mean()
     return loss
 
 
-def hinge_axes(body_model, zero_joints: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """(bone index in body_pose, flexion axis, bone axis) of knees and elbows, from the zero pose.
+def hinge_axes(body_model, zero_joints: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
+    """(bone index in body_pose, flexion axis, bone axis, min_flex) of knees and elbows, from the
+    zero pose; min_flex = -(rest bend angle), the flexion at which the limb is straight.
 
     zero_joints (J, 3) at zero orientation. A hinge whose bone is not a ``pose_joint_names``
     entry is skipped (logged).
@@ -134,7 +144,7 @@ def hinge_axes(body_model, zero_joints: np.ndarray) -> list[tuple[int, np.ndarra
     names = list(body_model.joint_names)
     pose_names = list(body_model.pose_joint_names)
     out = []
-    for label, _parent, hinge, child, bend in _HINGES:
+    for label, parent, hinge, child, bend in _HINGES:
         jh, jc = mp_idx[hinge], mp_idx[child]
         if jh < 0 or jc < 0 or names[jh] not in pose_names:
             log.info("no hinge limit for %s (bone not optimisable in %s)", label, body_model.name)
@@ -145,7 +155,9 @@ def hinge_axes(body_model, zero_joints: np.ndarray) -> list[tuple[int, np.ndarra
         b /= np.linalg.norm(b)
         # Rotating d about a = d x b moves it towards b.
         a = np.cross(d, b)
-        out.append((pose_names.index(names[jh]), a, d))
+        up = zero_joints[jh] - zero_joints[mp_idx[parent]]
+        rest_bend = math.acos(float(np.clip(np.dot(up / np.linalg.norm(up), d), -1.0, 1.0)))
+        out.append((pose_names.index(names[jh]), a, d, -rest_bend))
     return out
 
 
@@ -154,7 +166,7 @@ def _root_orient_init(canon: np.ndarray, obs3d: np.ndarray, w: np.ndarray) -> np
     import roma
     import torch
 
-    sel = list(_TORSO) + [25, 26, 13, 14, 0]  # torso plus knees, elbows, nose for a stable fit
+    sel = list(_TORSO)  # limb landmarks depend on the unknown limb pose
     x = torch.as_tensor(canon[sel], dtype=torch.float64)[None].expand(obs3d.shape[0], -1, -1)
     y = torch.as_tensor(obs3d[:, sel], dtype=torch.float64)
     ww = torch.as_tensor(w[:, sel], dtype=torch.float64) + 1e-6
@@ -281,34 +293,39 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
         w3=torch.as_tensor(w3, dtype=torch.float32, device=dev),
     )
     hand_idx = _hand_setup(obs, body_model, cfg, tg, dev)
-    hinges = [(b, torch.as_tensor(a, dtype=torch.float32, device=dev), torch.as_tensor(d, dtype=torch.float32, device=dev))
-              for b, a, d in hinge_axes(body_model, zero.cpu().numpy())]
+    f32 = lambda x: torch.as_tensor(x, dtype=torch.float32, device=dev)  # noqa: E731
+    hinges = [(b, f32(a), f32(d), m) for b, a, d, m in hinge_axes(body_model, zero.cpu().numpy())]
     shape0 = params.shape.detach().clone()
 
-    names = ["global_orient", "body_pose", "transl"] + (["shape"] if cfg.fit_shape else [])
+    pose_names = ["global_orient", "body_pose", "transl"]
     if hand_idx is not None:
         if params.hand_pose is None:
             H = len(body_model.hand_joint_names)
             params.hand_pose = torch.zeros(T, 2, H, 3, dtype=params.body_pose.dtype, device=dev)
-        names.append("hand_pose")
-    params.requires_grad_(names)
-    leaves = [getattr(params, n) for n in names]
+        pose_names.append("hand_pose")
+    params.requires_grad_(pose_names)
+    pose_leaves = [getattr(params, n) for n in pose_names]
+    shape_leaves = []
+    if cfg.fit_shape:
+        params.shape.requires_grad_(True)
+        shape_leaves = [params.shape]
+
+    def closure(acc_scale=1.0):
+        terms = _loss_terms(params, body_model, camera, tg, mp_idx, hinges, shape0, hand_idx, cfg, acc_scale)
+        sum(terms.values()).backward()
+        return {k: v.detach() for k, v in terms.items()}
 
     t1 = time.perf_counter()
-    for stage_steps, stage_lr in ((cfg.init_steps, cfg.init_lr), (cfg.steps, cfg.lr)):
-        if stage_steps <= 0:
-            continue
-        opt = torch.optim.Adam(leaves, lr=stage_lr)
-        for step in range(stage_steps):
-            for g in opt.param_groups:
-                g["lr"] = cosine_lr(step, stage_steps, stage_lr)
-            opt.zero_grad(set_to_none=True)
-            terms = _loss_terms(params, body_model, camera, tg, mp_idx, hinges, shape0, hand_idx, cfg)
-            loss = sum(terms.values())
-            loss.backward()
-            opt.step()
-            if cfg.log_every and step % cfg.log_every == 0:
-                log.info("fit step %d: %s", step, {k: round(float(v), 5) for k, v in terms.items()})
+    # Stage 1: high learning rate from the rest pose; the shape moves slower so that it does not
+    # absorb the error of a pose still far from the landmarks.
+    groups = [{"params": pose_leaves, "lr": cfg.init_lr}]
+    if shape_leaves:
+        groups.append({"params": shape_leaves, "lr": cfg.init_lr * cfg.shape_lr_scale})
+    _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale), cfg, "init", body_model, params)
+    cfg.timings["init_opt"] = time.perf_counter() - t1
+    # Stage 2 (METHOD.md): everything, small learning rate, cosine schedule.
+    groups = [{"params": pose_leaves + shape_leaves, "lr": cfg.lr}]
+    _run_adam(groups, cfg.steps, closure, cfg, "refine", body_model, params)
     cfg.timings["optimise"] = time.perf_counter() - t1
     params = params.detach()
     t2 = time.perf_counter()
@@ -316,6 +333,38 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     cfg.timings["skin"] = time.perf_counter() - t2
     cfg.timings["total"] = time.perf_counter() - t0
     return params, track
+
+
+def _run_adam(groups, steps: int, closure, cfg, label: str, body_model, params) -> None:
+    import torch
+
+    if steps <= 0:
+        return
+    opt = torch.optim.Adam(groups)
+    base = [g["lr"] for g in opt.param_groups]
+    for step in range(steps):
+        for g, lr in zip(opt.param_groups, base):
+            g["lr"] = cosine_lr(step, steps, lr)
+        opt.zero_grad(set_to_none=True)
+        terms = closure()
+        opt.step()
+        _clamp_shape(params, body_model)
+        if cfg.log_every and (step % cfg.log_every == 0 or step == steps - 1):
+            _log_terms(cfg, f"{label} {step}", terms)
+
+
+def _clamp_shape(params, body_model) -> None:
+    """Keep anny-style phenotype shapes in their [0, 1] range (other models: unchanged)."""
+    import torch
+
+    if getattr(body_model, "name", "") == "anny" and params.shape.requires_grad:
+        with torch.no_grad():
+            params.shape.clamp_(0.0, 1.0)
+
+
+def _log_terms(cfg, label, terms) -> None:
+    if cfg.log_every:
+        log.info("fit %s: %s", label, {k: round(float(v), 6) for k, v in terms.items()})
 
 
 def _hand_setup(obs, body_model, cfg, tg: _Targets, dev):
@@ -341,7 +390,8 @@ def _wmean(err, w):
     return (err * w).sum() / w.sum().clamp(min=1e-6)
 
 
-def _loss_terms(params, body_model, camera: Camera, tg: _Targets, mp_idx, hinges, shape0, hand_idx, cfg):
+def _loss_terms(params, body_model, camera: Camera, tg: _Targets, mp_idx, hinges, shape0, hand_idx, cfg,
+                acc_scale: float = 1.0):
     import torch
 
     out = body_model.forward(params, vertices=False)
@@ -354,12 +404,12 @@ def _loss_terms(params, body_model, camera: Camera, tg: _Targets, mp_idx, hinges
     terms["j3d"] = cfg.w_3d * _wmean(((lm - hip[:, None] - tg.p3) ** 2).sum(-1), tg.w3)
     if J.shape[0] >= 3:
         acc = J[2:] - 2 * J[1:-1] + J[:-2]
-        terms["acc"] = cfg.w_acc * (acc**2).sum(-1).mean()
+        terms["acc"] = acc_scale * cfg.w_acc * (acc**2).sum(-1).mean()
     terms["pose"] = cfg.w_pose * (params.body_pose**2).sum(-1).mean()
     if hinges:
         terms["limit"] = cfg.w_limit * hinge_limit_loss(
             params.body_pose, hinges, cfg.limit_margin, cfg.w_limit_abduction, cfg.w_limit_twist)
-    if cfg.fit_shape:
+    if params.shape.requires_grad:
         terms["shape"] = cfg.w_shape * ((params.shape - shape0) ** 2).sum()
     if hand_idx is not None:
         hj = torch.stack([landmark_joints(J, hand_idx[s]) for s in range(2)], 1)  # (T, 2, 21, 3)

@@ -45,6 +45,11 @@ class SelectionConfig:
     include_tracked: bool = False  # also offer the pose tracked from the previous frame (not in the paper)
     backward_filter: bool = True
     iou_max_side: int = 160  # masks are compared at this resolution (longer side, px)
+    # Not in the paper: unreliable frames where the object is (almost) hidden get the pose
+    # interpolated between the reliable frames around them (slerp + linear), instead of whatever the
+    # tracker held without seeing anything.
+    interpolate_hidden: bool = True
+    hidden_visibility: float = 0.1
 
 
 @dataclass
@@ -55,7 +60,7 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    source: np.ndarray | None = None  # (T,) str: register / reregister:N / jump / backward / forward-track / top1
+    source: np.ndarray | None = None  # (T,) str: register / reregister:N / jump / backward / forward-track / top1 / interpolated
 
 
 def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
@@ -283,6 +288,32 @@ class _Selector:
             prev = i
         self.jumps.append({"gap_start": int(start), "target": None, "chain": 0, "backward_frames": 0})
 
+    def interpolate_hidden(self):
+        """Slerp / lerp over runs of unreliable, hidden frames bounded by reliable frames on both sides."""
+        import roma
+        import torch
+
+        hidden = ~self.reliable & (self.vis < self.cfg.hidden_visibility) & self.done
+        good = np.nonzero(self.reliable)[0]
+        t = 0
+        while t < self.T:
+            if not hidden[t]:
+                t += 1
+                continue
+            end = t
+            while end + 1 < self.T and hidden[end + 1]:
+                end += 1
+            before, after = good[good < t], good[good > end]
+            if len(before) and len(after):
+                a, b = int(before[-1]), int(after[0])
+                w = (np.arange(t, end + 1) - a) / (b - a)
+                q = roma.rotmat_to_unitquat(torch.from_numpy(self.poses[[a, b], :3, :3]))
+                qs = roma.utils.unitquat_slerp(q[0:1], q[1:2], torch.from_numpy(w))[:, 0]
+                self.poses[t : end + 1, :3, :3] = roma.unitquat_to_rotmat(qs).numpy()
+                self.poses[t : end + 1, :3, 3] = (1 - w)[:, None] * self.poses[a, :3, 3] + w[:, None] * self.poses[b, :3, 3]
+                self.source[t : end + 1] = "interpolated"
+            t = end + 1
+
     def run(self) -> SelectionResult:
         t = 0
         while t < self.T:
@@ -298,6 +329,8 @@ class _Selector:
         if not self.done.all():  # nothing could ever be registered (e.g. the object is never seen)
             missing = ~self.done
             self.reliable[missing] = False
+        if self.cfg.interpolate_hidden:
+            self.interpolate_hidden()
         return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source)
 
 

@@ -32,10 +32,13 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor, active:
     closest; pulling all of them onto the surface would crush the hand) or the ``mean``.
     Returns sum over hands of active * d^2, averaged over the B frames.
     """
-    B, H, P, _ = hand_points.shape
-    d2 = torch.cdist(hand_points.reshape(B, H * P, 3), object_points).pow(2).amin(-1).reshape(B, H, P)
+    B = hand_points.shape[0]
+    t, h = (active > 0).nonzero(as_tuple=True)  # only (frame, hand) pairs in contact are evaluated
+    if len(t) == 0:
+        return hand_points.sum() * 0.0
+    d2 = torch.cdist(hand_points[t, h], object_points[t]).pow(2).amin(-1)  # (n, P)
     per_hand = d2.amin(-1) if reduce == "min" else d2.mean(-1)
-    return (active * per_hand).sum(-1).mean()
+    return (active[t, h] * per_hand).sum() / B
 
 
 def joints2d_loss(joints: torch.Tensor, fx: float, fy: float, cx: float, cy: float,
@@ -80,9 +83,12 @@ class MaskTargets:
     dt (T, S, S): distance (full-image pixels) to the nearest pixel where the object may appear
     (object mask or human mask: an object point hidden behind the person is not an error), sampled
     on the ROI grid; roi (T, 4) = (x0, y0, x1, y1) full-image pixel coordinates of the ROI corners
-    (centres of its first/last sample); pixels (T, M, 2) samples of the object-only pixels
+    (centres of its first/last sample), and ``scale`` = roi_pixels / (object size x (1 + 2
+    margin)); pixels (T, M, 2) samples of the object-only pixels
     (object mask minus human mask), the pixels a projected object must cover; pix_valid (T, M);
-    has_mask (T,) frames with an object mask.
+    has_mask (T,) frames with an object mask; scale (T,) ROI pixels per image pixel: the loss is
+    measured in pixels of a fixed-size object ROI (256 px in the reference), so that its weight does
+    not depend on the image resolution or on the object's distance.
     """
 
     dt: torch.Tensor
@@ -90,20 +96,24 @@ class MaskTargets:
     pixels: torch.Tensor
     pix_valid: torch.Tensor
     has_mask: torch.Tensor
+    scale: torch.Tensor
+    area: torch.Tensor  # (T,) object-only mask area in ROI pixels
 
     def to(self, device) -> "MaskTargets":
-        return MaskTargets(*(getattr(self, f).to(device) for f in ("dt", "roi", "pixels", "pix_valid", "has_mask")))
+        return MaskTargets(*(getattr(self, f).to(device)
+                             for f in ("dt", "roi", "pixels", "pix_valid", "has_mask", "scale", "area")))
 
 
 def build_mask_targets(object_masks, human_masks, image_size: tuple[int, int], roi_size: int = 128,
-                       n_pixels: int = 128, roi_margin: float = 0.5, seed: int = 0) -> MaskTargets:
+                       n_pixels: int = 128, roi_margin: float = 0.25, seed: int = 0,
+                       roi_pixels: float = 256.0) -> MaskTargets:
     """Distance transforms and pixel samples of the occlusion-aware object masks.
 
     object_masks: (T, H, W) bool array or a length-T sequence of (H, W) bool | None (None or an
     empty mask: no mask term on that frame); human_masks likewise or None. image_size (H, W).
-    The ROI is the mask's bounding box grown by ``roi_margin`` of its size on each side, made
-    square; the distance transform is computed at full resolution and resampled bilinearly on
-    a ``roi_size`` grid, so its values stay in full-image pixels.
+    The ROI is the bounding box of the mask (and of the person's pixels next to it) grown by
+    ``roi_margin`` of the mask's size on each side, made square; the distance transform is computed at full resolution and resampled bilinearly on
+    a ``roi_size`` grid, so its values stay in full-image pixels (``scale`` converts them).
     """
     from scipy import ndimage
 
@@ -116,6 +126,8 @@ def build_mask_targets(object_masks, human_masks, image_size: tuple[int, int], r
     pixels = np.zeros((T, n_pixels, 2), np.float32)
     pix_valid = np.zeros((T, n_pixels), np.float32)
     has_mask = np.zeros(T, bool)
+    scale = np.ones(T, np.float32)
+    area = np.zeros(T, np.float32)
     for t in range(T):  # one distance transform per frame; scipy has no batched EDT
         m = object_masks[t]
         if m is None or not np.any(m):
@@ -125,8 +137,15 @@ def build_mask_targets(object_masks, human_masks, image_size: tuple[int, int], r
         h = np.zeros_like(m) if h is None else np.asarray(h, bool)
         ys, xs = np.nonzero(m)
         size = max(xs.max() - xs.min(), ys.max() - ys.min()) + 1.0
-        half = 0.5 * size * (1.0 + 2.0 * roi_margin)
         cxm, cym = 0.5 * (xs.max() + xs.min()), 0.5 * (ys.max() + ys.min())
+        # The hidden part of the object may reach past its visible mask: the ROI also takes in the
+        # person's pixels up to one object size around the mask.
+        yy0, xx0 = int(max(cym - size, 0)), int(max(cxm - size, 0))
+        hy, hx = np.nonzero(h[yy0 : int(cym + size) + 1, xx0 : int(cxm + size) + 1])
+        ax = np.concatenate([xs, hx + xx0])
+        ay = np.concatenate([ys, hy + yy0])
+        half = 0.5 * (max(ax.max() - ax.min(), ay.max() - ay.min()) + 1.0) + roi_margin * size
+        cxm, cym = 0.5 * (ax.max() + ax.min()), 0.5 * (ay.max() + ay.min())
         x0, y0, x1, y1 = cxm - half, cym - half, cxm + half, cym + half
         d = ndimage.distance_transform_edt(~(m | h)).astype(np.float32)
         gx = np.linspace(x0, x1, roi_size)
@@ -137,14 +156,17 @@ def build_mask_targets(object_masks, human_masks, image_size: tuple[int, int], r
         outside = np.hypot(xx - xx.clip(0, W - 1), yy - yy.clip(0, H - 1))
         dt[t] = inside + outside
         roi[t] = (x0, y0, x1, y1)
+        scale[t] = roi_pixels / (size * (1.0 + 2.0 * roi_margin))
         oy, ox = np.nonzero(m & ~h)
+        area[t] = len(ox) * scale[t] ** 2
         if len(ox):
             pick = rng.choice(len(ox), size=min(n_pixels, len(ox)), replace=False)
             pixels[t, : len(pick)] = np.stack([ox[pick], oy[pick]], -1)
             pix_valid[t, : len(pick)] = 1.0
         has_mask[t] = True
     return MaskTargets(torch.from_numpy(dt), torch.from_numpy(roi), torch.from_numpy(pixels),
-                       torch.from_numpy(pix_valid), torch.from_numpy(has_mask))
+                       torch.from_numpy(pix_valid), torch.from_numpy(has_mask), torch.from_numpy(scale),
+                       torch.from_numpy(area))
 
 
 def sample_roi_map(maps: torch.Tensor, roi: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -163,19 +185,31 @@ def sample_roi_map(maps: torch.Tensor, roi: torch.Tensor, uv: torch.Tensor) -> t
 
 
 def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: torch.Tensor,
-                      pixels: torch.Tensor, pix_valid: torch.Tensor, has_mask: torch.Tensor) -> torch.Tensor:
+                      pixels: torch.Tensor, pix_valid: torch.Tensor, has_mask: torch.Tensor,
+                      scale: torch.Tensor | None = None, area: torch.Tensor | None = None,
+                      tolerance: torch.Tensor | float = 0.0) -> torch.Tensor:
     """Occlusion-aware 2D chamfer (px^2) between projected object surface points and the mask.
 
     uv (B, N, 2) projected object surface samples. Two directions, each a mean of squared pixel
     distances: projected points -> allowed region (object or human mask, distance-transform
     lookup), and object-only mask pixels -> nearest projected point (so the object cannot shrink
     away in depth or slide off part of its mask). Averaged over frames that have a mask.
+    ``scale`` (B,) multiplies the distances (image pixels -> ROI pixels); None = 1. ``area`` (B,)
+    multiplies each frame's means: the term then approximates a *sum* over the object's ROI
+    pixels (px^4), on the scale of the reference's summed silhouette error (M - I S)^2.
+    ``tolerance`` (B,) or float, image pixels: a mask pixel this close to a projected point counts
+    as covered; it removes the floor (and its bias) that the finite point spacing leaves.
     """
     w = has_mask.to(uv.dtype)
-    a = sample_roi_map(targets_dt, targets_roi, uv).pow(2).mean(-1)
-    d2 = torch.cdist(pixels, uv).pow(2).amin(-1)  # (B, M)
+    # A mask pixel is inside when its centre is: the silhouette edge lies half a pixel further out.
+    a = torch.relu(sample_roi_map(targets_dt, targets_roi, uv) - 0.5).pow(2).mean(-1)
+    tol = torch.as_tensor(tolerance, dtype=uv.dtype, device=uv.device).reshape(-1, 1)
+    d2 = torch.relu(torch.cdist(pixels, uv).amin(-1) - tol).pow(2)  # (B, M)
     b = (pix_valid * d2).sum(-1) / pix_valid.sum(-1).clamp(min=1.0)
-    return (w * (a + b)).sum() / w.sum().clamp(min=1.0)
+    per_frame = a + b if scale is None else (a + b) * scale.pow(2)
+    if area is not None:
+        per_frame = per_frame * area
+    return (w * per_frame).sum() / w.sum().clamp(min=1.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -243,13 +277,16 @@ def skeleton_segments(rest_joints: np.ndarray, parents, exclude=()) -> tuple[np.
 
 def fit_capsules(rest_vertices: np.ndarray, rest_joints: np.ndarray, start: np.ndarray, end: np.ndarray,
                  vertex_mask: np.ndarray | None = None, min_radius: float = 0.004,
-                 radius_scale: float = 1.0) -> CapsuleProxy:
+                 radius_scale: float = 1.0, inscribe_quantile: float | None = None) -> CapsuleProxy:
     """Fit per-segment start/end radii to the rest mesh by least squares.
 
     rest_vertices (V, 3), rest_joints (J, 3), segments start/end (K,). Each vertex (where
     ``vertex_mask``, default all) is assigned to its nearest segment; on each segment the vertex
-    distances d are fitted as r0 (1 - s) + r1 s in the projection parameter s. ``radius_scale``
-    grows (> 1) or shrinks the fitted radii. Returns the proxy with its RMS SDF at the vertices.
+    distances d are fitted as r0 (1 - s) + r1 s in the projection parameter s. With
+    ``inscribe_quantile`` q the fit is lowered until only a fraction q of the segment's vertices
+    lies inside the capsule (an inner approximation that never claims free space near the body,
+    e.g. q = 0.05). ``radius_scale`` grows (> 1) or shrinks the radii. Returns the proxy with its
+    RMS SDF at the vertices.
     """
     v = torch.as_tensor(rest_vertices, dtype=torch.float64)
     if vertex_mask is not None:
@@ -281,6 +318,9 @@ def fit_capsules(rest_vertices: np.ndarray, rest_joints: np.ndarray, start: np.n
         else:
             sol, *_ = np.linalg.lstsq(A, d, rcond=None)
             r0[k], r1[k] = sol
+        if inscribe_quantile is not None:
+            shift = np.quantile(d - (r0[k] * (1.0 - s) + r1[k] * s), inscribe_quantile)
+            r0[k], r1[k] = r0[k] + shift, r1[k] + shift
     r0 = np.maximum(r0 * radius_scale, min_radius)
     r1 = np.maximum(r1 * radius_scale, min_radius)
     proxy = CapsuleProxy(np.asarray(start), np.asarray(end), r0, r1)
@@ -297,9 +337,11 @@ class PenetrationPairs:
     set is recomputed (without gradients) every few steps and the loss evaluated on it.
     """
 
-    def __init__(self, proxy: CapsuleProxy, margin: float = 0.05, chunk: int = 2_000_000):
+    def __init__(self, proxy: CapsuleProxy, margin: float = 0.05, chunk: int = 2_000_000,
+                 clearance: float = 0.0):
         self.proxy = proxy
-        self.margin = margin
+        self.margin = margin + clearance
+        self.clearance = clearance
         self.chunk = chunk
         self.t = self.n = self.k = None
 
@@ -333,8 +375,9 @@ class PenetrationPairs:
         return int(len(self.t))
 
     def loss(self, points: torch.Tensor, joints: torch.Tensor, frame0: int) -> torch.Tensor:
-        """Penetration (m^2): per frame the sum over object points of ReLU(-sdf)^2, where sdf is
-        the min over candidate capsules; averaged over the window.
+        """Penetration (m^2): per frame the sum over object points of ReLU(clearance - sdf)^2,
+        where sdf is the min over candidate capsules; averaged over the window. A small clearance
+        makes up for the proxy's shortfall between its spheres.
 
         points (B, N, 3), joints (B, J, 3) of window frames frame0 .. frame0 + B - 1.
         """
@@ -355,5 +398,5 @@ class PenetrationPairs:
         # Where capsules overlap (at joints) a point is only as deep as in its shallowest capsule.
         per_point = torch.full((B * N,), float("inf"), device=dev, dtype=dt)
         per_point = per_point.scatter_reduce(0, flat, sdf, "amin", include_self=False)
-        depth = torch.relu(-per_point[torch.isfinite(per_point)])
+        depth = torch.relu(self.clearance - per_point[torch.isfinite(per_point)])
         return depth.pow(2).sum() / B

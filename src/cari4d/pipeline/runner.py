@@ -89,12 +89,21 @@ class ProgressDisplay:
     def stage(self, name: str) -> Callable[[int, int], None]:
         if self._progress is None:
             return lambda done, total: None
-        task = self._progress.add_task(name, total=None)
+        self.finish()
+        task = self._task = self._progress.add_task(name, total=None)
 
         def update(done: int, total: int) -> None:
             self._progress.update(task, completed=done, total=total)
 
         return update
+
+    def finish(self) -> None:
+        """Mark the current stage's bar complete (stages that report no progress included)."""
+        task = getattr(self, "_task", None)
+        if self._progress is not None and task is not None:
+            total = self._progress.tasks[task].total or 1
+            self._progress.update(task, total=total, completed=total)
+            self._task = None
 
     def note(self, name: str, message: str) -> None:
         if self._progress is not None:
@@ -132,13 +141,16 @@ def run_sequence(
             record = records[name] = {"cached": False}
             value = None if name in forced else cache.load(name, keys[name])
             if value is not None:
+                record.update({f"computed_{k}": v for k, v in cache.load_record(name).items() if k != "cached"})
                 record["cached"] = True
                 display.note(name, "cached")
             else:
                 ctx.progress = display.stage(name)
                 with measure(record):
                     value = getattr(stages, name)(ctx)
+                display.finish()
                 cache.save(name, keys[name], value)
+                cache.save_record(name, record)
             ctx.outputs[name] = value
         track = stages.assemble_result(ctx)
         save_result(out / "result.npz", track)
@@ -149,6 +161,7 @@ def run_sequence(
             ctx.progress = display.stage("outputs")
             with measure(records.setdefault("outputs", {})):
                 stages.write_outputs(ctx, track, run_info, metrics)
+            display.finish()
             run_info["stages"]["outputs"] = records["outputs"]
             atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
     return track

@@ -39,6 +39,7 @@ class ScaleSearchConfig:
     max_obs_points: int = 10000
     visible_only: bool = True
     min_iou: float = 1e-3
+    size_gate: float = 3.0  # skip scales whose projected diagonal is off the mask's by more than this factor (0: never)
     depth_radius: int = 2
     depth_sigma: float = 0.02
     erode_px_at_1m: float = 2.0
@@ -52,7 +53,8 @@ class ScaleResult:
     curve: list[tuple[float, float]] = field(default_factory=list)  # (scale, score), every evaluated scale, sorted
 
 
-def _observed_points(frame0: Frame, camera: Camera, cfg: ScaleSearchConfig) -> np.ndarray:
+def _observed_points(frame0: Frame, camera: Camera, cfg: ScaleSearchConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) filtered masked depth points (subsampled) and the (H, W) bool image of valid pixels."""
     mask = np.asarray(frame0.object_mask, bool)
     if frame0.human_mask is not None:
         mask &= ~np.asarray(frame0.human_mask, bool)
@@ -61,12 +63,16 @@ def _observed_points(frame0: Frame, camera: Camera, cfg: ScaleSearchConfig) -> n
     pts = camera.backproject(d)[d > 0].astype(np.float64)
     if len(pts) > cfg.max_obs_points:
         pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_obs_points, replace=False)]
-    return pts
+    return pts, d > 0
 
 
 def score_scale(frame0: Frame, camera: Camera, mesh, scale: float, generator, obs_points: np.ndarray,
-                cfg: ScaleSearchConfig) -> tuple[float, np.ndarray]:
-    """(score, pose) of one candidate scale; score is inf when registration fails."""
+                cfg: ScaleSearchConfig, obs_valid: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """(score, pose) of one candidate scale; score is inf when registration fails.
+
+    With ``visible_only`` the mesh points are the rendered surface where the observed (eroded)
+    depth is valid too: the erosion would otherwise penalise the correct scale's silhouette ring
+    (pixels the mesh covers beyond the mask are penalised by the IoU instead)."""
     from cari4d.geometry.chamfer import chamfer
     from cari4d.geometry.render import render_object_poses
     from cari4d.geometry.sampling import sample_surface
@@ -84,7 +90,8 @@ def score_scale(frame0: Frame, camera: Camera, mesh, scale: float, generator, ob
     r = rend & free
     iou = (r & om).sum() / max((r | om).sum(), 1)
     if cfg.visible_only:
-        pts = out.xyz[0][rend].astype(np.float64)
+        sel = rend if obs_valid is None else rend & obs_valid
+        pts = out.xyz[0][sel].astype(np.float64)
         if len(pts) > cfg.mesh_samples:
             pts = pts[np.random.default_rng(1).choice(len(pts), cfg.mesh_samples, replace=False)]
     else:
@@ -107,16 +114,30 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
     cfg = cfg or ScaleSearchConfig()
     if frame0.depth is None or frame0.object_mask is None:
         raise InputError("Scale search needs depth and an object mask in frame 0.")
-    obs_points = _observed_points(frame0, camera, cfg)
+    obs_points, obs_valid = _observed_points(frame0, camera, cfg)
     if len(obs_points) < 10:
         raise InputError("Scale search found too few object pixels with valid depth in frame 0.")
     evaluated: dict[float, tuple[float, np.ndarray]] = {}
+    # Projected size of the mesh at the observed depth vs the mask's: far-off scales skip registration.
+    ys, xs = np.nonzero(obs_valid)
+    mask_diag = float(np.hypot(np.ptp(xs) + 1, np.ptp(ys) + 1))
+    z_med = float(np.median(obs_points[:, 2]))
+    unit_diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
+
+    def plausible(s: float) -> bool:
+        if cfg.size_gate <= 0:
+            return True
+        px = camera.fx * s * unit_diag / z_med
+        return mask_diag / cfg.size_gate <= px <= mask_diag * cfg.size_gate
 
     def run(scales):
         for s in scales:
             s = float(round(s, 6))
             if s > 0 and s not in evaluated:
-                evaluated[s] = score_scale(frame0, camera, mesh, s, generator, obs_points, cfg)
+                if plausible(s):
+                    evaluated[s] = score_scale(frame0, camera, mesh, s, generator, obs_points, cfg, obs_valid)
+                else:
+                    evaluated[s] = (float("inf"), np.eye(4))
 
     def best(n):
         return sorted(evaluated, key=lambda s: evaluated[s][0])[:n]
@@ -130,5 +151,5 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
         run(np.linspace(c - width, c + width, cfg.extra_n))
         width /= 2.0
     s_best = best(1)[0]
-    curve = sorted((s, sc) for s, (sc, _) in evaluated.items())
+    curve = sorted((s, sc) for s, (sc, _) in evaluated.items() if np.isfinite(sc))
     return ScaleResult(s_best, evaluated[s_best][1], curve)

@@ -1,0 +1,119 @@
+"""Speed of the contact-aware joint optimisation (issue 9): 300 frames, 3 000 steps.
+
+A synthetic scene: the anny body waving its right arm, a 20 cm box held in the right hand
+(contact on), 2D keypoints from the projected joints with 2 px noise, object masks from the
+projected box silhouette at 640x480, object poses with 1 cm / 3 deg jitter. Prints and writes a
+JSON with seconds in total and per term (forward of each term; the backward pass and the Adam
+step are one shared entry), per-step milliseconds and, for a reduced ``--steps`` run, the
+extrapolation to 3 000 steps (the penetration phase scales with the step count, so the
+extrapolation keeps the phase mix).
+
+    PYTHONPATH=src python benchmarks/bench_joint_opt.py --steps 3000 --device cpu --out bench.json
+    PYTHONPATH=src python benchmarks/bench_joint_opt.py --device cuda   # no code change needed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from dataclasses import replace
+
+import numpy as np
+
+
+def make_scene(bm, T: int, device: str, seed: int = 0):
+    import torch
+    import trimesh
+    from scipy.spatial import Delaunay
+
+    from cari4d.pipeline.joint_optimization import Keypoints2D
+    from cari4d.types import Camera, ObjectTrack
+
+    rng = np.random.default_rng(seed)
+    cam = Camera.from_fov(640, 480, 60.0)
+    p = bm.zero_params(T)
+    t = np.arange(T) / 30.0
+    pose = np.zeros((T, len(bm.pose_joint_names), 3))
+    ua = bm.pose_joint_names.index("upperarm01.R")
+    la = bm.pose_joint_names.index("lowerarm01.R")
+    pose[:, ua, 2] = -0.8 + 0.3 * np.sin(2 * np.pi * 0.5 * t)  # lift the right arm and wave it
+    pose[:, la, 0] = -0.6 + 0.2 * np.sin(2 * np.pi * 0.7 * t)
+    p = replace(p, body_pose=torch.tensor(pose, dtype=torch.float32, device=device),
+                transl=torch.tensor([[0.0, 0.0, 2.5]], device=device).repeat(T, 1))
+    with torch.no_grad():
+        J = bm.forward(p, vertices=False).joints.cpu().numpy()
+    palm = J[:, bm.palm_index("right")]
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    V = np.asarray(box.vertices)
+    true = np.tile(np.eye(4), (T, 1, 1))
+    true[:, :3, 3] = palm + [-0.1, 0.0, 0.0]
+    masks = np.zeros((T, cam.height, cam.width), bool)
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    grid = np.stack([u.ravel(), v.ravel()], -1)
+    for i in range(T):
+        uv = cam.project(V + true[i, :3, 3])
+        masks[i] = (Delaunay(uv).find_simplex(grid) >= 0).reshape(cam.size)
+    init = true.copy()
+    init[:, :3, 3] += rng.normal(0, 0.01, (T, 3))
+    import roma
+
+    jit = roma.rotvec_to_rotmat(torch.tensor(rng.normal(0, np.deg2rad(3) / np.sqrt(3), (T, 3)))).numpy()
+    init[:, :3, :3] = jit @ init[:, :3, :3]
+    obj = ObjectTrack(V, np.asarray(box.faces), init)
+    kp_idx = np.asarray(bm.mediapipe_pose_indices())
+    kp_idx = kp_idx[kp_idx >= 0]
+    uv = cam.project(J[:, kp_idx]) + rng.normal(0, 2.0, (T, len(kp_idx), 2))
+    obs = Keypoints2D(uv.astype(np.float32), np.full(uv.shape[:2], 0.9, np.float32), kp_idx)
+    contacts = np.tile([0.0, 1.0], (T, 1))
+    return p, obj, contacts, cam, obs, masks
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads during the loop (0 = torch's)")
+    ap.add_argument("--out", default="benchmarks/bench_joint_opt.json")
+    args = ap.parse_args()
+
+    import torch
+
+    from cari4d.body.base import load_body_model
+    from cari4d.pipeline.joint_optimization import JointOptConfig, optimize_joint
+
+    t0 = time.perf_counter()
+    bm = load_body_model("anny", device=args.device)
+    p, obj, contacts, cam, obs, masks = make_scene(bm, args.frames, args.device)
+    t_scene = time.perf_counter() - t0
+    cfg = JointOptConfig(n_steps=args.steps, early_stop=False, profile=True, device=args.device,
+                         cpu_threads=args.threads or None)
+    t1 = time.perf_counter()
+    res = optimize_joint(p, bm, obj, contacts, cam, obs2d=obs, object_masks=masks, cfg=cfg)
+    total = time.perf_counter() - t1
+    tm = res.timings
+    fixed = tm.get("setup", 0.0) + tm.get("outputs", 0.0)
+    per_step = tm["loop"] / res.steps_run
+    out = {
+        "frames": args.frames, "steps": res.steps_run, "device": args.device,
+        "torch_threads": args.threads, "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+        "seconds_total": total, "seconds_setup": tm.get("setup", 0.0), "seconds_outputs": tm.get("outputs", 0.0),
+        "seconds_loop": tm["loop"], "ms_per_step": 1000.0 * per_step,
+        "seconds_per_term": {k: v for k, v in tm.items() if k not in ("setup", "loop", "outputs")},
+        "seconds_scene_build": t_scene,
+        "extrapolated_seconds_3000_steps": fixed + per_step * 3000,
+        "extrapolated": res.steps_run != 3000,
+        "target_seconds": 180.0,
+        "proxy_segments": res.capsules.num_segments if res.capsules is not None else 0,
+        "final_loss": {k: v[-1] for k, v in res.loss_log.items() if k not in ("step", "lr")},
+        "first_loss": {k: v[0] for k, v in res.loss_log.items() if k not in ("step", "lr")},
+    }
+    print(json.dumps(out, indent=2))
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""Object track benchmark: per-frame tracking time at 640x480 and pose errors of three strategies.
+
+    PYTHONPATH=src python benchmarks/bench_object_track.py [--out benchmarks/results/object_track.json]
+        [--frames 40] [--families box,chair] [--views 40] [--width 640 --height 480]
+
+Scenes are rendered here (the synth package's full human sequences need the body model and take
+minutes each): a procedural object from ``cari4d.synth.objects.make_object`` turns and drifts in front
+of the camera while a person-sized occluder (a 0.7 x 1.0 m slab 0.5 m in front of it) sweeps across,
+hiding it completely for a stretch of frames. Masks are exact; depth has noise (3 mm + 0.5 % of z).
+
+Strategies, all with the same builtin generator: (a) top-1 RGB-D registration per frame, (b) plain
+tracking from frame 0's top-1, (c) hypothesis selection (pooled RGB-D + RGB-only, jumps, backward
+tracking). Errors: rotation (deg), translation (cm) and CD-o (cm; chamfer of the posed mesh against the
+true posed mesh, symmetric-object safe), each as mean and median over frames, plus the rate of frames
+within 10 deg / 5 cm. Registration results are cached so (a) and (c) share them, as a pipeline would.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from cari4d.geometry.chamfer import chamfer  # noqa: E402
+from cari4d.geometry.render import MeshInstance, render  # noqa: E402
+from cari4d.geometry.rotations import geodesic_angle  # noqa: E402
+from cari4d.geometry.sampling import sample_surface  # noqa: E402
+from cari4d.perception.object_pose import (  # noqa: E402
+    BuiltinPoseConfig,
+    BuiltinPoseGenerator,
+    PoseObservation,
+    rotvec_to_matrix,
+)
+from cari4d.pipeline.hypothesis_selection import SelectionConfig, select_object_track  # noqa: E402
+from cari4d.types import Camera, Frame  # noqa: E402
+
+
+class CachedGenerator:
+    """Memoises register() per (frame, mode, seed) and times track()."""
+
+    def __init__(self, gen):
+        self.gen, self.name = gen, gen.name
+        self.cache: dict = {}
+        self.track_times: list[float] = []
+        self.register_times: list[float] = []
+
+    def register(self, obs, mesh, seed=0):
+        key = (id(obs.rgb), obs.mode, seed)
+        if key not in self.cache:
+            t0 = time.perf_counter()
+            self.cache[key] = self.gen.register(obs, mesh, seed)
+            self.register_times.append(time.perf_counter() - t0)
+        return self.cache[key]
+
+    def track(self, obs, mesh, previous):
+        t0 = time.perf_counter()
+        out = self.gen.track(obs, mesh, previous)
+        self.track_times.append(time.perf_counter() - t0)
+        return out
+
+
+def make_scene(family: str, seed: int, T: int, cam: Camera, rng):
+    from cari4d.synth.objects import make_object
+
+    obj = make_object(family, seed)
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    R0 = rotvec_to_matrix(rng.standard_normal(3))
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    for t in range(T):
+        poses[t, :3, :3] = rotvec_to_matrix(axis * np.radians(1.5 * t)) @ R0
+        poses[t, :3, 3] = [-0.15 + 0.3 * t / T, 0.05 * np.sin(t / 7.0), 1.6]
+    slab_v = np.array([[x, y, z] for x in (-0.35, 0.35) for y in (-0.5, 0.5) for z in (-0.05, 0.05)])
+    import trimesh
+
+    slab = trimesh.convex.convex_hull(slab_v)
+    frames, humans = [], []
+    for t in range(T):
+        # The occluder sweeps left to right along the line of sight; in front of the object mid-clip.
+        off = -1.2 + 2.4 * t / T  # lateral offset in the object's depth plane, metres
+        occ_v = np.asarray(slab.vertices) + [(poses[t, 0, 3] + off) * 1.1 / 1.6, poses[t, 1, 3] * 1.1 / 1.6, 1.1]
+        ov = obj.vertices @ poses[t, :3, :3].T + poses[t, :3, 3]
+        out = render(cam, [MeshInstance(ov, obj.faces, obj.vertex_colors),
+                           MeshInstance(occ_v, np.asarray(slab.faces), np.full((8, 3), 120, np.uint8))])
+        inst = out.instance[0]
+        depth = out.depth[0].astype(np.float64)
+        depth = np.where(depth > 0, depth + rng.normal(0, 1, depth.shape) * (0.003 + 0.005 * depth), 0)
+        frames.append(Frame(t, out.rgb[0], depth.astype(np.float32), inst == 0, inst == 1))
+        humans.append(inst == 1)
+    return obj, poses, frames
+
+
+def errors(obj, pred, gt, samples):
+    rot = np.degrees(geodesic_angle(pred[:, :3, :3], gt[:, :3, :3]))
+    tr = np.linalg.norm(pred[:, :3, 3] - gt[:, :3, 3], axis=-1) * 100
+    cd = np.array([sum(chamfer(samples @ p[:3, :3].T + p[:3, 3], samples @ g[:3, :3].T + g[:3, 3])) * 100
+                   for p, g in zip(pred, gt)])
+
+    def stats(x):
+        return {"mean": float(x.mean()), "median": float(np.median(x))}
+
+    return {"rot_deg": stats(rot), "trans_cm": stats(tr), "cd_o_cm": stats(cd),
+            "ok_10deg_5cm": float(np.mean((rot < 10) & (tr < 5))), "per_frame_rot_deg": rot.round(2).tolist()}
+
+
+def run(args) -> dict:
+    cam = Camera.from_fov(args.width, args.height, 60)
+    gcfg = BuiltinPoseConfig(n_views=args.views)
+    results = []
+    for i, fam in enumerate(args.families.split(",")):
+        rng = np.random.default_rng(100 + i)
+        obj, gt, frames = make_scene(fam, 7 + i, args.frames, cam, rng)
+        samples, _, _ = sample_surface(obj.vertices, obj.faces, 2000, seed=0)
+        vis_frac = np.array([f.object_mask.sum() for f in frames]) / max(1, max(f.object_mask.sum() for f in frames))
+        gen = CachedGenerator(BuiltinPoseGenerator(gcfg))
+        t0 = time.perf_counter()
+        sel = select_object_track(frames, cam, obj, gen, SelectionConfig())
+        t_sel = time.perf_counter() - t0
+        top1 = np.stack([gen.register(PoseObservation.from_frame(f, cam), obj).poses[0]
+                         if f.object_mask.sum() >= gcfg.min_mask_px else np.eye(4) for f in frames])
+        # Frames where registration is impossible (fully hidden) hold the previous top-1.
+        for t in range(1, len(frames)):
+            if frames[t].object_mask.sum() < gcfg.min_mask_px:
+                top1[t] = top1[t - 1]
+        tracker = CachedGenerator(BuiltinPoseGenerator(gcfg))
+        track = np.tile(np.eye(4), (len(frames), 1, 1))
+        track[0] = top1[0]
+        for t in range(1, len(frames)):
+            track[t] = tracker.track(PoseObservation.from_frame(frames[t], cam), obj, track[t - 1]).poses[0]
+        tt = np.array(tracker.track_times)
+        results.append({
+            "family": fam, "frames": len(frames), "faces": int(len(obj.faces)), "symmetry": obj.symmetry,
+            "fully_hidden_frames": int((vis_frac == 0).sum()),
+            "visible_fraction": vis_frac.round(3).tolist(),
+            "top1": errors(obj, top1, gt, samples),
+            "tracking": errors(obj, track, gt, samples),
+            "selection": errors(obj, sel.poses, gt, samples),
+            "selection_jumps": sel.jumps,
+            "selection_reliable_fraction": float(sel.reliable.mean()),
+            "selection_seconds": t_sel,
+            "register_seconds_median": float(np.median(gen.register_times)),
+            "track_seconds_per_frame": {"median": float(np.median(tt)), "p90": float(np.percentile(tt, 90)),
+                                        "max": float(tt.max())},
+        })
+        print(fam, {k: results[-1][k]["rot_deg"]["median"] for k in ("top1", "tracking", "selection")},
+              "track s/frame", results[-1]["track_seconds_per_frame"]["median"], flush=True)
+    return {"benchmark": "object_track", "image": [args.width, args.height], "views": args.views,
+            "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
+            "results": results}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="benchmarks/results/object_track.json")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--families", default="box,chair")
+    p.add_argument("--views", type=int, default=40)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    args = p.parse_args()
+    res = run(args)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    print("wrote", args.out)
+
+
+if __name__ == "__main__":
+    main()

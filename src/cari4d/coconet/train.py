@@ -1,0 +1,215 @@
+"""CoCoNet training on synthetic sequences: `cari4d train`.
+
+Resumable: ``OUT/checkpoint.pt`` holds model, optimiser, step and the loss curve and is rewritten
+atomically every ``save_every`` steps; rerunning the command continues from it. Samples built
+from the sequences are cached in ``OUT/samples.npz``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cari4d.coconet.data import DataConfig
+from cari4d.coconet.model import CoCoNetConfig
+from cari4d.pipeline.cache import atomic_write_bytes
+
+
+@dataclass
+class LossWeights:
+    """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1."""
+
+    obj_rot6d: float = 0.8
+    obj_transl: float = 1.0
+    body_rot6d: float = 2.0
+    body_transl: float = 1.0
+    shape: float = 0.1
+    contacts: float = 0.1
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    batch: int = 4  # windows per step
+    lr: float = 3e-4  # reference 1e-4 with batch 16 on 8 GPUs; a smaller batch from scratch wants more
+    weight_decay: float = 1e-4
+    warmup: int = 100  # reference 200
+    save_every: int = 100
+    seed: int = 0
+    val_fraction: float = 0.1
+    weights: LossWeights = field(default_factory=LossWeights)
+    model: CoCoNetConfig = field(default_factory=CoCoNetConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+TARGETS = ("obj_rot6d", "obj_transl", "body_rot6d", "body_transl", "contacts")
+
+
+def losses(pred: dict, batch: dict, w: LossWeights) -> dict:
+    """Weighted loss terms: L1 on the pose deltas (targets already symmetry-resolved), BCE on contacts."""
+    import torch.nn.functional as F
+
+    terms = {k: getattr(w, k) * (pred[k] - batch[k]).abs().mean() for k in TARGETS if k != "contacts"}
+    terms["contacts"] = w.contacts * F.binary_cross_entropy_with_logits(pred["contact_logits"], batch["contacts"])
+    return terms
+
+
+def load_samples(paths: list[Path]) -> dict[str, np.ndarray]:
+    parts = [dict(np.load(p)) for p in paths]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def build_dataset(seq_dirs: list[Path], out: Path, cfg: DataConfig, body_model, console) -> dict[str, np.ndarray]:
+    """Samples of every sequence, each cached as OUT/samples/<name>.npz."""
+    from cari4d.coconet.data import build_samples
+
+    files = []
+    for seq in seq_dirs:
+        f = out / "samples" / f"{seq.name}.npz"
+        if not f.is_file():
+            t0 = time.perf_counter()
+            s = build_samples(seq, body_model, cfg)
+            buf = io.BytesIO()
+            np.savez(buf, **s)
+            atomic_write_bytes(f, buf.getvalue())
+            console.print(f"samples from {seq.name}: {len(s['observed'])} windows in {time.perf_counter() - t0:.0f} s")
+        files.append(f)
+    return load_samples(files)
+
+
+def _batch(data, idx, torch):
+    return {k: torch.from_numpy(data[k][idx].astype(np.float32)) for k in ("observed", "rendered", *TARGETS)}
+
+
+def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None, resume: bool = True) -> dict:
+    """Train on prepared samples; returns the curve ({"step", "train", "val", "terms"})."""
+    import torch
+
+    from cari4d.coconet.model import CoCoNet
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    N = len(data["observed"])
+    order = rng.permutation(N)
+    n_val = max(1, int(round(N * cfg.val_fraction))) if N > 1 else 0
+    val_idx, train_idx = order[:n_val], order[n_val:]
+    mcfg = CoCoNetConfig(**{**asdict(cfg.model), "num_body_joints": int(data["body_rot6d"].shape[2]),
+                            "crop": int(data["observed"].shape[-1])})
+    model = CoCoNet(mcfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ckpt_path = out / "checkpoint.pt"
+    curve = {"step": [], "train": [], "val": [], "val_step": [], "terms": {}}
+    step = 0
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, curve = ckpt["step"], ckpt["curve"]
+        if console:
+            console.print(f"resuming from step {step}")
+
+    def lr_at(s):
+        if s < cfg.warmup:
+            return cfg.lr * (s + 1) / cfg.warmup
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (s - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
+
+    def save():
+        buf = io.BytesIO()
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "curve": curve,
+                    "config": mcfg.to_dict(), "train_config": asdict(cfg)}, buf)
+        atomic_write_bytes(ckpt_path, buf.getvalue())
+
+    def validate() -> float:
+        model.eval()
+        with torch.no_grad():
+            tot = 0.0
+            for i in range(0, len(val_idx), cfg.batch):
+                b = _batch(data, val_idx[i:i + cfg.batch], torch)
+                tot += float(sum(losses(model(b["observed"], b["rendered"]), b, cfg.weights).values())) * len(b["observed"])
+        model.train()
+        return tot / max(1, len(val_idx))
+
+    from rich.progress import Progress
+
+    model.train()
+    with Progress(transient=True) as prog:
+        task = prog.add_task("training", total=cfg.steps, completed=step)
+        while step < cfg.steps:
+            b = _batch(data, rng.choice(train_idx, size=min(cfg.batch, len(train_idx)), replace=False), torch)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            terms = losses(model(b["observed"], b["rendered"]), b, cfg.weights)
+            loss = sum(terms.values())
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            step += 1
+            curve["step"].append(step)
+            curve["train"].append(float(loss))
+            for k, v in terms.items():
+                curve["terms"].setdefault(k, []).append(float(v))
+            if step % cfg.save_every == 0 or step == cfg.steps:
+                if n_val:
+                    curve["val"].append(validate())
+                    curve["val_step"].append(step)
+                save()
+            prog.update(task, completed=step)
+    atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
+    return curve
+
+
+def export_checkpoint(ckpt_path: Path, dest: Path) -> Path:
+    """A small inference checkpoint (model weights as float16 + config) for shipping in the package."""
+    import torch
+
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    small = {"model": {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()},
+             "config": ckpt["config"], "step": ckpt["step"], "train_config": ckpt.get("train_config")}
+    buf = io.BytesIO()
+    torch.save(small, buf)
+    atomic_write_bytes(dest, buf.getvalue())
+    return dest
+
+
+def default_training_sequences(root: Path, count: int = 8, frames: int = 64, first_seed: int = 100,
+                               console=None) -> list[Path]:
+    """Synthetic training sequences with seeds disjoint from synth-bench (generated when missing)."""
+    from cari4d.synth import generate_sequence
+
+    seqs = []
+    for i in range(count):
+        seq = root / f"train_{first_seed + i:04d}"
+        if not (seq / "gt" / "gt.npz").is_file():
+            if console:
+                console.print(f"generating training sequence {seq.name}")
+            generate_sequence(seq, frames=frames, seed=first_seed + i, width=320, height=240)
+        seqs.append(seq)
+    return seqs
+
+
+def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True) -> None:
+    from rich.console import Console
+
+    from cari4d.body import load_body_model
+
+    console = Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = TrainConfig(steps=steps)
+    if data is None:
+        seqs = default_training_sequences(out / "sequences", console=console)
+    else:
+        seqs = sorted(p for p in Path(data).iterdir() if (p / "gt" / "gt.npz").is_file())
+    samples = build_dataset(seqs, out, cfg.data, load_body_model("anny"), console)
+    console.print(f"{len(samples['observed'])} windows of {cfg.data.window} frames; training {steps} steps")
+    curve = train(samples, out, cfg, console, resume=resume)
+    export_checkpoint(out / "checkpoint.pt", out / "coconet.pt")
+    console.print(f"final train loss {curve['train'][-1]:.4f}; val {curve['val'][-1] if curve['val'] else float('nan'):.4f}; "
+                  f"inference checkpoint {out / 'coconet.pt'} (copy to src/cari4d/data/coconet.pt to ship it)")

@@ -1,0 +1,117 @@
+"""Typed run configuration: one dataclass per stage (defined next to the stage), composed here.
+
+A JSON file (``cari4d run --config cfg.json``) or a manifest line overrides any field by nesting:
+``{"joint_opt": {"steps": 500}, "selection": {"iou_threshold": 0.4}}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cari4d.coconet.refine import RefineConfig
+from cari4d.errors import InputError
+from cari4d.eval.metrics import EvalConfig
+from cari4d.perception.depth import DepthConfig
+from cari4d.perception.human_pose import MediapipeConfig
+from cari4d.perception.object_pose import BuiltinPoseConfig
+from cari4d.perception.object_shape import ObjectShapeConfig
+from cari4d.pipeline.contacts import ContactConfig
+from cari4d.pipeline.human_alignment import AlignmentConfig
+from cari4d.pipeline.human_fit import HumanFitConfig
+from cari4d.pipeline.hypothesis_selection import SelectionConfig
+from cari4d.pipeline.joint_optimization import JointOptConfig
+from cari4d.pipeline.scale_search import ScaleSearchConfig
+
+
+@dataclass
+class RunConfig:
+    device: str = "cpu"
+    body_model: str = "anny"  # "anny" | "smplh"
+    human_backend: str = "mediapipe"  # "mediapipe" | "nlf"
+    pose_backend: str = "builtin"  # "builtin" | "foundationpose"
+    object_template: str | None = None  # path; default: SEQ/object_mesh.* when present, else rgbd
+    overlay_stride: int = 1  # every n-th frame in overlay.mp4 and recording.rrd
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    human: MediapipeConfig = field(default_factory=MediapipeConfig)
+    object_shape: ObjectShapeConfig = field(default_factory=ObjectShapeConfig)
+    scale: ScaleSearchConfig = field(default_factory=ScaleSearchConfig)
+    pose: BuiltinPoseConfig = field(default_factory=BuiltinPoseConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    human_fit: HumanFitConfig = field(default_factory=HumanFitConfig)
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    contacts: ContactConfig = field(default_factory=ContactConfig)
+    joint_opt: JointOptConfig = field(default_factory=JointOptConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def stage_config(self, stage: str) -> dict:
+        """The settings that determine a stage's output (its cache key)."""
+        common = {"device": self.device, "body_model": self.body_model}
+        parts = {
+            "human_observe": {"backend": self.human_backend, "cfg": self.human},
+            "object_shape": {"template": self.object_template, "cfg": self.object_shape},
+            "scale": {"cfg": self.scale, "pose": self.pose, "depth": self.depth},
+            "object_track": {"backend": self.pose_backend, "pose": self.pose, "cfg": self.selection,
+                             "depth": self.depth},
+            "human_fit": {"cfg": self.human_fit},
+            "human_align": {"cfg": self.alignment, "depth": self.depth},
+            "refine": {"cfg": self.refine},
+            "contacts": {"cfg": self.contacts},
+            "joint_opt": {"cfg": self.joint_opt},
+        }
+        return {**common, **parts[stage]}
+
+    def backends(self) -> dict[str, str]:
+        return {"body_model": self.body_model, "human": self.human_backend, "object_pose": self.pose_backend,
+                "depth": self.depth.backend, "object_shape": self.object_shape.backend,
+                "refine": "coconet" if self.refine.enabled else "off", "device": self.device}
+
+
+def config_as_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def apply_overrides(obj: Any, overrides: dict, where: str = "config") -> Any:
+    """A copy of dataclass `obj` with nested `overrides` applied; unknown names are an InputError."""
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise InputError(f"{where}: unknown setting {key!r}; known: {', '.join(sorted(names))}.")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = apply_overrides(current, value, f"{where}.{key}")
+        else:
+            changes[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
+    return dataclasses.replace(obj, **changes)
+
+
+def fast_overrides() -> dict:
+    """Fewer optimisation steps: for quick looks, the demo and tests."""
+    return {
+        "human_fit": {"steps": 200},
+        "joint_opt": {"n_steps": 300},
+    }
+
+
+def load_config(path: str | Path | None = None, device: str = "cpu", fast: bool = False,
+                overrides: dict | None = None) -> RunConfig:
+    cfg = RunConfig(device=device)
+    if fast:
+        cfg = apply_overrides(cfg, fast_overrides(), "fast")
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"Config file {p} does not exist; give a JSON file of overrides.")
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"Config file {p} is not valid JSON ({exc.msg} at line {exc.lineno}).") from None
+        cfg = apply_overrides(cfg, data, str(p))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides, "overrides")
+    return cfg

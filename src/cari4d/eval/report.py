@@ -1,0 +1,114 @@
+"""`cari4d eval`: evaluate a result file against a ground-truth file, print a table, write JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from cari4d.errors import InputError
+from cari4d.eval.metrics import UNITS, EvalConfig, evaluate
+
+# Display order and names of the metrics in tables (paper names first).
+DISPLAY: dict[str, str] = {
+    "cd_h": "CD-h", "cd_o": "CD-o", "cd_c": "CD-c",
+    "acc_h": "Acc-h", "acc_o": "Acc-o",
+    "mpjpe": "MPJPE", "rot_err": "Obj rot err", "trans_err": "Obj trans err",
+    "pen_max": "Penetration max", "pen_mean": "Penetration mean",
+}
+for _side in ("left", "right", "both"):
+    for _m, _n in (("acc", "acc"), ("precision", "precision"), ("recall", "recall"), ("f1", "F1")):
+        DISPLAY[f"contact_{_m}_{_side}"] = f"Contact {_n} ({_side})"
+
+
+def evaluate_files(pred_path: str | Path, gt_path: str | Path, per_frame: bool = False,
+                   cfg: EvalConfig | None = None) -> dict:
+    """Metrics of the result file `pred_path` against the ground truth `gt_path` as a JSON-ready dict.
+
+    Keys: ``means`` (metric -> value, NaN where undefined), ``units``, ``info`` (alignment used,
+    shared joints, ...), ``num_frames``, ``pred``, ``gt``, ``config``; with ``per_frame`` also
+    ``frames`` and ``per_frame`` (metric -> list, None where undefined).
+    """
+    from dataclasses import asdict
+
+    from cari4d.io.results import load_result
+
+    pred, gt = load_result(pred_path), load_result(gt_path)
+    cfg = cfg or EvalConfig()
+    try:
+        result = evaluate(pred, gt, cfg)
+    except ValueError as exc:
+        raise InputError(f"cannot evaluate {pred_path} against {gt_path}: {exc}.") from None
+    out = result.to_dict(per_frame=per_frame)
+    out.update(pred=str(pred_path), gt=str(gt_path), config=asdict(cfg))
+    return out
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    return f"{value:.3f}" if abs(value) < 100 else f"{value:.1f}"
+
+
+def metrics_table(metrics: dict, title: str | None = None):
+    """A rich Table of ``metrics["means"]`` (the dict of `evaluate_files`) with units."""
+    from rich.table import Table
+
+    means = metrics["means"]
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("unit")
+    keys = [k for k in DISPLAY if k in means] + sorted(k for k in means if k not in DISPLAY)
+    for k in keys:
+        table.add_row(DISPLAY.get(k, k), _fmt(means[k]), UNITS.get(k, ""))
+    return table
+
+
+def print_report(metrics: dict, console=None) -> None:
+    """Print the table and a line on how the prediction was aligned."""
+    from rich.console import Console
+
+    console = console or Console()
+    info = metrics.get("info", {})
+    title = f"{Path(metrics.get('pred', 'prediction')).name} vs {Path(metrics.get('gt', 'ground truth')).name}"
+    console.print(metrics_table(metrics, title=title))
+    scale = info.get("scale")
+    scale_txt = f", scale {scale:.3f}" if isinstance(scale, float) else ""
+    console.print(f"{metrics.get('num_frames', '?')} common frames; alignment {info.get('alignment', '?')} "
+                  f"on {info.get('aligned_on', '-')}{scale_txt}; chamfer on {info.get('chamfer_frames', '?')} "
+                  f"frames with {info.get('samples', '?')} samples per mesh. Accelerations per frame^2 at the "
+                  "sequence's frame rate.")
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if hasattr(x, "tolist"):
+        return _json_safe(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_json(metrics: dict, path: str | Path) -> Path:
+    """Write `metrics` as JSON (NaN and inf become null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
+    return path
+
+
+def run_eval_cli(pred: Path, gt: Path, out: Path | None = None, per_frame: bool = False,
+                 cfg: EvalConfig | None = None) -> dict:
+    """`cari4d eval PRED GT`: print the table and write the JSON (default: metrics.json beside PRED)."""
+    from rich.console import Console
+
+    metrics = evaluate_files(pred, gt, per_frame=per_frame, cfg=cfg)
+    console = Console()
+    print_report(metrics, console)
+    path = write_json(metrics, out if out is not None else Path(pred).with_name("metrics.json"))
+    console.print(f"metrics written to {path}")
+    return metrics

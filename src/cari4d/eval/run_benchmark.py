@@ -1,0 +1,88 @@
+"""`cari4d benchmark`: the pipeline over every sequence of a split, with the stage ablations.
+
+Ablations (the paper's Table 4 rows on our data): ``init`` (object selection + human alignment),
+``refine`` (+ CoCoNet), ``full`` (+ joint optimisation), ``all`` (the three, sharing the cached
+upstream stages of each sequence).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cari4d.errors import InputError
+
+ABLATIONS = {
+    "init": {"refine": {"enabled": False}, "joint_opt": {"n_steps": 0}},
+    "refine": {"joint_opt": {"n_steps": 0}},
+    "full": {},
+}
+
+
+def split_sequences(split: str, data_root: Path, limit: int | None = None) -> list[Path]:
+    """Folders of a named split (generated when missing) or the sequence folders inside ``split``."""
+    p = Path(split)
+    if p.is_dir():
+        seqs = sorted(q for q in p.iterdir() if (q / "camera.json").is_file())
+        if not seqs:
+            raise InputError(f"{p} contains no sequence folders (each needs camera.json and frames).")
+        return seqs[:limit]
+    from cari4d.synth.generate import SPLITS, generate_sequence
+
+    if split not in SPLITS:
+        raise InputError(f"{split!r} is neither a folder of sequences nor a named split ({', '.join(SPLITS)}).")
+    out = []
+    for spec in SPLITS[split][:limit]:
+        seq = data_root / split / spec["name"]
+        if not (seq / "gt" / "gt.npz").is_file():
+            generate_sequence(seq, frames=spec["frames"], seed=spec["seed"], family=spec["family"],
+                              interaction=spec["interaction"])
+        out.append(seq)
+    return out
+
+
+def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
+                  fast: bool = False, console=None) -> dict[str, dict]:
+    """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}."""
+    from cari4d.config import load_config
+    from cari4d.eval.benchmark import aggregate
+    from cari4d.pipeline.runner import run_sequence
+
+    names = list(ABLATIONS) if stages == "all" else [stages]
+    unknown = [n for n in names if n not in ABLATIONS]
+    if unknown:
+        raise InputError(f"--stages {stages!r} is not one of {', '.join(ABLATIONS)} or 'all'.")
+    out = Path(out)
+    seqs = split_sequences(split, out / "data", limit)
+    rows: dict[str, list] = {n: [] for n in names}
+    for seq in seqs:
+        for name in names:
+            work = out / "runs" / seq.name
+            cfg = load_config(None, fast=fast, overrides=ABLATIONS[name])
+            if console:
+                console.print(f"[bold]{seq.name}[/] ({name})")
+            run_sequence(seq, work, cfg, show_progress=console is not None, outputs=False)
+            info = json.loads((work / "run.json").read_text())
+            (work / f"run_{name}.json").write_text(json.dumps(info, indent=2))
+            rows[name].append({
+                "sequence": seq.name, "metrics": info.get("metrics") and {"means": info["metrics"]["summary"]},
+                "timings": {k: v.get("seconds", v.get("computed_seconds")) for k, v in info["stages"].items()},
+                "peak_memory_mb": max((v.get("peak_rss_mb") or 0) for v in info["stages"].values()),
+            })
+    results = {}
+    for name in names:
+        js, md = aggregate(rows[name])
+        (out / f"benchmark_{name}.json").write_text(json.dumps(js, indent=2, default=str))
+        (out / f"benchmark_{name}.md").write_text(md)
+        results[name] = js
+    return results
+
+
+def run_benchmark_cli(split: str, out: Path, stages: str = "full", limit: int | None = None) -> None:
+    from rich.console import Console
+
+    console = Console()
+    run_benchmark(split, out, stages=stages, limit=limit, console=console)
+    for f in sorted(Path(out).glob("benchmark_*.md")):
+        console.print(f"[bold]{f.name}[/]")
+        console.print(f.read_text())

@@ -1,0 +1,279 @@
+"""Align the fitted body to the metric depth (METHOD.md section 3).
+
+Per frame with depth and a human mask:
+  1. sample ~8 000 body surface points (optionally only those visible from the camera: a z-buffer
+     test against the rendered body) and back-project the human-mask depth pixels;
+  2. shift z by median(depth points z) - median(body points z);
+  3. translation-only ICP (point clouds voxelised at 1 cm; 25 / 10 / 5 iterations with shrinking
+     correspondence distances); the body's mean depth goes from z_old to z_new;
+  4. scale = z_new / z_old about the camera centre (this keeps the body's image projection: a
+     monocular fit knows the body's image, not its size) and translation ICP again.
+The scale of the sequence is the median of the frames' scales (the body has one size); each frame
+keeps its own residual translation (frames without depth interpolate it). Fallback: when the
+aligned mean depth is below ``min_mean_depth`` (1 m in the reference), the scale is outside
+``scale_range`` or too few frames have enough depth points, the unaligned estimate is returned
+(``fell_back=True``, with the reason).
+
+Body parameters after alignment: the aligned body is ``s * X + d_t``. With ``X = R X_c + transl``
+that is ``R (s X_c) + s transl + d_t``: the translation maps exactly (``transl' = s transl + d_t``),
+the size change ``s X_c`` is a shape change (``refit_iters=0`` keeps the shape and returns the
+exactly transformed track). anny has no uniform-scale parameter (its ``height``
+phenotype changes stature and some proportions), so the shape, pose and translation are refitted
+to the aligned joints for ``refit_iters`` Adam steps (the reference's fitter uses 3 iterations of
+a closed-form solver; ours is gradient-based). The residual of that refit is reported.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+
+from cari4d.types import Camera, Frame, HumanTrack
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class HumanAlignmentConfig:
+    n_points: int = 8000  # METHOD.md: ~8 000 body surface points
+    visible_only: bool = True  # keep body points visible from the camera (z-buffer test)
+    visibility_tol: float = 0.02  # metres, z-buffer tolerance
+    voxel: float = 0.01  # METHOD.md: voxel 1 cm
+    icp_iterations: tuple[int, ...] = (25, 10, 5)  # METHOD.md
+    icp_max_dist: tuple[float, ...] = (0.30, 0.10, 0.04)  # correspondence distance per level, metres
+    min_mean_depth: float = 1.0  # METHOD.md: below this the alignment is implausible
+    scale_range: tuple[float, float] = (0.5, 2.0)
+    min_points: int = 200  # depth points needed to align a frame
+    min_frames_frac: float = 0.2  # fraction of frames that must align, else fall back
+    mask_erode: int = 1  # pixels of human mask erosion (depth edges mix foreground and background)
+    max_frames: int = 0  # 0 = every frame with depth; else evenly spaced frames for the scale
+    refit_iters: int = 60  # Adam steps of the parameter refit (0: translation only, shape kept)
+    refit_lr: float = 0.01
+    refit_w_shape: float = 1e-3
+    seed: int = 0
+
+
+@dataclass
+class AlignmentResult:
+    """params: aligned BodyParams; track: HumanTrack of them; offset (T, 3) per-frame translation
+    applied after scaling; scale: global scale about the camera centre; fell_back: True when the
+    unaligned estimate was kept. frame_scale (T,) per-frame scale estimates (NaN where unused)."""
+
+    params: object
+    track: HumanTrack
+    offset: np.ndarray
+    scale: float
+    fell_back: bool
+    reason: str = ""
+    frame_scale: np.ndarray | None = None
+    refit_error: float = 0.0  # mean joint distance (m) between the refitted and the scaled body
+    timings: dict = field(default_factory=dict)
+
+
+def _voxel_down(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N, 3) -> one point (the centroid) per occupied voxel."""
+    if len(points) == 0 or voxel <= 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    out = np.zeros((len(counts), 3))
+    np.add.at(out, inv, points)
+    return out / counts[:, None]
+
+
+def icp_translation(src: np.ndarray, dst_tree, iterations, max_dists, t0=None) -> np.ndarray:
+    """Translation t minimising |src + t - nn(dst)| by point-to-point ICP (trimmed by distance).
+
+    src (N, 3) are the observed depth points, dst_tree a cKDTree of body points; returns the
+    translation to apply to the *body* (i.e. minus the shift of the observations).
+    """
+    t = np.zeros(3) if t0 is None else np.asarray(t0, float).copy()
+    for iters, dmax in zip(iterations, max_dists):
+        for _ in range(iters):
+            d, j = dst_tree.query(src - t, distance_upper_bound=dmax)
+            ok = np.isfinite(d)
+            if ok.sum() < 10:
+                break
+            step = np.mean(src[ok] - t - dst_tree.data[j[ok]], axis=0)
+            t = t + step
+            if np.linalg.norm(step) < 1e-5:
+                break
+    return t
+
+
+def _depth_points(frame: Frame, camera: Camera, erode: int) -> np.ndarray | None:
+    if frame.depth is None or frame.human_mask is None:
+        return None
+    m = frame.human_mask.astype(bool) & (frame.depth > 0)
+    if erode > 0:
+        from scipy.ndimage import binary_erosion
+
+        m = binary_erosion(m, iterations=erode)
+    return camera.backproject(np.where(m, frame.depth, 0.0))[m].astype(np.float64)
+
+
+def _visible(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera, tol: float) -> np.ndarray:
+    """(N,) bool: body points not hidden by the body itself (z-buffer of the rendered body)."""
+    from cari4d.geometry.render import MeshInstance, render
+
+    depth = render(camera, [MeshInstance(vertices, faces)], maps=("depth",)).depth[0]
+    uv = np.rint(camera.project(points)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+    u, v = uv[:, 0].clip(0, camera.width - 1), uv[:, 1].clip(0, camera.height - 1)
+    zbuf = depth[v, u]
+    return inside & (zbuf > 0) & (points[:, 2] <= zbuf + tol)
+
+
+def align_frame(body_pts: np.ndarray, obs_pts: np.ndarray, cfg: HumanAlignmentConfig):
+    """Align one frame: body_pts (N, 3) onto obs_pts (M, 3) -> (scale s, translation d) with the
+    aligned body = s * body + d."""
+    from scipy.spatial import cKDTree
+
+    obs = _voxel_down(obs_pts, cfg.voxel)
+    body = _voxel_down(body_pts, cfg.voxel)
+    dz = np.array([0.0, 0.0, np.median(obs[:, 2]) - np.median(body[:, 2])])
+    tree = cKDTree(body)
+    t = icp_translation(obs, tree, cfg.icp_iterations, cfg.icp_max_dist, t0=dz)
+    z_old = body[:, 2].mean()
+    z_new = z_old + t[2]
+    s = z_new / max(z_old, 1e-6)
+    tree_s = cKDTree(s * body)
+    d = icp_translation(obs, tree_s, cfg.icp_iterations[1:], cfg.icp_max_dist[1:])
+    return float(s), d
+
+
+def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
+                   cfg: HumanAlignmentConfig | None = None, track: HumanTrack | None = None) -> AlignmentResult:
+    """Align ``params`` (T frames) to the depth of ``frames`` (metric sensor depth or estimate).
+
+    ``track`` (the HumanTrack of ``params``) saves re-skinning when given.
+    """
+    import time
+
+    import torch
+
+    from cari4d.geometry.sampling import points_from_barycentric, sample_surface
+    from cari4d.pipeline.human_fit import make_track
+
+    cfg = cfg or HumanAlignmentConfig()
+    t0 = time.perf_counter()
+    T = params.num_frames
+    if track is None:
+        track = make_track(params, body_model)
+    faces = np.asarray(track.faces)
+    _, face_idx, bary = sample_surface(track.vertices[0], faces, cfg.n_points, seed=cfg.seed)
+    use = np.arange(T)
+    if cfg.max_frames and T > cfg.max_frames:
+        use = np.unique(np.linspace(0, T - 1, cfg.max_frames).round().astype(int))
+    scales = np.full(T, np.nan)
+    offsets = np.full((T, 3), np.nan)
+    for t in use:
+        obs = _depth_points(frames[t], camera, cfg.mask_erode)
+        if obs is None or len(obs) < cfg.min_points:
+            continue
+        verts = track.vertices[t].astype(np.float64)
+        pts = points_from_barycentric(verts, faces, face_idx, bary)
+        if cfg.visible_only:
+            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol)]
+        if len(pts) < cfg.min_points:
+            continue
+        scales[t], offsets[t] = align_frame(pts, obs, cfg)
+    timings = {"align": time.perf_counter() - t0}
+    ok = np.isfinite(scales)
+
+    def fallback(reason: str) -> AlignmentResult:
+        log.warning("human depth alignment fell back to the unaligned estimate: %s", reason)
+        return AlignmentResult(params, track, np.zeros((T, 3)), 1.0, True, reason, scales, 0.0, timings)
+
+    if ok.sum() < max(1, int(np.ceil(cfg.min_frames_frac * len(use)))):
+        return fallback(f"only {int(ok.sum())} of {len(use)} frames had enough depth points on the person")
+    s = float(np.median(scales[ok]))
+    if not cfg.scale_range[0] <= s <= cfg.scale_range[1]:
+        return fallback(f"scale {s:.3f} outside {cfg.scale_range}")
+    # Residual translations for the global scale: re-run the second ICP only where the frame's own
+    # scale differs (cheap enough to redo for all aligned frames).
+    d = _offsets_for_scale(track, faces, face_idx, bary, frames, camera, cfg, s, np.nonzero(ok)[0])
+    d = _interp_offsets(d, np.isfinite(d[:, 0]))
+    new_joints = s * track.joints + d[:, None]
+    mean_depth = float(new_joints[..., 2].mean())
+    if mean_depth < cfg.min_mean_depth:
+        return fallback(f"aligned mean depth {mean_depth:.2f} m below {cfg.min_mean_depth} m")
+
+    new_params = params.clone()
+    with torch.no_grad():
+        new_params.transl.copy_(s * params.transl + torch.as_tensor(d, dtype=params.transl.dtype,
+                                                                     device=params.transl.device))
+    err = 0.0
+    if cfg.refit_iters > 0:
+        new_params, err = refit_to_joints(new_params, body_model, new_joints, cfg)
+        new_track = make_track(new_params, body_model, detected=track.detected)
+    else:
+        # No refit: the track is the exact similarity of the input; params only carry the new
+        # translation (their shape keeps the unscaled size).
+        new_track = replace(track, vertices=(s * track.vertices + d[:, None]).astype(np.float32),
+                            joints=new_joints, params=body_model.params_to_numpy(new_params))
+    timings["total"] = time.perf_counter() - t0
+    return AlignmentResult(new_params, new_track, d, s, False, "", scales, err, timings)
+
+
+def _offsets_for_scale(track, faces, face_idx, bary, frames, camera, cfg, s, frames_idx) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    from cari4d.geometry.sampling import points_from_barycentric
+
+    T = track.num_frames
+    d = np.full((T, 3), np.nan)
+    for t in frames_idx:
+        obs = _voxel_down(_depth_points(frames[t], camera, cfg.mask_erode), cfg.voxel)
+        verts = track.vertices[t].astype(np.float64)
+        pts = points_from_barycentric(verts, faces, face_idx, bary)
+        if cfg.visible_only:
+            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol)]
+        body = _voxel_down(s * pts, cfg.voxel)
+        # Start from the z-median shift, as in the per-frame alignment.
+        dz = np.array([0.0, 0.0, np.median(obs[:, 2]) - np.median(body[:, 2])])
+        d[t] = icp_translation(obs, cKDTree(body), cfg.icp_iterations, cfg.icp_max_dist, t0=dz)
+    return d
+
+
+def _interp_offsets(d: np.ndarray, known: np.ndarray) -> np.ndarray:
+    ts = np.arange(len(d))
+    k = np.nonzero(known)[0]
+    return np.stack([np.interp(ts, k, d[k, i]) for i in range(3)], -1)
+
+
+def refit_to_joints(params, body_model, target_joints: np.ndarray, cfg: HumanAlignmentConfig):
+    """Refit shape, pose and translation so that the body's joints match ``target_joints`` (T, J, 3).
+
+    Returns (params, mean joint error in metres).
+    """
+    import torch
+
+    from cari4d.pipeline.human_fit import _clamp_shape, cosine_lr
+
+    p = params.clone()
+    names = ["global_orient", "body_pose", "transl", "shape"]
+    p.requires_grad_(names)
+    leaves = [getattr(p, n) for n in names]
+    tgt = torch.as_tensor(target_joints, dtype=p.transl.dtype, device=p.transl.device)
+    shape0 = p.shape.detach().clone()
+    pose0 = p.body_pose.detach().clone()
+    opt = torch.optim.Adam(leaves, lr=cfg.refit_lr)
+    for step in range(cfg.refit_iters):
+        for g in opt.param_groups:
+            g["lr"] = cosine_lr(step, cfg.refit_iters, cfg.refit_lr)
+        opt.zero_grad(set_to_none=True)
+        J = body_model.forward(p, vertices=False).joints
+        loss = ((J - tgt) ** 2).sum(-1).mean() * 1e4 + cfg.refit_w_shape * ((p.shape - shape0) ** 2).sum() \
+            + 1e-3 * ((p.body_pose - pose0) ** 2).sum(-1).mean()
+        loss.backward()
+        opt.step()
+        _clamp_shape(p, body_model)
+    p = p.detach()
+    with torch.no_grad():
+        err = float((body_model.forward(p, vertices=False).joints - tgt).norm(dim=-1).mean())
+    return p, err

@@ -1,0 +1,718 @@
+"""Contact-aware joint optimisation of the human and the object over the sequence (METHOD.md 5).
+
+    L = 200 L_contact + 0.03 L_j2d + 0.002 L_mask + 2.0 L_pen (last 40 % of steps)
+        + 1000 L_acc(body joints) + 1000 L_acc(object points) + 100 L_transl_prior
+
+Adam (lr 1e-3, linear or cosine decay), 3 000 steps, each on a random contiguous window of 192
+frames. Optimised: per-frame object rotation (axis-angle delta or 6D) and translation, body and
+finger pose; global orientation, body translation and shape fixed by default (switchable).
+
+Speed: the loop only needs joints, so it runs the body's joints-only path; for anny it uses an
+exact compressed kinematic chain over the posed bones only (`AnnyJointsFast`, checked against the
+model's own forward at start-up) because the model's full 104-bone chain dominated the step time.
+Penetration uses the capsule SDF proxy of `cari4d.pipeline.losses` with sparse candidate pairs.
+The loss terms and their units are documented in `cari4d.pipeline.losses` and docs/joint_optimization.md.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from cari4d.types import Camera, HumanTrack, ObjectTrack
+
+
+@dataclass
+class JointOptConfig:
+    """Every number of METHOD.md section 5, plus the implementation's own knobs."""
+
+    # weights
+    w_contact: float = 200.0
+    w_j2d: float = 0.03
+    w_mask: float = 0.002
+    w_pen: float = 2.0
+    w_acc_body: float = 1000.0  # paper 600, reference code 1000
+    w_acc_object: float = 1000.0
+    w_transl_prior: float = 100.0
+    pen_last_fraction: float = 0.4  # penetration only in the last 40 % of the steps
+    # optimiser
+    n_steps: int = 3000
+    lr: float = 1e-3
+    lr_schedule: str = "linear"  # "linear" (paper) | "cosine" (reference code, with warm-up)
+    warmup_steps: int = 0
+    lr_final_ratio: float = 0.0
+    window: int = 192
+    seed: int = 0
+    # early stopping: EMA of the total loss improves by less than rel_tol over `converge_steps`
+    early_stop: bool = True
+    converge_steps: int = 200
+    converge_rel_tol: float = 2e-3
+    converge_ema: float = 0.05
+    min_steps_per_phase: int = 200
+    # what is optimised
+    optimize_object_rotation: bool = True
+    optimize_object_translation: bool = True
+    optimize_body_pose: bool = True
+    optimize_hand_pose: bool = True
+    optimize_global_orient: bool = False
+    optimize_transl: bool = False
+    optimize_shape: bool = False
+    rotation_param: str = "rotvec"  # "rotvec": axis-angle delta left-multiplied; "6d": absolute 6D
+    # terms
+    contact_threshold: float = 0.5  # contacts (T, 2) probabilities above this are active
+    contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
+    n_contact_points: int = 1000
+    j2d_min_conf: float = 0.3  # in-the-wild video: use w_j2d = 0.006
+    n_pen_points: int = 6000
+    pen_margin: float = 0.03  # metres; candidate pairs closer than this are kept between refreshes
+    pen_refresh_steps: int = 25
+    pen_clearance: float = 0.005  # metres; the proxy falls short of the mesh by ~1 cm at p90 (docs)
+    pen_exclude_hands: bool = True  # the contact term owns the hands (see docs)
+    capsule_radius_scale: float = 1.0
+    pen_spheres: bool = True  # add under-surface spheres where capsules miss the mesh (anny fast path)
+    n_mask_points: int = 300
+    n_mask_pixels: int = 128
+    mask_roi_size: int = 128
+    mask_roi_margin: float = 0.25
+    mask_tolerance: float = 0.5  # x the projected points' mean spacing: mask pixels that near are covered
+    mask_roi_pixels: float = 256.0  # the mask loss is in pixels of a ROI this wide (reference: 256)
+    n_acc_points: int = 64
+    # execution
+    device: str | None = None  # None: the device of the body parameters
+    fast_kinematics: bool = True
+    # torch CPU threads during the loop (restored after); None keeps torch's setting. Its ops are
+    # small, and on a loaded 2-core machine 2 threads were 13x slower than 1 (docs).
+    cpu_threads: int | None = 1
+    profile: bool = False  # synchronise and time every term (CUDA timings need it)
+    log_every: int = 1
+
+
+@dataclass
+class Keypoints2D:
+    """2D keypoints already mapped to body joints: uv (T, K, 2) px, conf (T, K), joint (K,) int."""
+
+    uv: np.ndarray
+    conf: np.ndarray
+    joint: np.ndarray
+
+
+@dataclass
+class JointOptResult:
+    params: object  # BodyParams
+    human: HumanTrack
+    object: ObjectTrack
+    loss_log: dict[str, list[float]]  # per term (weighted), "total", "lr", "step"
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per term / phase
+    steps_run: int = 0
+    stopped_early: bool = False
+    capsules: object = None  # the CapsuleProxy used for penetration
+
+
+# ----------------------------------------------------------------------------------------------
+# Inputs
+
+
+def keypoints_from_observations(obs, body_model) -> Keypoints2D:
+    """HumanObservations (mediapipe pose (T, 33) and hands (T, 2, 21)) -> Keypoints2D on body
+    joints; landmarks without a body counterpart are dropped, undetected frames get conf 0."""
+    if isinstance(obs, Keypoints2D):
+        return obs
+    idx = [np.asarray(body_model.mediapipe_pose_indices())]
+    uv = [np.asarray(obs.pose2d)]
+    conf = [np.asarray(obs.pose_conf)]
+    for h, side in enumerate(("left", "right")):
+        idx.append(np.asarray(body_model.mediapipe_hand_indices(side)))
+        uv.append(np.asarray(obs.hands2d)[:, h])
+        conf.append(np.asarray(obs.hands_conf)[:, h])
+    idx, uv, conf = np.concatenate(idx), np.concatenate(uv, 1), np.concatenate(conf, 1)
+    if getattr(obs, "detected", None) is not None:
+        conf = conf * np.asarray(obs.detected, np.float32)[:, None]
+    keep = idx >= 0
+    return Keypoints2D(uv[:, keep].astype(np.float32), conf[:, keep].astype(np.float32), idx[keep])
+
+
+def _window(rng: np.random.Generator, T: int, W: int) -> tuple[int, int]:
+    """A random contiguous window of W frames. The centre frame is uniform over the sequence and
+    the window is shifted inside it, so frame 0 is in about W / (2T) of the windows (a uniform
+    start would include it only 1 / (T - W + 1) of the time: 1 % for T = 300, W = 192)."""
+    if T <= W:
+        return 0, T
+    c = int(rng.integers(0, T))
+    s = min(max(c - W // 2, 0), T - W)
+    return s, s + W
+
+
+def _lr_factor(cfg: JointOptConfig, step: int) -> float:
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    n = max(cfg.n_steps - cfg.warmup_steps, 1)
+    x = min(max(step - cfg.warmup_steps, 0) / n, 1.0)
+    if cfg.lr_schedule == "cosine":
+        f = 0.5 * (1.0 + math.cos(math.pi * x))
+    elif cfg.lr_schedule == "linear":
+        f = 1.0 - x
+    else:
+        raise ValueError(f"lr_schedule must be 'linear' or 'cosine', got {cfg.lr_schedule!r}")
+    return cfg.lr_final_ratio + (1.0 - cfg.lr_final_ratio) * f
+
+
+# ----------------------------------------------------------------------------------------------
+# Fast joints for anny
+
+
+def _anny_rest(m, shape, keypoint_vertices):
+    """Rest bone orientations (B, 3, 3), heads (B, 3) and keypoint rest vertices (K, 3) of anny
+    model ``m`` for phenotype ``shape`` (1, S), float64 (anny's cached-orientation rest model)."""
+    import roma
+    import torch
+
+    empty = shape.new_zeros(1, 0)
+    coeffs = m._get_phenotype_blendshape_coefficients(shape, empty, empty)
+    heads = m.template_bone_heads[None] + torch.einsum("nk,kbd->nbd", coeffs, m.bone_heads_blendshapes)
+    M = m.bone_template_orientation_matrices[None] + torch.einsum("nk,kbij->nbij", coeffs, m.bone_orientation_blendshapes)
+    R = roma.special_procrustes(M)
+    if m.rest_orientation_refiner is not None:
+        R = m.rest_orientation_refiner(R, heads)
+    if m.root_identity_orientation:
+        R = torch.cat([torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R[:, :1]), R[:, 1:]], 1)
+    idx = torch.as_tensor(np.asarray(keypoint_vertices), device=shape.device)
+    kp = m.template_vertices[idx][None] + torch.einsum("nk,kvd->nvd", coeffs, m.blendshapes[:, idx])
+    return R[0].double(), heads[0].double(), kp[0].double()
+
+
+class AnnyJointsFast:
+    """Exact joints of `cari4d.body.anny_model.AnnyBody` for a fixed shape, with a kinematic chain
+    over the posed bones only.
+
+    Bones without a pose parameter have an identity delta, so each bone's world pose is the pose
+    of its nearest posed ancestor times a constant transform; the chain then has 51 bones in ~10
+    levels instead of 104, and the 27 surface keypoints are blended from all bone transforms in one
+    matmul. Depends on AnnyBody internals (checked against its forward by `make_joint_function`).
+    """
+
+    def __init__(self, bm, shape):
+        import torch
+
+        m = bm._m
+        dev, dt = bm.device, bm.dtype
+        with torch.no_grad():
+            R, h, kp_rest = _anny_rest(m, shape[:1].to(device=dev, dtype=dt), bm._keypoint_vertices)
+        B = R.shape[0]
+        parents = [int(p) for p in m.bone_parents]
+        U = R if m.reference_bone_orientations is None else m.reference_bone_orientations.double()
+        par = torch.tensor([0] + parents[1:])
+        A = U @ R.transpose(-1, -2)
+        A[0] = torch.eye(3, dtype=A.dtype)
+        q = (A[par] @ (h - h[par])[..., None])[..., 0]  # reference head offsets
+        Upt = U[par].transpose(-1, -2)
+        # K_c = [U_p^T D_c U_c | U_p^T q_c]; with D_c = I it is constant.
+        K_R, K_t = Upt @ U, (Upt @ q[..., None])[..., 0]
+        pose_bones = bm._pose_bones.cpu().numpy().tolist()
+        hand_bones = bm._hand_bones.cpu().numpy().reshape(-1).tolist()
+        posed = pose_bones + hand_bones
+        slot = {b: i for i, b in enumerate(posed)}
+        # E_b: world pose of b relative to its nearest posed ancestor-or-self (root = slot -1).
+        E_R = torch.zeros(B, 3, 3, dtype=torch.float64)
+        E_t = torch.zeros(B, 3, dtype=torch.float64)
+        anchor = [-1] * B
+        for b in range(B):  # depth order: anny lists parents before children
+            if b == 0:
+                E_R[0], E_t[0] = torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+                continue
+            p = parents[b]
+            if b in slot:
+                anchor[b] = slot[b]
+                E_R[b], E_t[b] = torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+            else:
+                anchor[b] = anchor[p]
+                E_R[b] = E_R[p] @ K_R[b]
+                E_t[b] = E_R[p] @ K_t[b] + E_t[p]
+        # Posed bone c: W_c = W_a E_p [U_p^T | U_p^T q_c] [D_c U_c | 0], a = anchor of its parent.
+        G_R = torch.stack([E_R[parents[c]] @ Upt[c] for c in posed])
+        G_t = torch.stack([E_R[parents[c]] @ Upt[c] @ q[c] + E_t[parents[c]] for c in posed])
+        c_anchor = [anchor[parents[c]] for c in posed]
+        depth = []
+        for i, c in enumerate(posed):
+            depth.append(0 if c_anchor[i] < 0 else depth[c_anchor[i]] + 1)
+        order = np.argsort(depth, kind="stable")
+        assert all(c_anchor[i] < 0 or depth[c_anchor[i]] < depth[i] for i in range(len(posed)))
+        self.levels = [np.nonzero(np.asarray(depth) == d)[0] for d in range(max(depth) + 1)]
+        del order
+        cast = lambda x: x.to(device=dev, dtype=dt)  # noqa: E731
+        self.U_posed = cast(U[posed])
+        self.G_R, self.G_t = cast(G_R), cast(G_t)
+        self.c_anchor = c_anchor
+        # Computation order: root first (position 0), then level by level.
+        pos = {-1: 0}
+        for lv in self.levels:
+            for i in lv:
+                pos[i] = len(pos)
+        self._lv_idx = [torch.as_tensor(lv, device=dev) for lv in self.levels]
+        self._lv_anchor_pos = [torch.as_tensor([pos[c_anchor[i]] for i in lv], device=dev) for lv in self.levels]
+        self._slot_pos = torch.as_tensor([0] + [pos[i] for i in range(len(posed))], device=dev)
+        slot_of = torch.tensor(anchor) + 1  # anchor slot per bone, 0 = root
+        # Bone heads: head_b = W_a E_t[b] + w_a (the rotation part of E is not needed).
+        self.head_slot = slot_of.to(dev)
+        self.head_off = cast(E_t)
+        # Keypoints by linear blend skinning, regrouped by anchor slot: with T_b = W_a E_b P_b^-1,
+        # v_k = sum_a W_aR u_ka + s_ka w_a, u_ka = sum_{b in a} w_kb (E_b P_b^-1 v_k)_{rot+trans}.
+        wk = bm._weights[torch.as_tensor(bm._keypoint_vertices, device=dev)].double().cpu()  # (27, B)
+        CR = E_R @ R.transpose(-1, -2)  # E_b P_b^-1 rotation
+        Ct = E_t - (CR @ h[..., None])[..., 0]
+        local = (CR[None] @ kp_rest[:, None, :, None])[..., 0] + Ct[None]  # (27, B, 3)
+        n_slots = len(posed) + 1
+        u = torch.zeros(len(kp_rest), n_slots, 3, dtype=torch.float64)
+        sk = torch.zeros(len(kp_rest), n_slots, dtype=torch.float64)
+        u.index_add_(1, slot_of, wk[..., None] * local)
+        sk.index_add_(1, slot_of, wk)
+        self.kp_u, self.kp_s = cast(u), cast(sk)
+        self.R_canon = bm._R_canon
+        self.n_body, self.n_hand = len(pose_bones), len(hand_bones)
+        self.dtype, self.device = dt, dev
+
+        self.att_slot = torch.zeros(0, dtype=torch.long, device=dev)
+        self.att_u = torch.zeros(0, 3, dtype=dt, device=dev)
+
+    def _slots(self, body_pose, hand_pose):
+        """World poses (anny frame, before the global motion) of the root and the posed bones:
+        (W, slots, 3, 3), (W, slots, 3); slot 0 = root."""
+        import roma
+        import torch
+
+        W = body_pose.shape[0]
+        rv = body_pose.to(self.dtype) @ self.R_canon
+        if hand_pose is not None:
+            rv = torch.cat([rv, hand_pose.to(self.dtype).reshape(W, -1, 3) @ self.R_canon], 1)
+        else:
+            rv = torch.cat([rv, rv.new_zeros(W, self.n_hand, 3)], 1)
+        L_R = roma.rotvec_to_rotmat(rv) @ self.U_posed  # (W, P, 3, 3)
+        # One batched product per depth level; the bones computed so far are kept concatenated
+        # in computation order so that each level gathers its anchors with one index.
+        allR = torch.eye(3, dtype=self.dtype, device=self.device).expand(W, 1, 3, 3)
+        allt = torch.zeros(W, 1, 3, dtype=self.dtype, device=self.device)
+        for idx, anc in zip(self._lv_idx, self._lv_anchor_pos):
+            aR, at = allR[:, anc], allt[:, anc]
+            R_ = aR @ (self.G_R[idx] @ L_R[:, idx])
+            t_ = (aR @ self.G_t[idx][..., None])[..., 0] + at
+            allR, allt = torch.cat([allR, R_], 1), torch.cat([allt, t_], 1)
+        PR, Pt = allR[:, self._slot_pos], allt[:, self._slot_pos]
+        return PR, Pt
+
+    def attach_points(self, points, bones) -> None:
+        """Attach extra points rigidly to bones; they are appended to the joints from then on.
+
+        points (S, 3) camera-frame positions at the zero pose (zero global_orient and transl);
+        bones (S,) bone index each follows (its posed ancestor-or-self carries it).
+        """
+        import torch
+
+        z = torch.zeros(1, self.n_body, 3, dtype=self.dtype, device=self.device)
+        with torch.no_grad():
+            PR, Pt = self._slots(z, None)
+        slot = self.head_slot[torch.as_tensor(bones, device=self.device)]
+        p = torch.as_tensor(points, dtype=self.dtype, device=self.device) @ self.R_canon  # R^T x, row form
+        u = (PR[0, slot].transpose(-1, -2) @ (p - Pt[0, slot])[..., None])[..., 0]
+        self.att_slot, self.att_u = slot, u
+
+    def __call__(self, global_orient, body_pose, hand_pose, transl):
+        """(W, 3), (W, 21, 3), (W, 2, 15, 3) | None, (W, 3) -> joints (W, 131 + S, 3) camera frame
+        (S attached points last)."""
+        import roma
+        import torch
+
+        PR, Pt = self._slots(body_pose, hand_pose)
+        heads = (PR[:, self.head_slot] @ self.head_off[..., None])[..., 0] + Pt[:, self.head_slot]
+        kp = torch.einsum("wapq,kaq->wkp", PR, self.kp_u) + torch.einsum("ka,wap->wkp", self.kp_s, Pt)
+        parts = [heads, kp]
+        if len(self.att_slot):
+            parts.append((PR[:, self.att_slot] @ self.att_u[..., None])[..., 0] + Pt[:, self.att_slot])
+        joints = torch.cat(parts, 1)
+        G = roma.rotvec_to_rotmat(global_orient.to(self.dtype)) @ self.R_canon
+        return (G[:, None] @ joints[..., None])[..., 0] + transl.to(self.dtype)[:, None]
+
+
+def make_joint_function(body_model, params, cfg: JointOptConfig):
+    """``(fn, fast)``: fn (BodyParams of a window) -> joints (W, J, 3), using `AnnyJointsFast`
+    (returned as ``fast``, else None) when it applies (anny, fixed shape) and agrees with the
+    model's forward to 0.1 mm, else the model's joints-only path."""
+    import torch
+
+    def generic(p):
+        return body_model.forward(p, vertices=False).joints
+
+    if not cfg.fast_kinematics or cfg.optimize_shape or getattr(body_model, "name", "") != "anny":
+        return generic, None
+    try:
+        fast = AnnyJointsFast(body_model, params.shape)
+
+        def fn(p):
+            return fast(p.global_orient, p.body_pose, p.hand_pose, p.transl)
+
+        with torch.no_grad():
+            probe = params.frames(slice(0, min(4, params.num_frames))).detach()
+            probe = replace(probe, body_pose=probe.body_pose + 0.3 * torch.randn_like(probe.body_pose))
+            err = (fn(probe) - generic(probe)).abs().max().item()
+        if err < 1e-4:
+            return fn, fast
+        warnings.warn(f"fast anny kinematics disagree with the model by {err:.2e} m; using the slow path")
+    except (AttributeError, KeyError, AssertionError, IndexError, RuntimeError) as exc:
+        warnings.warn(f"fast anny kinematics unavailable ({exc}); using the model's joints path")
+    return generic, None
+
+
+# ----------------------------------------------------------------------------------------------
+# Capsule proxy of the body
+
+
+def joint_parents(body_model) -> np.ndarray:
+    """(J,) parent joint of each joint, -1 for roots and for surface keypoints. Uses the model's
+    ``joint_parents`` if it has one, anny's bone tree otherwise, else a minimum spanning tree of
+    the rest joints (a guess)."""
+    J = len(body_model.joint_names)
+    par = getattr(body_model, "joint_parents", None)
+    if par is not None:
+        return np.asarray(par)
+    m = getattr(body_model, "_m", None)
+    if m is not None and hasattr(m, "bone_parents"):
+        bp = np.asarray(list(m.bone_parents))
+        return np.concatenate([bp, -np.ones(J - len(bp), int)])
+    import torch
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+    from scipy.spatial.distance import cdist
+
+    with torch.no_grad():
+        j = body_model.forward(body_model.zero_params(1), vertices=False).joints[0].cpu().numpy()
+    mst = minimum_spanning_tree(cdist(j, j) + 1e-9)
+    _, pred = breadth_first_order(mst + mst.T, 0, directed=False)
+    return np.where(pred < 0, -1, pred)
+
+
+def _hand_joints(body_model, parents: np.ndarray) -> set[int]:
+    """Wrist joints and all their descendants."""
+    out = set()
+    for side in ("left", "right"):
+        out.add(int(body_model.hand_point_indices(side)[0]))
+    changed = True
+    while changed:
+        changed = False
+        for j, p in enumerate(parents):
+            if p in out and j not in out:
+                out.add(j)
+                changed = True
+    return out
+
+
+def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, radius_scale: float = 1.0,
+                   inscribe_quantile: float = 0.05, sphere_tol: float = 0.004,
+                   sphere_radii=(0.03, 0.02, 0.012), sphere_spacing: float = 0.02):
+    """Body SDF proxy fitted to the rest mesh of the body with ``shape`` (1, S).
+
+    Tapered capsules on the bone segments, inscribed (`fit_capsules` with ``inscribe_quantile``),
+    fitted on all segments so that hand vertices do not inflate the forearm; hand segments are
+    dropped afterwards when ``exclude_hands``. Where the
+    capsules fall short of the mesh by more than ``sphere_tol`` (the flat chest, back, belly and
+    buttocks) and the fast anny kinematics are available (``fast``), spheres tucked under the
+    surface (centre = vertex - r normal, the largest r of ``sphere_radii`` that stays inside)
+    are added on a ``sphere_spacing`` grid and attached to the vertex's dominant bone; they
+    appear as extra "joints" after the model's joints (degenerate segments start = end).
+    """
+    import torch
+    import trimesh
+
+    from cari4d.geometry.mesh_query import signed_distance
+    from cari4d.pipeline.losses import CapsuleProxy, capsule_sdf, fit_capsules, skeleton_segments
+
+    with torch.no_grad():
+        p = body_model.zero_params(1)
+        p = replace(p, shape=shape[:1].detach().to(p.shape))
+        out = body_model.forward(p, vertices=True)
+    V = out.vertices[0].double().cpu().numpy()
+    J = out.joints[0].double().cpu().numpy()
+    parents = joint_parents(body_model)
+    start, end = skeleton_segments(J, parents)
+    proxy = fit_capsules(V, J, start, end, radius_scale=radius_scale, inscribe_quantile=inscribe_quantile)
+    hand = _hand_joints(body_model, parents) if exclude_hands else set()
+    keep = np.array([int(s) not in hand for s in proxy.start])
+    proxy = CapsuleProxy(proxy.start[keep], proxy.end[keep], proxy.r0[keep], proxy.r1[keep], proxy.fit_rmse)
+    if fast is None or not hasattr(body_model, "_weights"):
+        return proxy
+    dominant = body_model._weights.argmax(1).cpu().numpy()
+    on_hand = np.isin(dominant, sorted(hand))
+    sdf_caps = capsule_sdf(torch.as_tensor(V[None], dtype=torch.float32),
+                           torch.as_tensor(J[None], dtype=torch.float32), proxy)[0].numpy()
+    cand = np.nonzero((sdf_caps > sphere_tol) & ~on_hand)[0]
+    if len(cand) == 0:
+        return proxy
+    _, first = np.unique(np.floor(V[cand] / sphere_spacing).astype(np.int64), axis=0, return_index=True)
+    cand = cand[np.sort(first)]
+    normals = np.asarray(trimesh.Trimesh(V, body_model.faces, process=False).vertex_normals)
+    radius = np.zeros(len(cand))
+    centre = V[cand].copy()
+    for r in sorted(sphere_radii):  # keep the largest radius whose sphere stays inside the body
+        c = V[cand] - r * normals[cand]
+        ok = signed_distance(c, V, body_model.faces) < -0.8 * r
+        radius[ok], centre[ok] = r, c[ok]
+    sel = radius > 0
+    if not sel.any():
+        return proxy
+    fast.attach_points(centre[sel], dominant[cand[sel]])
+    nJ = len(body_model.joint_names)
+    ids = nJ + np.arange(int(sel.sum()))
+    return CapsuleProxy(np.concatenate([proxy.start, ids]), np.concatenate([proxy.end, ids]),
+                        np.concatenate([proxy.r0, radius[sel]]), np.concatenate([proxy.r1, radius[sel]]),
+                        proxy.fit_rmse)
+
+
+# ----------------------------------------------------------------------------------------------
+# The optimisation
+
+
+def _as_mask_list(masks, T):
+    if masks is None:
+        return None
+    return [None if masks[t] is None else np.asarray(masks[t], bool) for t in range(T)]
+
+
+def optimize_joint(params, body_model, obj: ObjectTrack, contacts, camera: Camera, obs2d=None,
+                   object_masks=None, human_masks=None, cfg: JointOptConfig | None = None,
+                   detected=None, progress=None) -> JointOptResult:
+    """Jointly refine body pose and object poses over the whole sequence.
+
+    params: BodyParams (T frames); obj: ObjectTrack (pose (T, 4, 4)); contacts (T, 2) probability
+    of left / right hand contact; camera: the sequence camera; obs2d: HumanObservations or
+    Keypoints2D or None; object_masks / human_masks: (T, H, W) bool or length-T sequences of
+    (H, W) bool | None, or None. ``detected`` (T,) is copied into the HumanTrack.
+    Returns the refined parameters, tracks, the per-step loss log and timings.
+    """
+    import torch
+
+    cfg = cfg or JointOptConfig()
+    dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
+    saved = torch.get_num_threads()
+    if cfg.cpu_threads and dev.type == "cpu":
+        torch.set_num_threads(cfg.cpu_threads)
+    try:
+        return _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
+                         detected, progress)
+    finally:
+        torch.set_num_threads(saved)
+
+
+def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
+              detected, progress) -> JointOptResult:
+    import roma
+    import torch
+
+    from cari4d.geometry.sampling import sample_surface
+    from cari4d.pipeline import losses as L
+
+    dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
+    dt = torch.float32
+    T = params.num_frames
+    if obj.pose.shape[0] != T:
+        raise ValueError(f"object track has {obj.pose.shape[0]} frames, body parameters {T}")
+    rng = np.random.default_rng(cfg.seed)
+    timings: dict[str, float] = {}
+
+    def sync():
+        if cfg.profile and dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
+    def timed(name, fn):
+        if not cfg.profile:
+            return fn()
+        sync()
+        t0 = time.perf_counter()
+        out = fn()
+        sync()
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    t_setup = time.perf_counter()
+    # --- object samples (object frame) and initial poses
+    n_max = max(cfg.n_pen_points, cfg.n_contact_points, cfg.n_mask_points, cfg.n_acc_points)
+    pts, _, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
+    P = torch.as_tensor(pts, dtype=dt, device=dev)
+    pose0 = torch.as_tensor(obj.pose, dtype=dt, device=dev)
+    R0, t0 = pose0[:, :3, :3], pose0[:, :3, 3].clone()
+    if cfg.rotation_param == "rotvec":
+        rot = torch.zeros(T, 3, dtype=dt, device=dev)
+    elif cfg.rotation_param == "6d":
+        rot = R0[..., :2].clone()
+    else:
+        raise ValueError(f"rotation_param must be 'rotvec' or '6d', got {cfg.rotation_param!r}")
+    trans = t0.clone()
+    symmetric = obj.symmetry not in (None, "", "none")
+
+    def object_pose(s, e):
+        if cfg.rotation_param == "rotvec":
+            R = roma.rotvec_to_rotmat(rot[s:e]) @ R0[s:e]
+        else:
+            R = roma.special_gramschmidt(rot[s:e])
+        return R, trans[s:e]
+
+    # --- body variables
+    bp = params.detach().clone().to(device=dev, dtype=dt)
+    if bp.hand_pose is None and cfg.optimize_hand_pose:
+        bp = replace(bp, hand_pose=torch.zeros(T, 2, len(body_model.hand_joint_names), 3, dtype=dt, device=dev))
+    flags = {"body_pose": cfg.optimize_body_pose, "hand_pose": cfg.optimize_hand_pose,
+             "global_orient": cfg.optimize_global_orient, "transl": cfg.optimize_transl,
+             "shape": cfg.optimize_shape}
+    variables = [getattr(bp, k) for k, on in flags.items() if on and getattr(bp, k) is not None]
+    if cfg.optimize_object_rotation:
+        variables.append(rot)
+    if cfg.optimize_object_translation:
+        variables.append(trans)
+    for v in variables:
+        v.requires_grad_(True)
+    joints_fn, fast = make_joint_function(body_model, bp, cfg)
+    nJ = len(body_model.joint_names)
+
+    # --- observations
+    active = torch.as_tensor(np.asarray(contacts, np.float32) > cfg.contact_threshold, dtype=dt, device=dev)
+    hand_idx = [list(body_model.hand_point_indices(s)) for s in ("left", "right")]
+    n_h = min(len(h) for h in hand_idx)
+    hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)
+    kp = None
+    if obs2d is not None and cfg.w_j2d > 0:
+        k = keypoints_from_observations(obs2d, body_model)
+        kp = (torch.as_tensor(k.uv, dtype=dt, device=dev),
+              torch.as_tensor(k.conf >= cfg.j2d_min_conf, dtype=dt, device=dev),
+              torch.as_tensor(k.joint, device=dev))
+    mt = None
+    if object_masks is not None and cfg.w_mask > 0:
+        mt = L.build_mask_targets(_as_mask_list(object_masks, T), _as_mask_list(human_masks, T),
+                                  camera.size, cfg.mask_roi_size, cfg.n_mask_pixels, cfg.mask_roi_margin,
+                                  cfg.seed, cfg.mask_roi_pixels).to(dev)
+        if not bool(mt.has_mask.any()):
+            mt = None
+        else:  # the mean spacing of the projected points, in image pixels
+            mask_tol = cfg.mask_tolerance * (mt.area / mt.scale.pow(2) / cfg.n_mask_points).sqrt()
+    proxy = pairs = None
+    if cfg.w_pen > 0 and cfg.pen_last_fraction > 0:
+        proxy = fit_body_proxy(body_model, bp.shape, fast if cfg.pen_spheres else None, cfg.pen_exclude_hands,
+                               cfg.capsule_radius_scale)
+        pairs = L.PenetrationPairs(proxy, cfg.pen_margin, clearance=cfg.pen_clearance)
+    timings["setup"] = time.perf_counter() - t_setup
+
+    opt = torch.optim.Adam(variables, lr=cfg.lr)
+    pen_start = int(round(cfg.n_steps * (1.0 - cfg.pen_last_fraction))) if pairs is not None else cfg.n_steps
+    names = ["contact", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior"]
+    log_rows: list[torch.Tensor] = []
+    log_meta: list[tuple[int, float]] = []
+    ema = None
+    ema_hist: list[float] = []
+    phase_start = 0
+    stopped_early = False
+    step = 0
+    steps_run = 0
+    t_loop = time.perf_counter()
+
+    def window_joints(s, e):
+        return joints_fn(bp.frames(slice(s, e)))
+
+    while step < cfg.n_steps:
+        s, e = _window(rng, T, cfg.window)
+        pen_on = step >= pen_start
+        if pen_on and (step - pen_start) % cfg.pen_refresh_steps == 0:
+            def refresh():
+                with torch.no_grad():
+                    jall = torch.cat([window_joints(a, min(a + 256, T)) for a in range(0, T, 256)])
+                    R, tr = object_pose(0, T)
+                    q = torch.einsum("tij,nj->tni", R, P[: cfg.n_pen_points]) + tr[:, None]
+                    pairs.refresh(q, jall)
+            timed("pen_refresh", refresh)
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * _lr_factor(cfg, step)
+
+        Jall = timed("body_joints", lambda: window_joints(s, e))  # (B, J + attached proxy points, 3)
+        J = Jall[:, :nJ]
+        R, tr = timed("object_pose", lambda: object_pose(s, e))
+        Q = torch.einsum("bij,nj->bni", R, P) + tr[:, None]  # (B, N, 3) camera frame
+        zero = Q.sum() * 0.0
+        terms = {}
+        terms["contact"] = timed("contact", lambda: L.contact_loss(
+            J[:, hand_idx], Q[:, : cfg.n_contact_points], active[s:e], cfg.contact_reduce)
+            if bool(active[s:e].any()) else zero)
+        if kp is not None:
+            uv, valid, jidx = kp
+            terms["j2d"] = timed("j2d", lambda: L.joints2d_loss(
+                J[:, jidx], camera.fx, camera.fy, camera.cx, camera.cy, uv[s:e], valid[s:e]))
+        else:
+            terms["j2d"] = zero
+        if mt is not None:
+            def mask_term():
+                uvp = camera.project(Q[:, : cfg.n_mask_points])
+                return L.mask_chamfer_loss(uvp, mt.dt[s:e], mt.roi[s:e], mt.pixels[s:e], mt.pix_valid[s:e],
+                                           mt.has_mask[s:e], mt.scale[s:e], mt.area[s:e],
+                                           mask_tol[s:e])
+            terms["mask"] = timed("mask", mask_term)
+        else:
+            terms["mask"] = zero
+        terms["pen"] = timed("pen", lambda: pairs.loss(Q[:, : cfg.n_pen_points], Jall, s)) if pen_on else zero
+        terms["acc_body"] = timed("acc_body", lambda: L.acceleration_loss(J))
+        terms["acc_object"] = timed("acc_object", lambda: L.acceleration_loss(
+            tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))
+        terms["transl_prior"] = timed("transl_prior", lambda: L.translation_prior(tr, t0[s:e]))
+        w = {"contact": cfg.w_contact, "j2d": cfg.w_j2d, "mask": cfg.w_mask, "pen": cfg.w_pen,
+             "acc_body": cfg.w_acc_body, "acc_object": cfg.w_acc_object, "transl_prior": cfg.w_transl_prior}
+        weighted = torch.stack([w[n] * terms[n] for n in names])
+        total = weighted.sum()
+
+        def backward():
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+        timed("backward_step", backward)
+        log_rows.append(weighted.detach())
+        log_meta.append((step, cfg.lr * _lr_factor(cfg, step)))
+        steps_run += 1
+        step += 1
+        if progress is not None:
+            progress(step, cfg.n_steps)
+
+        # Early stopping on a smoothed loss: random windows make single steps noisy.
+        if cfg.early_stop and steps_run % 50 == 0:
+            recent = torch.stack(log_rows[-50:]).sum(-1).cpu().numpy()
+            for v in recent:
+                ema = float(v) if ema is None else (1 - cfg.converge_ema) * ema + cfg.converge_ema * float(v)
+            ema_hist.append(ema)
+            k = cfg.converge_steps // 50
+            if step - phase_start >= max(cfg.min_steps_per_phase, cfg.converge_steps) and len(ema_hist) > k:
+                old = ema_hist[-1 - k]
+                if old - ema < cfg.converge_rel_tol * max(abs(old), 1e-12):
+                    if step < pen_start:  # converged without penetration: go on to that phase
+                        step, phase_start, ema, ema_hist = pen_start, pen_start, None, []
+                    else:
+                        stopped_early = step < cfg.n_steps
+                        break
+    timings["loop"] = time.perf_counter() - t_loop
+
+    # --- outputs
+    t_out = time.perf_counter()
+    rows = torch.stack(log_rows).cpu().numpy() if log_rows else np.zeros((0, len(names)))
+    loss_log = {n: rows[:, i].astype(float).tolist() for i, n in enumerate(names)}
+    loss_log["total"] = rows.sum(-1).astype(float).tolist()
+    loss_log["step"] = [float(m[0]) for m in log_meta]
+    loss_log["lr"] = [float(m[1]) for m in log_meta]
+    final = bp.detach()
+    with torch.no_grad():
+        R, tr = object_pose(0, T)
+        pose = np.tile(np.eye(4), (T, 1, 1))
+        pose[:, :3, :3] = R.double().cpu().numpy()
+        pose[:, :3, 3] = tr.double().cpu().numpy()
+        verts, joints = [], []
+        for a in range(0, T, 64):  # full skinning only once, in chunks
+            o = body_model.forward(final.frames(slice(a, min(a + 64, T))), vertices=True)
+            verts.append(o.vertices.float().cpu().numpy())
+            joints.append(o.joints.double().cpu().numpy())
+    human = HumanTrack(np.concatenate(verts), np.asarray(body_model.faces), np.concatenate(joints),
+                       list(body_model.joint_names), body_model.name, body_model.params_to_numpy(final),
+                       None if detected is None else np.asarray(detected, bool))
+    obj_out = replace(obj, pose=pose)
+    timings["outputs"] = time.perf_counter() - t_out
+    return JointOptResult(final, human, obj_out, loss_log, timings, steps_run, stopped_early, proxy)

@@ -1,0 +1,210 @@
+"""Synthetic sequence generator: object + scripted interaction + camera -> sequence folder with GT.
+
+Writes the ARCHITECTURE.md folder layout via ``cari4d.io.sequence.write_sequence``: rgb/, depth/
+(the simulated monocular estimate by default, or the true depth), masks/object, masks/human,
+object_mesh.ply, camera.json, and gt/gt.npz (result schema, per-frame visibility under the schema key
+``object_visibility`` from ``ObjectTrack.visibility``; extras:
+``interaction``, ``object_family``, ``depth_scale``, ``depth_offset``) plus gt/depth/ (true depth).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from cari4d.synth.motion import FAMILY_INTERACTIONS, MotionConfig
+from cari4d.synth.objects import FAMILIES
+from cari4d.synth.render import CameraConfig, DepthNoiseConfig, MaskNoiseConfig
+
+
+@dataclass
+class SynthConfig:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    mask_noise: MaskNoiseConfig = field(default_factory=MaskNoiseConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    body_chunk: int = 50  # frames skinned per batch
+
+
+_BODY = {}
+
+
+def _body_model():
+    from cari4d.body.base import load_body_model
+
+    if "anny" not in _BODY:
+        _BODY["anny"] = load_body_model("anny")
+    return _BODY["anny"]
+
+
+def _to_camera_params(body, params_w, ext: np.ndarray):
+    """World-frame BodyParams -> camera-frame BodyParams for (T, 4, 4) world->camera ``ext``."""
+    import roma
+    import torch
+
+    from cari4d.body.base import BodyParams
+
+    R = torch.as_tensor(ext[:, :3, :3], dtype=body.dtype)
+    t = torch.as_tensor(ext[:, :3, 3], dtype=body.dtype)
+    Rg = roma.rotvec_to_rotmat(params_w.global_orient)
+    go = roma.rotmat_to_rotvec(R @ Rg)
+    tr = (R @ params_w.transl[..., None])[..., 0] + t
+    return BodyParams(go, params_w.body_pose, params_w.shape, tr, params_w.hand_pose)
+
+
+def _apply(P: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return v @ P[:3, :3].T + P[:3, 3]
+
+
+def build_scene(frames: int, seed: int, family: str | None, interaction: str | None,
+                cfg: SynthConfig):
+    """Everything but the pixels: object, motion, camera, camera-frame GT arrays."""
+    from cari4d.synth.motion import animate
+    from cari4d.synth.objects import make_object
+    from cari4d.synth.render import floor_and_wall, place_camera
+
+    rng = np.random.default_rng(seed)
+    fam = family or str(rng.choice(FAMILIES))
+    inter = interaction or str(rng.choice(FAMILY_INTERACTIONS[fam]))
+    obj = make_object(fam, rng)
+    body = _body_model()
+    mot = animate(obj, body, inter, frames, rng, cfg.motion)
+    # Camera looks at the middle of the person's and the object's path at the grasp.
+    obj_c = mot.object_pose[:, :3, 3]
+    pel = mot.joints[:, 0]
+    centre = np.r_[0.5 * (obj_c[:, :2].mean(0) + pel[:, :2].mean(0)), 0.0]
+    d0 = obj_c[0, :2] - pel[0, :2]
+    facing = float(np.arctan2(d0[1], d0[0]))  # the person initially faces the object
+    cam, ext = place_camera(rng, centre, facing, frames, cfg.camera)
+    eye = -ext[0, :3, :3].T @ ext[0, :3, 3]
+    look = np.arctan2(centre[1] - eye[1], centre[0] - eye[0])
+    statics = floor_and_wall(rng, centre, float(look)) + list(mot.statics)
+    params_c = _to_camera_params(body, mot.body_params, ext)
+    obj_pose_c = ext @ mot.object_pose
+    from cari4d.synth.render import clothing_colors
+
+    body_cols = clothing_colors(body.vertex_part_labels(), list(body.part_names), rng)
+    return dict(rng=rng, family=fam, interaction=inter, obj=obj, body=body, motion=mot, camera=cam,
+                ext=ext, statics=statics, params_c=params_c, obj_pose_c=obj_pose_c,
+                body_colors=body_cols)
+
+
+def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | None = None,
+                      interaction: str | None = None, width: int = 640, height: int = 480,
+                      depth: str = "estimate", imperfect_masks: bool = False,
+                      progress: Callable[[int, int], None] | None = None,
+                      cfg: SynthConfig | None = None) -> Path:
+    """Generate one synthetic sequence folder at ``out_dir``; deterministic per ``seed``.
+
+    ``depth``: ``"estimate"`` writes the simulated monocular estimate to depth/ (true depth always
+    goes to gt/depth/), ``"true"`` writes the true depth to depth/. ``progress(done, total)`` is
+    called after every frame.
+    """
+    import torch
+    import trimesh
+
+    from cari4d.geometry.render import MeshInstance, render, render_object_poses
+    from cari4d.io.images import write_depth
+    from cari4d.io.results import save_result
+    from cari4d.io.sequence import write_sequence
+    from cari4d.synth.render import DepthNoise, estimate_depth, perturb_mask
+    from cari4d.types import Frame, HOITrack, HumanTrack, ObjectTrack
+
+    if depth not in ("estimate", "true"):
+        raise ValueError(f"depth must be 'estimate' or 'true', got {depth!r}")
+    from dataclasses import replace
+
+    cfg = cfg or SynthConfig()
+    cfg = replace(cfg, camera=replace(cfg.camera, width=int(width), height=int(height)))
+    sc = build_scene(frames, seed, family, interaction, cfg)
+    rng, obj, body, cam, ext = sc["rng"], sc["obj"], sc["body"], sc["camera"], sc["ext"]
+    T = frames
+    noise = DepthNoise.draw(rng, cfg.depth_noise)
+    noise_rng = np.random.default_rng([seed, 1])
+    mask_rng = np.random.default_rng([seed, 2])
+    out_dir = Path(out_dir)
+
+    # Skin all frames (camera frame) in chunks; J from the same pass.
+    verts, joints = [], []
+    with torch.no_grad():
+        for s in range(0, T, cfg.body_chunk):
+            o = body.forward(sc["params_c"].frames(slice(s, s + cfg.body_chunk)), vertices=True)
+            verts.append(o.vertices.numpy().astype(np.float32))
+            joints.append(o.joints.double().numpy())
+    verts = np.concatenate(verts)
+    joints = np.concatenate(joints)
+    obj_pose = sc["obj_pose_c"]
+    # Visibility: visible object pixels over the pixels of the object rendered alone.
+    alone = render_object_poses(cam, obj.vertices, obj.faces, obj_pose, maps=("instance",)).instance == 0
+    n_alone = alone.reshape(T, -1).sum(1)
+    visibility = np.zeros(T)
+
+    def frame_iter():
+        for t in range(T):
+            meshes = [MeshInstance(verts[t], body.faces, sc["body_colors"]),
+                      MeshInstance(_apply(obj_pose[t], obj.vertices), obj.faces, obj.vertex_colors)]
+            for v, f, c in sc["statics"]:
+                meshes.append(MeshInstance(_apply(ext[t], v), f, c))
+            r = render(cam, meshes, smooth=True)
+            hm, om = r.instance[0] == 0, r.instance[0] == 1
+            visibility[t] = om.sum() / max(n_alone[t], 1)
+            d_true = r.depth[0]
+            write_depth(out_dir / "gt" / "depth" / f"{t:06d}.png", d_true)
+            d_out = d_true if depth == "true" else estimate_depth(d_true, noise, cfg.depth_noise, noise_rng)
+            if imperfect_masks:
+                hm = perturb_mask(hm, cfg.mask_noise, mask_rng)
+                om = perturb_mask(om, cfg.mask_noise, mask_rng)
+                if t > 0 and mask_rng.random() < cfg.mask_noise.miss_prob:
+                    om = np.zeros_like(om)
+            if progress is not None:
+                progress(t + 1, T)
+            yield Frame(t, r.rgb[0], d_out.astype(np.float32), om, hm)
+
+    mesh = trimesh.Trimesh(obj.vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
+    write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=mesh)
+    mot = sc["motion"]
+    gt = HOITrack(
+        frames=np.arange(T),
+        object=ObjectTrack(obj.vertices, obj.faces, obj_pose, visibility=visibility.copy(),
+                           vertex_colors=obj.vertex_colors, symmetry=obj.symmetry),
+        human=HumanTrack(verts, body.faces, joints, list(body.joint_names), body.name,
+                         params=body.params_to_numpy(sc["params_c"])),
+        contacts=mot.contacts.astype(np.float64),
+        extras={"interaction": np.asarray(sc["interaction"]),
+                "object_family": np.asarray(sc["family"]), "depth_scale": np.asarray(noise.scale),
+                "depth_offset": np.asarray(noise.offset), "hand_object_distance": mot.hand_dist,
+                "camera_extrinsics_world": ext, "depth_source": np.asarray(depth)},
+    )
+    save_result(out_dir / "gt" / "gt.npz", gt)
+    return out_dir
+
+
+# Fixed benchmark split: every family and every interaction appears; seeds fixed.
+SPLITS: dict[str, list[dict]] = {
+    "synth-bench": [
+        {"name": f"{i:02d}_{fam}_{inter}", "seed": 1000 + i, "family": fam, "interaction": inter,
+         "frames": 150}
+        for i, (fam, inter) in enumerate([
+            ("box", "lift_carry"), ("crate", "lift_carry"), ("bottle", "one_hand"), ("bag", "one_hand"),
+            ("stool", "rotate"), ("chair", "push"), ("table", "push"), ("board", "lift_carry"),
+            ("ball", "one_hand"), ("bucket", "lift_carry"), ("irregular", "rotate"), ("box", "push"),
+        ])
+    ],
+}
+
+
+def generate_split(name: str, out_dir, progress: Callable[[str, int, int], None] | None = None,
+                   **kwargs) -> list[Path]:
+    """Generate every sequence of split ``name`` into ``out_dir/<sequence name>``."""
+    if name not in SPLITS:
+        raise ValueError(f"unknown split {name!r}; available: {', '.join(SPLITS)}")
+    out = []
+    for spec in SPLITS[name]:
+        cb = None if progress is None else (lambda d, n, s=spec["name"]: progress(s, d, n))
+        kw = {"frames": spec["frames"], **kwargs}
+        out.append(generate_sequence(Path(out_dir) / spec["name"], seed=spec["seed"], family=spec["family"],
+                                     interaction=spec["interaction"], progress=cb, **kw))
+    return out

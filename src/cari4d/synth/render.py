@@ -1,0 +1,209 @@
+"""Camera placement, scene dressing (floor, wall, clothing colours) and sensor simulation.
+
+Depth estimate model (``DepthNoiseConfig``), applied to the true z-depth D of a frame:
+    D_est = s * (D + warp(u, v) * D) + o, blurred across edges, with holes (0 = invalid),
+where s is a per-sequence global scale (|s - 1| <= scale_error), o a per-sequence offset and
+warp a smooth low-frequency field (a few cosines) of relative amplitude ``warp_amplitude``. This is
+what a monocular metric-depth network gets wrong: global scale, a bias, slow distortions, and
+mixed foreground/background depths at object edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cari4d.types import Camera
+
+
+@dataclass
+class CameraConfig:
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0
+    hfov_deg: tuple[float, float] = (45.0, 75.0)
+    distance: tuple[float, float] = (1.5, 4.0)  # from the interaction centre, metres
+    height_m: tuple[float, float] = (0.9, 1.7)
+    move_prob: float = 0.4  # chance of a slowly moving (dolly) camera
+    move_max: float = 0.4  # metres over the sequence
+
+
+@dataclass
+class DepthNoiseConfig:
+    scale_error: float = 0.10  # |s - 1| <= this, uniform
+    offset: float = 0.05  # |o| <= this metres, uniform
+    warp_amplitude: float = 0.03  # relative depth error of the low-frequency warp (max)
+    warp_waves: int = 3
+    edge_blur_px: float = 1.5  # Gaussian sigma mixing depths across discontinuities
+    hole_fraction: float = 0.01  # fraction of pixels in random invalid blobs
+    frame_jitter: float = 0.005  # per-frame relative scale jitter (temporal flicker)
+
+
+@dataclass
+class MaskNoiseConfig:
+    boundary_px: int = 2  # max erosion/dilation of a mask boundary
+    blob_prob: float = 0.3  # chance of a spurious/missing blob on the boundary per frame
+    miss_prob: float = 0.03  # chance that a later frame's object mask is missing (empty)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) world -> camera transform (OpenCV axes) of a camera at ``eye`` looking at ``target``
+    in a z-up world."""
+    d = target - eye
+    d = d / np.linalg.norm(d)
+    right = np.cross(d, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(d, right)
+    R_wc = np.stack([right, down, d], -1)
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ eye
+    return T
+
+
+def place_camera(rng, centre: np.ndarray, facing: float, T: int, cfg: CameraConfig):
+    """Intrinsics and (T, 4, 4) world->camera extrinsics looking at ``centre`` from the side the
+    person faces (``facing``: heading of the person at the interaction) within +-60 degrees."""
+    cam = Camera.from_fov(cfg.width, cfg.height, rng.uniform(*cfg.hfov_deg), cfg.fps)
+    az = facing + rng.uniform(-1.05, 1.05)  # in front of the person, the object in between
+    # Narrow fields of view need more distance to keep the person in frame.
+    hfov = 2 * np.arctan(cfg.width / 2 / cam.fx)
+    # Distance at which a 2.5 m tall band (person plus margin) fills the vertical field of view.
+    need = 1.25 / np.tan(min(hfov, 2 * np.arctan(cfg.height / 2 / cam.fy)) / 2)
+    dist = float(np.clip(need * rng.uniform(1.0, 1.35), *cfg.distance))
+    h = rng.uniform(*cfg.height_m)
+    eye0 = centre + dist * np.array([np.cos(az), np.sin(az), 0.0])
+    eye0[2] = h
+    target = np.array([centre[0], centre[1], 0.9])
+    move = np.zeros(3)
+    if rng.random() < cfg.move_prob:
+        a = rng.uniform(0, 2 * np.pi)
+        move = rng.uniform(0.1, cfg.move_max) * np.array([np.cos(a), np.sin(a), 0.0])
+    s = np.linspace(0, 1, T)
+    ext = np.stack([look_at(eye0 + move * si, target) for si in s])
+    return cam, ext
+
+
+def clothing_colors(part_labels: np.ndarray, part_names: list[str], rng) -> np.ndarray:
+    """(V,) body part labels -> (V, 3) uint8: skin, shirt, trousers and shoes of random colours."""
+    skin = np.array([[224, 180, 150], [198, 140, 105], [160, 110, 80], [110, 75, 55], [240, 200, 170]])
+    sk = skin[rng.integers(len(skin))] * rng.uniform(0.92, 1.05)
+    shirt = rng.uniform(30, 230, 3)
+    trousers = rng.uniform(20, 160, 3)
+    shoes = rng.uniform(10, 90, 3)
+    long_sleeves = rng.random() < 0.5
+    table = {}
+    for i, n in enumerate(part_names):
+        base = n.split(".")[0]
+        if base in ("head", "hand"):
+            table[i] = sk
+        elif base in ("torso", "upperarm"):
+            table[i] = shirt
+        elif base == "forearm":
+            table[i] = shirt if long_sleeves else sk
+        elif base in ("thigh", "shin"):
+            table[i] = trousers
+        else:
+            table[i] = shoes
+    lut = np.stack([table[i] for i in range(len(part_names))])
+    col = lut[part_labels]
+    col = col * (1 + 0.03 * rng.standard_normal((len(col), 1)))
+    return np.clip(col, 0, 255).astype(np.uint8)
+
+
+def floor_and_wall(rng, centre: np.ndarray, facing_cam: float):
+    """World-frame meshes [(vertices, faces, colours)] of a tiled floor and a back wall."""
+    n, size = 41, 16.0
+    g = np.linspace(-size / 2, size / 2, n)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    v = np.stack([X.ravel() + centre[0], Y.ravel() + centre[1], np.zeros(n * n)], -1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    c1, c2 = rng.uniform(60, 200, 3), rng.uniform(60, 200, 3)
+    tile = ((np.floor(X / 0.6) + np.floor(Y / 0.6)) % 2).ravel()[:, None]
+    col = (c1 * (1 - tile * 0.35) * 0.5 + c2 * 0.5).astype(np.uint8) if rng.random() < 0.5 else \
+        np.tile(c1.astype(np.uint8), (n * n, 1))
+    floor = (v, f, col)
+    # Back wall 2.5-4 m behind the scene centre as seen from the camera.
+    back = facing_cam
+    dirv = np.array([np.cos(back), np.sin(back), 0.0])
+    side = np.array([-dirv[1], dirv[0], 0.0])
+    w0 = centre + dirv * rng.uniform(2.5, 4.0)
+    s = np.linspace(-6, 6, 13)
+    z = np.linspace(0, 3.5, 8)
+    S, Z = np.meshgrid(s, z, indexing="ij")
+    wv = w0 + S.ravel()[:, None] * side + Z.ravel()[:, None] * [0, 0, 1.0]
+    idx = np.arange(S.size).reshape(S.shape)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    wf = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    wc = np.tile(rng.uniform(90, 230, 3).astype(np.uint8), (len(wv), 1))
+    return [floor, (wv, wf, wc)]
+
+
+@dataclass
+class DepthNoise:
+    """The per-sequence draw of the depth-estimate error model."""
+
+    scale: float
+    offset: float
+    warp_coef: np.ndarray  # (K,) amplitudes
+    warp_freq: np.ndarray  # (K, 2) cycles per image
+    warp_phase: np.ndarray  # (K,)
+
+    @classmethod
+    def draw(cls, rng, cfg: DepthNoiseConfig) -> "DepthNoise":
+        k = cfg.warp_waves
+        coef = rng.uniform(-1, 1, k)
+        coef *= cfg.warp_amplitude / max(np.abs(coef).sum(), 1e-9)  # |warp| <= amplitude
+        return cls(1.0 + rng.uniform(-cfg.scale_error, cfg.scale_error), rng.uniform(-cfg.offset, cfg.offset),
+                   coef, rng.uniform(0.2, 1.2, (k, 2)) * rng.choice([-1, 1], (k, 2)), rng.uniform(0, 2 * np.pi, k))
+
+    def warp(self, H: int, W: int) -> np.ndarray:
+        v, u = np.mgrid[0:H, 0:W]
+        arg = (self.warp_freq[:, 0, None, None] * u / W + self.warp_freq[:, 1, None, None] * v / H) * 2 * np.pi
+        return (self.warp_coef[:, None, None] * np.cos(arg + self.warp_phase[:, None, None])).sum(0)
+
+
+def estimate_depth(depth: np.ndarray, noise: DepthNoise, cfg: DepthNoiseConfig, rng) -> np.ndarray:
+    """(H, W) true depth (0 = background/invalid) -> (H, W) float32 simulated monocular estimate."""
+    import cv2
+
+    H, W = depth.shape
+    valid = depth > 0
+    s = noise.scale * (1 + rng.uniform(-cfg.frame_jitter, cfg.frame_jitter))
+    est = s * depth * (1 + noise.warp(H, W)) + noise.offset
+    if cfg.edge_blur_px > 0:
+        # Blur a filled copy so edges mix foreground and background depths, as networks do.
+        filled = np.where(valid, est, est[valid].max() if valid.any() else 0).astype(np.float32)
+        est = cv2.GaussianBlur(filled, (0, 0), cfg.edge_blur_px)
+    est = np.where(valid, est, 0.0)
+    if cfg.hole_fraction > 0:
+        n_blobs = max(1, int(cfg.hole_fraction * H * W / 60))
+        holes = np.zeros((H, W), np.uint8)
+        cx, cy = rng.integers(0, W, n_blobs), rng.integers(0, H, n_blobs)
+        r = rng.integers(2, 7, n_blobs)
+        for x, y, rr in zip(cx, cy, r):
+            cv2.circle(holes, (int(x), int(y)), int(rr), 1, -1)
+        est[holes > 0] = 0.0
+    return np.maximum(est, 0).astype(np.float32)
+
+
+def perturb_mask(mask: np.ndarray, cfg: MaskNoiseConfig, rng) -> np.ndarray:
+    """A segmenter-like imperfect copy of a (H, W) bool mask (boundary noise, spurious blobs)."""
+    import cv2
+
+    m = mask.astype(np.uint8)
+    if m.sum() == 0:
+        return mask.copy()
+    k = int(rng.integers(0, cfg.boundary_px + 1))
+    if k > 0:
+        ker = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
+        m = cv2.dilate(m, ker) if rng.random() < 0.5 else cv2.erode(m, ker)
+    if rng.random() < cfg.blob_prob:
+        ys, xs = np.nonzero(mask)
+        i = rng.integers(len(xs))
+        r = int(max(2, 0.1 * np.sqrt(mask.sum())))
+        cv2.circle(m, (int(xs[i]), int(ys[i])), r, int(rng.random() < 0.5), -1)
+    return m > 0

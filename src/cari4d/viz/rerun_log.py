@@ -1,0 +1,187 @@
+"""recording.rrd: the input and the reconstruction over time, for the rerun viewer (`cari4d view`).
+
+Entities (timelines ``frame`` = input frame index and ``time`` = seconds):
+
+    world                      OpenCV axes (RDF: x right, y down, z forward), static
+    world/camera               the input camera (pinhole at the origin), static
+    world/camera/image         input colour (JPEG-compressed)
+    world/camera/depth         input depth, metres (when the sequence has depth)
+    world/camera/masks         input masks: 1 = object, 2 = human (when the sequence has masks)
+    world/human                body mesh per frame
+    world/object               object mesh (static, object frame) moved by a per-frame transform
+    world/hands/left|right     hand marker point, green while in contact
+    contacts/left|right        contact probability (scalar plot)
+    object/visibility          fraction of the object not hidden (when present)
+
+rerun-sdk is an optional dependency (``pip install 'cari4d[viz]'``).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from cari4d.errors import BackendUnavailable, InputError
+from cari4d.types import HOITrack
+from cari4d.viz._common import (
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, object_colors,
+)
+
+RECORDING_NAME = "recording.rrd"
+_IDLE_HAND = (200, 200, 200)
+
+
+def _import_rerun():
+    try:
+        import rerun as rr
+    except ImportError as exc:
+        if getattr(exc, "name", None) in ("rerun", "rerun_sdk"):
+            raise BackendUnavailable("The rerun recording needs rerun-sdk, which is not installed: "
+                                     "pip install 'cari4d[viz]'.") from None
+        raise BackendUnavailable(f"rerun-sdk is installed but cannot be imported ({exc}); reinstall it "
+                                 "with pip install 'cari4d[viz]' (numpy < 2 needs pyarrow < 26).") from None
+    return rr
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3), (F, 3) -> (V, 3) unit normals (trimesh's area-weighted vertex normals)."""
+    import trimesh
+
+    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, np.float32)
+
+
+def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECORDING_NAME, stride: int = 1,
+                          fps: float | None = None, jpeg_quality: int = 85) -> Path:
+    """Write the rerun recording of ``track`` (entities in the module docstring) and return its path.
+
+    ``reader`` (a SequenceReader, or a list of Frames with ``.camera``) adds the input images,
+    depth, masks and the camera; without it only the 3D tracks and the contact plots are logged.
+    Frames ``0, stride, ...`` of the track are logged. ``fps`` defaults to the camera's (else 30).
+    The file is written under a temporary name and renamed when complete.
+    """
+    rr = _import_rerun()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    camera = getattr(reader, "camera", None)
+    fps = fps or (camera.fps if camera is not None else 30.0)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    rec = rr.new_recording("cari4d", recording_id=str(uuid.uuid4()), make_default=False)
+    try:
+        rec.save(str(tmp))
+        _log_static(rr, rec, track, camera)
+        _log_frames(rr, rec, track, reader, max(1, int(stride)), fps, jpeg_quality)
+        rec.flush(blocking=True)
+        rr.disconnect(recording=rec)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _log_static(rr, rec, track: HOITrack, camera) -> None:
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)
+    if camera is not None:
+        rec.log("world/camera", rr.Pinhole(image_from_camera=camera.K, width=camera.width, height=camera.height,
+                                           camera_xyz=rr.ViewCoordinates.RDF), static=True)
+        rec.log("world/camera/masks", rr.AnnotationContext(
+            [(0, "background", (0, 0, 0)), (1, "object", OBJECT_COLOR), (2, "human", HUMAN_COLOR)]), static=True)
+    o = track.object
+    rec.log("world/object", rr.Mesh3D(vertex_positions=np.asarray(o.vertices, np.float32),
+                                      triangle_indices=np.asarray(o.faces, np.uint32),
+                                      vertex_normals=_vertex_normals(o.vertices, o.faces),
+                                      vertex_colors=object_colors(track)), static=True)
+    # The body's triangles and colour never change: logged once, only positions/normals per frame.
+    rec.log("world/human", rr.Mesh3D.from_fields(triangle_indices=np.asarray(track.human.faces, np.uint32),
+                                                 albedo_factor=(*HUMAN_COLOR, 255)), static=True)
+    for side in SIDES:
+        rec.log(f"contacts/{side}", rr.SeriesLine(name=f"{side} hand contact"), static=True)
+
+
+def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_quality: int) -> None:
+    h, o = track.human, track.object
+    hands = hand_positions(track)
+    times = frame_times(track, fps)
+    for i in range(0, track.num_frames, stride):
+        t = int(track.frames[i])
+        rec.set_time_sequence("frame", t)
+        rec.set_time_seconds("time", float(times[i]))
+        if reader is not None:
+            _log_inputs(rr, rec, reader[t], jpeg_quality)
+        rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
+                                                     vertex_normals=_vertex_normals(h.vertices[i], h.faces)))
+        rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
+        for s, side in enumerate(SIDES):
+            p = float(track.contacts[i, s])
+            rec.log(f"contacts/{side}", rr.Scalar(p))
+            if np.isfinite(hands[i, s]).all():
+                color = CONTACT_COLOR if p > 0.5 else _IDLE_HAND
+                rec.log(f"world/hands/{side}", rr.Points3D(hands[i, s][None], colors=[color], radii=0.02))
+        if o.visibility is not None:
+            rec.log("object/visibility", rr.Scalar(float(o.visibility[i])))
+
+
+def _log_inputs(rr, rec, frame, jpeg_quality: int) -> None:
+    rec.log("world/camera/image", rr.Image(frame.rgb).compress(jpeg_quality=jpeg_quality))
+    if frame.depth is not None:
+        # millimetres as uint16, like the input's depth PNGs: half the size of float32 metres
+        mm = np.clip(np.nan_to_num(frame.depth) * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
+        rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
+    if frame.object_mask is not None or frame.human_mask is not None:
+        labels = np.zeros(frame.rgb.shape[:2], np.uint8)
+        if frame.human_mask is not None:
+            labels[frame.human_mask] = 2
+        if frame.object_mask is not None:
+            labels[frame.object_mask] = 1  # the object is usually in front of the hands holding it
+        rec.log("world/camera/masks", rr.SegmentationImage(labels))
+
+
+def resolve_recording(path: str | Path) -> Path:
+    """An output folder, its result.npz or a .rrd file -> the recording's path (written from the
+    result, without input images, when only result.npz exists)."""
+    path = Path(path)
+    if path.suffix == ".rrd":
+        if not path.is_file():
+            raise InputError(f"Recording {path} does not exist; `cari4d run SEQ --out OUT` writes OUT/{RECORDING_NAME}.")
+        return path
+    folder = path if path.is_dir() else path.parent
+    rrd = folder / RECORDING_NAME
+    if rrd.is_file():
+        return rrd
+    result = path if path.suffix == ".npz" else folder / "result.npz"
+    if not result.is_file():
+        raise InputError(f"{path} holds neither {RECORDING_NAME} nor result.npz; give the output folder of "
+                         "`cari4d run SEQ --out OUT`.")
+    from cari4d.io.results import load_result
+
+    return write_rerun_recording(load_result(result), None, rrd)
+
+
+def _has_display() -> bool:
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def viewer_command(rrd: Path) -> list[str]:
+    """The command that opens ``rrd`` in the rerun viewer shipped with rerun-sdk."""
+    return [sys.executable, "-m", "rerun", str(rrd)]
+
+
+def view_cli(path: str | Path) -> Path:
+    """`cari4d view`: open the recording of an output folder in the rerun viewer; without a display,
+    print how to open it elsewhere. Returns the recording's path."""
+    _import_rerun()
+    rrd = resolve_recording(path)
+    if not _has_display():
+        print(f"No display here. Copy {rrd} to a machine with one and run `rerun {rrd.name}` "
+              f"(pip install 'cari4d[viz]'), or serve it to a browser: rerun --web-viewer {rrd}")
+        return rrd
+    subprocess.Popen(viewer_command(rrd), start_new_session=True)
+    print(f"Opening {rrd} in the rerun viewer.")
+    return rrd

@@ -1,0 +1,143 @@
+import numpy as np
+import pytest
+import torch
+
+from cari4d.coconet.data import align_depth_mad, perturb_window, PerturbConfig
+from cari4d.coconet.model import CoCoNet, CoCoNetConfig, matrix_to_rot6d, rot6d_to_matrix
+from cari4d.coconet.targets import (
+    apply_body_pose_delta, apply_object_deltas, body_pose_delta_6d, nearest_symmetric_truth, rotation_delta_6d,
+)
+from cari4d.coconet.train import LossWeights, losses
+
+SMALL = CoCoNetConfig(crop=32, dim=32, heads=2, ffn=64, num_body_joints=3, num_shape=2)
+
+
+def _inputs(b=1, t=4, s=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, t, 8, s, s, generator=g), torch.randn(b, t, 8, s, s, generator=g)
+
+
+def test_output_shapes_and_identity_at_initialisation():
+    net = CoCoNet(SMALL).eval()
+    obs, ren = _inputs(2, 5)
+    out = net(obs, ren)
+    assert out["obj_rot6d"].shape == (2, 5, 6) and out["body_rot6d"].shape == (2, 5, 3, 6)
+    assert out["contact_logits"].shape == (2, 5, 2) and out["shape"].shape == (2, 5, 2)
+    # zero-initialised heads: "no correction" until trained
+    eye = torch.eye(3).expand(2, 5, 3, 3)
+    assert torch.allclose(rot6d_to_matrix(out["obj_rot6d"]), eye, atol=1e-6)
+    assert out["obj_transl"].abs().max() == 0
+
+
+def test_padding_frames_do_not_influence_real_frames():
+    torch.manual_seed(0)
+    net = CoCoNet(SMALL).eval()
+    for p in net.heads.parameters():  # non-zero heads so that outputs depend on features
+        torch.nn.init.normal_(p, std=0.1)
+    for blk in net.blocks:
+        blk.blend_logit.data.fill_(2.0)  # mostly temporal
+    obs, ren = _inputs(1, 4)
+    mask = torch.tensor([[False, False, False, True]])
+    a = net(obs, ren, mask)["obj_transl"][:, :3]
+    obs2 = obs.clone()
+    obs2[:, 3] = 100.0
+    b = net(obs2, ren, mask)["obj_transl"][:, :3]
+    assert torch.allclose(a, b, atol=1e-5)
+    c = net(obs2, ren)["obj_transl"][:, :3]  # without the mask the padded frame does leak in
+    assert not torch.allclose(a, c, atol=1e-4)
+
+
+def test_blend_factor_is_in_unit_interval():
+    blk = CoCoNet(SMALL).blocks[0]
+    for v in (-50.0, 0.0, 50.0):
+        blk.blend_logit.data.fill_(v)
+        assert 0.0 <= float(blk.blend) <= 1.0
+    blk.blend_logit.data.fill_(0.0)
+    assert float(blk.blend) == pytest.approx(0.5)
+
+
+def test_rot6d_round_trip():
+    import roma
+
+    R = roma.random_rotmat(10).double()
+    assert torch.allclose(rot6d_to_matrix(matrix_to_rot6d(R)), R, atol=1e-10)
+
+
+def test_deltas_take_a_pose_to_its_target():
+    import roma
+
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (6, 1, 1))
+    poses[:, :3, :3] = roma.random_rotmat(6).double().numpy()
+    poses[:, :3, 3] = rng.normal(size=(6, 3))
+    target = poses.copy()
+    target[:, :3, :3] = roma.random_rotmat(6).double().numpy()
+    target[:, :3, 3] += 0.1
+    d6 = rotation_delta_6d(target[:, :3, :3], poses[:, :3, :3])
+    dt = (target[:, :3, 3] - poses[:, :3, 3]) / 0.9
+    np.testing.assert_allclose(apply_object_deltas(poses, d6, dt, 0.9), target, atol=1e-6)
+    cur, tgt = torch.randn(6, 4, 3).double() * 0.5, torch.randn(6, 4, 3).double() * 0.5
+    back = apply_body_pose_delta(cur, body_pose_delta_6d(tgt, cur))
+    assert torch.allclose(roma.rotvec_to_rotmat(back), roma.rotvec_to_rotmat(tgt), atol=1e-6)
+
+
+def test_symmetric_truth_is_the_equivalent_nearest_the_initialisation():
+    import roma
+
+    R_true = np.eye(3)[None]
+    spin = roma.rotvec_to_rotmat(torch.tensor([[0.0, 0.0, 2.0]])).double().numpy()  # 115 deg about z
+    chosen = nearest_symmetric_truth(R_true, spin, "continuous:z")
+    # the truth spun to within 5 deg (the 10 deg discretisation) of the initial spin about z
+    ang = np.degrees(np.arccos((np.trace(chosen[0] @ spin[0].T) - 1) / 2))
+    assert ang < 5.1
+    assert np.allclose(nearest_symmetric_truth(R_true, spin, "none"), R_true)
+    half = roma.rotvec_to_rotmat(torch.tensor([[0.0, 0.0, 3.0]])).double().numpy()
+    chosen = nearest_symmetric_truth(R_true, half, "discrete:2:z")
+    assert np.allclose(chosen[0], np.diag([-1.0, -1.0, 1.0]), atol=1e-9)
+
+
+def test_depth_alignment_recovers_scale_and_shift():
+    rng = np.random.default_rng(0)
+    true = rng.uniform(1.5, 3.0, (40, 50)).astype(np.float32)
+    est = (true - 0.2) / 1.1
+    mask = np.ones_like(true, bool)
+    np.testing.assert_allclose(align_depth_mad(est, true, mask), true, atol=1e-4)
+
+
+def test_perturbation_sizes_match_the_configuration():
+    rng = np.random.default_rng(1)
+    cfg = PerturbConfig(obj_rot_deg=10.0, obj_transl_m=0.04, body_transl_m=0.05, body_pose_rad=0.08, jitter_fraction=0.0)
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    body = {"transl": np.zeros((2, 3)), "body_pose": np.zeros((2, 5, 3)), "shape": np.zeros((1, 4))}
+    dt, dr = [], []
+    for _ in range(400):
+        p, b = perturb_window(rng, poses, body, cfg)
+        dt.append(p[0, :3, 3])
+        dr.append(np.degrees(np.arccos(np.clip((np.trace(p[0, :3, :3]) - 1) / 2, -1, 1))))
+        assert np.allclose(p[0], p[1])  # no jitter: one offset per window
+    assert np.std(dt) == pytest.approx(0.04, rel=0.1)
+    # the angle of an isotropic rotation vector with per-axis sigma s has mean s * sqrt(8 / pi)
+    assert np.mean(dr) == pytest.approx(10.0 * np.sqrt(8 / np.pi), rel=0.1)
+
+
+def test_a_few_steps_overfit_one_batch():
+    torch.manual_seed(0)
+    net = CoCoNet(SMALL)
+    obs, ren = _inputs(2, 4)
+    g = torch.Generator().manual_seed(1)
+    target = {
+        "obj_rot6d": torch.tensor([1.0, 0, 0, 0, 1, 0]) + 0.2 * torch.randn(2, 4, 6, generator=g),
+        "obj_transl": 0.3 * torch.randn(2, 4, 3, generator=g),
+        "body_rot6d": torch.tensor([1.0, 0, 0, 0, 1, 0]) + 0.2 * torch.randn(2, 4, 3, 6, generator=g),
+        "body_transl": 0.3 * torch.randn(2, 4, 3, generator=g),
+        "contacts": (torch.rand(2, 4, 2, generator=g) > 0.5).float(),
+    }
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss = sum(losses(net(obs, ren), target, LossWeights(contacts=1.0)).values())
+        first = first if first is not None else float(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < first / 5

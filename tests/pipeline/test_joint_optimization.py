@@ -1,0 +1,321 @@
+"""Joint optimisation: loss terms on plain tensors, the fast anny joints, and end-to-end scenes.
+
+End-to-end scenes use the real anny body (zero pose, 3 m in front of the camera), a few frames
+and a few hundred steps, with torch on one thread (the optimiser's default on the CPU).
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from cari4d.pipeline import losses as L
+from cari4d.pipeline.joint_optimization import (
+    JointOptConfig, Keypoints2D, _lr_factor, _window, keypoints_from_observations, make_joint_function,
+    optimize_joint,
+)
+from cari4d.types import Camera, ObjectTrack
+
+CAM = Camera.from_fov(160, 120, 60.0)
+
+
+# ---------------------------------------------------------------------------------------------- losses
+def test_contact_loss_min_over_hand_points_and_gating():
+    hand = torch.tensor([[[[0.05, 0, 0], [0.2, 0, 0]], [[0.0, 0.3, 0], [0.0, 0.3, 0]]]])  # (1, 2, 2, 3)
+    obj = torch.zeros(1, 1, 3)
+    # Left hand: nearest point at 5 cm -> 0.0025; right hand inactive.
+    assert L.contact_loss(hand, obj, torch.tensor([[1.0, 0.0]])).item() == pytest.approx(0.0025, rel=1e-5)
+    assert L.contact_loss(hand, obj, torch.tensor([[1.0, 0.0]]), "mean").item() == pytest.approx(
+        (0.0025 + 0.04) / 2, rel=1e-5)
+    assert L.contact_loss(hand, obj, torch.tensor([[0.0, 1.0]])).item() == pytest.approx(0.09, rel=1e-5)
+
+
+def test_joints2d_loss_known_projection_and_gate():
+    j = torch.tensor([[[0.1, -0.2, 2.0], [0.0, 0.0, 1.0]]])
+    cam = Camera(100.0, 100.0, 50.0, 40.0, 100, 80)
+    uv = torch.tensor([[[55.0 + 3.0, 30.0 - 4.0], [0.0, 0.0]]])  # first: 5 px off; second gated
+    v = L.joints2d_loss(j, cam.fx, cam.fy, cam.cx, cam.cy, uv, torch.tensor([[1.0, 0.0]]))
+    assert v.item() == pytest.approx(25.0, rel=1e-5)
+
+
+def test_acceleration_loss_zero_for_constant_velocity_and_exact_for_quadratic():
+    t = torch.arange(6, dtype=torch.float32)
+    lin = torch.stack([t, 2 * t, -t], -1)[:, None]
+    assert L.acceleration_loss(lin).item() == pytest.approx(0.0, abs=1e-9)
+    quad = torch.stack([t * t, 0 * t, 0 * t], -1)[:, None]  # second difference 2 everywhere
+    assert L.acceleration_loss(quad).item() == pytest.approx(4.0, rel=1e-6)
+    assert L.translation_prior(torch.ones(3, 3), torch.zeros(3, 3)).item() == pytest.approx(3.0)
+
+
+def _square_mask(H=48, W=64, x0=20, x1=40, y0=10, y1=30):
+    m = np.zeros((H, W), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def test_mask_targets_distance_and_occlusion():
+    m = _square_mask()
+    h = np.zeros_like(m)
+    h[10:30, 40:50] = True  # the person covers the strip right of the object
+    mt = L.build_mask_targets([m], [h], m.shape, roi_size=96, n_pixels=64)
+    uv = torch.tensor([[[30.0, 20.0], [45.0, 20.0], [55.0, 20.0], [30.0, 35.0], [30.0, 100.0]]])
+    d = L.sample_roi_map(mt.dt, mt.roi, uv)[0]
+    # inside the mask; behind the person (allowed); 6 px right of the person; 6 px below the
+    # mask; far outside the ROI and the image (distance keeps growing with the point).
+    assert d[0].item() == pytest.approx(0.0, abs=0.3)
+    assert d[1].item() == pytest.approx(0.0, abs=0.3)
+    assert d[2].item() == pytest.approx(6.0, abs=0.6)
+    assert d[3].item() == pytest.approx(6.0, abs=0.6)
+    assert d[4].item() == pytest.approx(71.0, abs=2.0)
+    # Object-only pixels exclude the occluded strip; they lie in the object mask.
+    px = mt.pixels[0][mt.pix_valid[0] > 0].numpy().astype(int)
+    assert len(px) == 64 and m[px[:, 1], px[:, 0]].all() and not h[px[:, 1], px[:, 0]].any()
+
+
+def test_mask_chamfer_zero_on_exact_cover_and_gradient_pulls_back():
+    m = _square_mask()
+    mt = L.build_mask_targets([m], None, m.shape, roi_size=96, n_pixels=128)
+    ys, xs = np.mgrid[10:30, 20:40]
+    uv = torch.tensor(np.stack([xs.ravel(), ys.ravel()], -1)[None], dtype=torch.float32)
+    base = L.mask_chamfer_loss(uv, mt.dt, mt.roi, mt.pixels, mt.pix_valid, mt.has_mask)
+    assert base.item() == pytest.approx(0.0, abs=0.05)
+    shift = torch.tensor([8.0, 0.0], requires_grad=True)
+    loss = L.mask_chamfer_loss(uv + shift, mt.dt, mt.roi, mt.pixels, mt.pix_valid, mt.has_mask)
+    loss.backward()
+    # Hand-computed: 8 of 20 columns stick out by 1..8 px: A = 0.4 * mean((d - 0.5)^2) = 8.5;
+    # 8 mask columns uncovered at 8..1 px: B = 0.4 * mean(d^2) = 10.2 (128 random pixels: +-1.5).
+    assert loss.item() == pytest.approx(18.7, abs=1.5)
+    assert shift.grad[0].item() > 0  # descent moves the points back (-x)
+
+
+def test_segment_sdf_exact_for_cylinder_and_sphere_caps():
+    a, b = torch.tensor([0.0, 0, 0]), torch.tensor([0.0, 0, 1.0])
+    p = torch.tensor([[0.3, 0, 0.5], [0.0, 0, 1.5], [0.05, 0, 0.2]])
+    sdf = L.segment_sdf(p, a, b, torch.tensor(0.1), torch.tensor(0.1))
+    assert torch.allclose(sdf, torch.tensor([0.2, 0.4, -0.05]), atol=1e-6)
+    tap = L.segment_sdf(torch.tensor([0.3, 0, 0.5]), a, b, torch.tensor(0.1), torch.tensor(0.2))
+    assert tap.item() == pytest.approx(0.15, abs=1e-6)
+
+
+def test_fit_capsules_recovers_tapered_radii():
+    rng = np.random.default_rng(0)
+    s = rng.random(4000)
+    th = rng.random(4000) * 2 * np.pi
+    r = 0.05 + 0.05 * s  # radius 5 cm -> 10 cm along a 1 m segment
+    v = np.stack([r * np.cos(th), r * np.sin(th), s], -1)
+    j = np.array([[0.0, 0, 0], [0.0, 0, 1.0]])
+    proxy = L.fit_capsules(v, j, np.array([0]), np.array([1]))
+    assert proxy.r0[0] == pytest.approx(0.05, abs=2e-3) and proxy.r1[0] == pytest.approx(0.10, abs=2e-3)
+    assert proxy.fit_rmse < 3e-3
+
+
+def test_penetration_pairs_match_dense_sdf():
+    g = torch.Generator().manual_seed(0)
+    joints = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5]]]).repeat(3, 1, 1)
+    proxy = L.CapsuleProxy(np.array([0, 1]), np.array([1, 2]), np.array([0.1, 0.08]), np.array([0.1, 0.06]))
+    pts = (torch.rand(3, 500, 3, generator=g) - 0.5) * torch.tensor([0.5, 1.2, 1.4]) + torch.tensor([0, 0.2, 0.3])
+    pairs = L.PenetrationPairs(proxy, margin=0.05)
+    assert pairs.refresh(pts, joints) > 0
+    dense = torch.relu(-L.capsule_sdf(pts, joints, proxy)).pow(2).sum(-1).mean()
+    assert pairs.loss(pts, joints, 0).item() == pytest.approx(dense.item(), rel=1e-5)
+    # A window of the last two frames sees only those frames' pairs.
+    dense2 = torch.relu(-L.capsule_sdf(pts[1:], joints[1:], proxy)).pow(2).sum(-1).mean()
+    assert pairs.loss(pts[1:], joints[1:], 1).item() == pytest.approx(dense2.item(), rel=1e-5)
+
+
+def test_window_covers_ends_and_schedule():
+    rng = np.random.default_rng(0)
+    hits = np.zeros(300)
+    for _ in range(2000):
+        s, e = _window(rng, 300, 192)
+        assert e - s == 192 and 0 <= s and e <= 300
+        hits[s:e] += 1
+    assert hits[0] / 2000 > 0.25  # frame 0 in ~W / (2T) = 32 % of the windows (a uniform start: 1 %)
+    assert _window(rng, 50, 192) == (0, 50)
+    cfg = JointOptConfig(n_steps=100)
+    assert _lr_factor(cfg, 0) == 1.0 and _lr_factor(cfg, 50) == pytest.approx(0.5)
+    cos = replace(cfg, lr_schedule="cosine", warmup_steps=10)
+    assert _lr_factor(cos, 4) == pytest.approx(0.5) and _lr_factor(cos, 55) == pytest.approx(0.5)
+
+
+# ---------------------------------------------------------------------------------------------- body
+@pytest.fixture(scope="module")
+def body():
+    from cari4d.body.base import load_body_model
+
+    torch.set_num_threads(1)
+    return load_body_model("anny")
+
+
+def _standing(bm, T, z=3.0):
+    p = bm.zero_params(T)
+    return replace(p, transl=torch.tensor([[0.0, 0.0, z]]).repeat(T, 1))
+
+
+def test_fast_joints_match_model_forward(body):
+    g = torch.Generator().manual_seed(1)
+    p = body.zero_params(5)
+    p = replace(p, body_pose=0.3 * torch.randn(p.body_pose.shape, generator=g),
+                hand_pose=0.3 * torch.randn(5, 2, 15, 3, generator=g), global_orient=torch.randn(5, 3, generator=g),
+                transl=torch.randn(5, 3, generator=g), shape=torch.full((1, 6), 0.3))
+    fn, fast = make_joint_function(body, p, JointOptConfig())
+    assert fast is not None  # the fast path was accepted
+    with torch.no_grad():
+        err = (fn(p) - body.forward(p, vertices=False).joints).abs().max().item()
+    assert err < 1e-5
+
+
+def test_keypoints_from_observations_maps_and_gates(body):
+    from cari4d.perception.human_pose import HumanObservations
+
+    obs = HumanObservations.empty(2)
+    obs.pose_conf[:] = 0.9
+    obs.hands_conf[:, 1] = 0.8
+    obs.detected[:] = [True, False]
+    k = keypoints_from_observations(obs, body)
+    n_pose = int((body.mediapipe_pose_indices() >= 0).sum())
+    assert k.uv.shape == (2, len(k.joint), 2) and len(k.joint) >= n_pose
+    assert np.allclose(k.conf[1], 0.0) and k.conf[0, :n_pose].min() == pytest.approx(0.9)
+
+
+def _hand_box_distance(joints, idx, pose, half):
+    q = np.einsum("tji,tpj->tpi", pose[:, :3, :3], joints[:, idx] - pose[:, None, :3, 3])
+    return np.linalg.norm(np.maximum(np.abs(q) - half, 0.0), axis=-1).min(-1)
+
+
+def test_hand_5cm_from_box_ends_in_contact(body):
+    T = 4
+    p = _standing(body, T)
+    with torch.no_grad():
+        J = body.forward(p, vertices=False).joints.numpy()
+    idx = body.hand_point_indices("right")
+    palm = J[0, body.palm_index("right")]
+    # 10 cm box beside the right hand (the body's right is -x), its +x face 5 cm from the hand.
+    centre = np.array([J[0, idx, 0].min() - 0.05 - 0.05, palm[1], palm[2]])
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = centre
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    d0 = _hand_box_distance(J, idx, pose, 0.05)
+    assert np.allclose(d0, 0.05, atol=0.01)
+    contacts = np.tile([0.0, 1.0], (T, 1))
+    # No penetration term: the hands are not in the body proxy anyway (pen_exclude_hands).
+    res = optimize_joint(p, body, obj, contacts, CAM, cfg=JointOptConfig(n_steps=150, w_pen=0.0))
+    d1 = _hand_box_distance(res.human.joints, idx, res.object.pose, 0.05)
+    assert d1.max() < 0.01
+    # Both sides moved towards each other: the object along +x (the prior holds it back), the hand along -x.
+    dx = res.object.pose[:, 0, 3] - pose[:, 0, 3]
+    assert (dx > 0.0).all() and (dx < 0.05).all()
+    assert (res.human.joints[:, idx, 0].min(1) < J[:, idx, 0].min(1) - 0.005).all()
+    assert len(res.loss_log["contact"]) == res.steps_run and res.loss_log["contact"][-1] < res.loss_log["contact"][0]
+
+
+def test_object_3cm_inside_body_ends_outside(body):
+    from cari4d.geometry.mesh_query import signed_distance
+    from cari4d.geometry.sampling import sample_surface
+
+    T = 2
+    p = _standing(body, T)
+    with torch.no_grad():
+        out = body.forward(p.frames(slice(0, 1)), vertices=True)
+    V, J = out.vertices[0].numpy(), out.joints[0].numpy()
+    chest = J[body.joint_names.index("spine01")]
+    near = V[(np.abs(V[:, 0] - chest[0]) < 0.04) & (np.abs(V[:, 1] - chest[1]) < 0.04)]
+    front = near[:, 2].min()  # the body faces the camera: its front is at the smallest z
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = [chest[0], chest[1], front + 0.03 - 0.05]  # back face 3 cm inside the chest
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    q, _, _ = sample_surface(np.asarray(box.vertices), np.asarray(box.faces), 3000, seed=1)
+    sdf0 = signed_distance(q + pose[0, :3, 3], V, body.faces)
+    assert sdf0.min() == pytest.approx(-0.03, abs=0.01)
+    cfg = JointOptConfig(n_steps=150, pen_last_fraction=1.0, n_pen_points=3000)
+    res = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, cfg=cfg)
+    for t in range(T):
+        qt = q @ res.object.pose[t, :3, :3].T + res.object.pose[t, :3, 3]
+        sdf = signed_distance(qt, res.human.vertices[t], body.faces)
+        assert sdf.min() > -0.005, (t, sdf.min())
+    assert np.abs(res.object.pose[:, :3, 3] - pose[:, :3, 3]).max() < 0.08  # pushed out, not flung
+
+
+def test_jittered_trajectory_becomes_smoother_without_drift(body):
+    T = 24
+    rng = np.random.default_rng(0)
+    p = _standing(body, T)
+    clean_bp = 0.2 * np.sin(np.linspace(0, 2, T))[:, None, None] * np.ones((1, 21, 3)) * 0.3
+    clean = replace(p, body_pose=torch.tensor(clean_bp, dtype=torch.float32))
+    noisy = replace(clean, body_pose=clean.body_pose + torch.tensor(rng.normal(0, 0.03, clean_bp.shape),
+                                                                   dtype=torch.float32))
+    with torch.no_grad():
+        Jc = body.forward(clean, vertices=False).joints.numpy()
+        Jn = body.forward(noisy, vertices=False).joints.numpy()
+    kp_idx = np.arange(len(body.joint_names))
+    uv = CAM.project(Jc[:, kp_idx])
+    obs = Keypoints2D(uv.astype(np.float32), np.ones(uv.shape[:2], np.float32), kp_idx)
+    # Object 40 cm to the side of the body, moving 1 cm / frame, with 1 cm jitter.
+    true_t = np.stack([0.8 + 0.01 * np.arange(T), np.zeros(T), np.full(T, 3.0)], -1)
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = true_t + rng.normal(0, 0.01, (T, 3))
+    box = trimesh.creation.box((0.1, 0.2, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    cfg = JointOptConfig(n_steps=200, w_pen=0.0)  # the object is 40 cm from the body
+    res = optimize_joint(noisy, body, obj, np.zeros((T, 2)), CAM, obs2d=obs, cfg=cfg)
+
+    def acc(x):
+        return np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean()
+
+    t1 = res.object.pose[:, :3, 3]
+    assert acc(t1) < 0.35 * acc(pose[:, :3, 3])
+    # No drift: closer to the true trajectory than the jittered input, and the mean stays put.
+    assert np.linalg.norm(t1 - true_t, axis=-1).mean() < 0.8 * np.linalg.norm(pose[:, :3, 3] - true_t, axis=-1).mean()
+    assert np.linalg.norm(t1.mean(0) - pose[:, :3, 3].mean(0)) < 0.005
+    J1 = res.human.joints
+    assert acc(J1) < 0.5 * acc(Jn)
+    err = lambda J: np.linalg.norm(CAM.project(J[:, kp_idx]) - uv, axis=-1).mean()  # noqa: E731
+    assert err(J1) < err(Jn)
+
+
+def _silhouette(cam, pose, verts):
+    """(H, W) bool silhouette of a convex object: the convex hull of its projected vertices."""
+    from scipy.spatial import Delaunay
+
+    uv = cam.project(verts @ pose[:3, :3].T + pose[:3, 3])
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    return (Delaunay(uv).find_simplex(np.stack([u.ravel(), v.ravel()], -1)) >= 0).reshape(cam.size)
+
+
+def test_mask_term_pulls_object_onto_mask_and_ignores_occluded_part(body):
+    CAM = Camera.from_fov(320, 240, 60.0)  # 1 px = 4.3 mm at the object
+    T = 2
+    p = _standing(body, T)
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    V = np.asarray(box.vertices)
+    true = np.eye(4)
+    true[:3, 3] = [0.3, 0.0, 1.2]
+    mask = _silhouette(CAM, true, V)
+    init = np.tile(true, (T, 1, 1))
+    init[:, :3, 3] += [0.03, -0.02, 0.0]
+    obj = ObjectTrack(V, np.asarray(box.faces), init)
+    cfg = JointOptConfig(n_steps=150, w_pen=0.0, optimize_object_rotation=False)
+    res = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, object_masks=[mask] * T, cfg=cfg)
+    # The mask fixes the image position (init: 6.6 px off; measured after: 1.4-2.1 px, the chamfer's
+    # minimum sits at a ~2 % smaller projection, see docs); depth along the ray only weakly.
+    px = np.linalg.norm(CAM.project(res.object.pose[:, :3, 3]) - CAM.project(true[:3, 3]), axis=-1)
+    assert np.linalg.norm(CAM.project(init[0, :3, 3]) - CAM.project(true[:3, 3])) > 6.0
+    assert px.max() < 3.0, px
+    assert np.abs(res.object.pose[:, 2, 3] - true[2, 3]).max() < 0.04  # measured 2.5-3 cm farther
+    # The person hides the right half of the object: only the left half is in the object mask.
+    u = np.arange(CAM.width)[None].repeat(CAM.height, 0)
+    u_mid = CAM.project(true[:3, 3])[0]
+    human = mask & (u > u_mid)
+    visible = mask & ~human
+    ok = optimize_joint(p, body, replace(obj, pose=np.tile(true, (T, 1, 1))), np.zeros((T, 2)), CAM,
+                        object_masks=[visible] * T, human_masks=[human] * T, cfg=cfg)
+    blind = optimize_joint(p, body, replace(obj, pose=np.tile(true, (T, 1, 1))), np.zeros((T, 2)), CAM,
+                           object_masks=[visible] * T, cfg=cfg)
+    shift_ok = np.abs(ok.object.pose[:, 0, 3] - true[0, 3]).max()
+    shift_blind = np.abs(blind.object.pose[:, 0, 3] - true[0, 3]).max()
+    # measured 1.1 cm (mostly the depth bias above, seen along x) vs 4.9 cm without the person mask
+    assert shift_ok < 0.015 and shift_blind > 3 * shift_ok, (shift_ok, shift_blind)
