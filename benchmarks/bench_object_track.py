@@ -2,6 +2,7 @@
 
     PYTHONPATH=src python benchmarks/bench_object_track.py [--out benchmarks/results/object_track.json]
         [--frames 40] [--families box,chair] [--views 40] [--width 640 --height 480]
+        [--scale-objects 8 [--scale-only]]
 
 Scenes are rendered here (the synth package's full human sequences need the body model and take
 minutes each): a procedural object from ``cari4d.synth.objects.make_object`` turns and drifts in front
@@ -13,6 +14,10 @@ tracking from frame 0's top-1, (c) hypothesis selection (pooled RGB-D + RGB-only
 tracking). Errors: rotation (deg), translation (cm) and CD-o (cm; chamfer of the posed mesh against the
 true posed mesh, symmetric-object safe), each as mean and median over frames, plus the rate of frames
 within 10 deg / 5 cm. Registration results are cached so (a) and (c) share them, as a pipeline would.
+
+``--scale-objects N``: scale search on N procedural objects (families in turn) normalised to
+half-extent 1, seen in the synth package's simulated monocular depth estimate (its global scale error
+is up to +-10 %, so the error is reported against the true scale and against true scale x that factor).
 """
 
 from __future__ import annotations
@@ -157,6 +162,46 @@ def run(args) -> dict:
             "results": results}
 
 
+def run_scale(args) -> dict:
+    """Scale search on procedural objects normalised to half-extent 1, with the simulated depth estimate."""
+    from cari4d.geometry.render import render_object_poses
+    from cari4d.geometry.rotations import random_rotation
+    from cari4d.perception.object_shape import ObjectMesh
+    from cari4d.pipeline.scale_search import search_scale
+    from cari4d.synth.objects import FAMILIES, make_object
+    from cari4d.synth.render import DepthNoise, DepthNoiseConfig, estimate_depth
+
+    cam = Camera.from_fov(args.scale_width, args.scale_width * 3 // 4, 60)
+    gen = BuiltinPoseGenerator(BuiltinPoseConfig(n_views=args.scale_views, roi_size=48))
+    rows = []
+    for i in range(args.scale_objects):
+        fam = FAMILIES[i % len(FAMILIES)]
+        rng = np.random.default_rng(500 + i)
+        obj = make_object(fam, 40 + i)
+        half = float(np.ptp(obj.vertices, axis=0).max() / 2)
+        unit = ObjectMesh(obj.vertices / half, obj.faces, obj.vertex_colors, normalized=True)
+        pose = np.eye(4)
+        pose[:3, :3] = random_rotation(rng, 1)[0]
+        pose[:3, 3] = [0.0, 0.0, 3.0 * half / np.tan(np.radians(30))]  # the object spans about a third of the width
+        out = render_object_poses(cam, obj.vertices, obj.faces, pose[None], vertex_colors=obj.vertex_colors)
+        mask = out.instance[0] >= 0
+        dcfg = DepthNoiseConfig()
+        noise = DepthNoise.draw(rng, dcfg)
+        depth = estimate_depth(out.depth[0], noise, dcfg, rng)
+        t0 = time.perf_counter()
+        res = search_scale(Frame(0, out.rgb[0], depth, mask, None), cam, unit, gen)
+        rows.append({"family": fam, "true_scale": half, "depth_scale_error": float(noise.scale - 1),
+                     "found": res.scale, "rel_error": float(res.scale / half - 1),
+                     "rel_error_vs_depth": float(res.scale / (half * noise.scale) - 1),
+                     "seconds": time.perf_counter() - t0, "evaluated": len(res.curve)})
+        print(rows[-1], flush=True)
+    err = np.abs([r["rel_error"] for r in rows])
+    err_d = np.abs([r["rel_error_vs_depth"] for r in rows])
+    return {"image": [cam.width, cam.height], "views": args.scale_views, "objects": rows,
+            "within_5pct": float(np.mean(err < 0.05)), "within_5pct_vs_depth_scale": float(np.mean(err_d < 0.05)),
+            "median_abs_rel_error": float(np.median(err))}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="benchmarks/results/object_track.json")
@@ -165,8 +210,16 @@ def main():
     p.add_argument("--views", type=int, default=40)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--scale-objects", type=int, default=0, help="also run the scale search on this many objects")
+    p.add_argument("--scale-only", action="store_true")
+    p.add_argument("--scale-width", type=int, default=160)
+    p.add_argument("--scale-views", type=int, default=20)
     args = p.parse_args()
-    res = run(args)
+    res = {} if args.scale_only else run(args)
+    if args.scale_objects:
+        res["scale_search"] = run_scale(args)
+        if args.scale_only and Path(args.out).exists():  # add to an existing tracking result
+            res = {**json.loads(Path(args.out).read_text()), "scale_search": res["scale_search"]}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
     print("wrote", args.out)

@@ -20,7 +20,7 @@ from cari4d.perception.human_pose import MediapipeConfig
 from cari4d.perception.object_pose import BuiltinPoseConfig
 from cari4d.perception.object_shape import ObjectShapeConfig
 from cari4d.pipeline.contacts import ContactConfig
-from cari4d.pipeline.human_alignment import AlignmentConfig
+from cari4d.pipeline.human_alignment import HumanAlignmentConfig as AlignmentConfig
 from cari4d.pipeline.human_fit import HumanFitConfig
 from cari4d.pipeline.hypothesis_selection import SelectionConfig
 from cari4d.pipeline.joint_optimization import JointOptConfig

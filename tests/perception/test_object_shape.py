@@ -5,7 +5,7 @@ import pytest
 
 from cari4d.errors import InputError
 from cari4d.geometry.render import render_object_poses
-from cari4d.perception.object_shape import ObjectMesh, ObjectShapeConfig, build_object_mesh, load_template
+from cari4d.perception.object_shape import ObjectShapeConfig, build_object_mesh, load_template
 from cari4d.types import Camera, Frame
 
 

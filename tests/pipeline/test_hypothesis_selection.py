@@ -130,9 +130,17 @@ def test_selection_recovers_through_occlusion_and_flips(sequence):
     assert len(res.jumps) == 1
     j = res.jumps[0]
     assert (j["gap_start"], j["target"], j["chain"], j["backward_frames"]) == (30, 90, 2, 60)
-    assert res.source[90] == "jump" and set(res.source[30:90]) == {"backward"}
-    # Inside the occlusion the backward tracker drifted 2 deg/frame from frame 70's pose.
-    assert np.isclose(geodesic_angle(res.poses[69, :3, :3], gt[70, :3, :3]), np.radians(2.0))
+    assert res.source[90] == "jump" and set(res.source[70:90]) == {"backward"}
+    # Hidden frames are interpolated between frames 29 and 70: exact for this constant-rate motion.
+    assert set(res.source[30:70]) == {"interpolated"}
+    assert err[~visible].max() < 1e-6
+    assert np.allclose(res.poses[30:70, :3, 3], gt[30:70, :3, 3])
+    # Without interpolation (the paper): the backward tracker drifted 2 deg/frame from frame 70's pose.
+    raw = select_object_track(frames, cam, mesh, SyntheticGenerator(gt, frame_of),
+                              SelectionConfig(interpolate_hidden=False), human_masks=humans)
+    assert set(raw.source[30:90]) == {"backward"}
+    assert np.isclose(geodesic_angle(raw.poses[69, :3, :3], gt[70, :3, :3]), np.radians(2.0))
+    assert np.isclose(geodesic_angle(raw.poses[68, :3, :3], gt[70, :3, :3]), np.radians(4.0))
     assert done[-1] == T and sorted(done) == done
     # Re-registration ran 5 times at the gap frame (no pooled RGB-only lists: these frames have no depth).
     assert gen.calls["register"] == 39 + 6 + 2  # frames 0-29 and 91-99; 30 (+5 retries); jump targets

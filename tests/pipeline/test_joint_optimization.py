@@ -298,7 +298,7 @@ def test_mask_term_pulls_object_onto_mask_and_ignores_occluded_part(body):
     init = np.tile(true, (T, 1, 1))
     init[:, :3, 3] += [0.03, -0.02, 0.0]
     obj = ObjectTrack(V, np.asarray(box.faces), init)
-    cfg = JointOptConfig(n_steps=150, w_pen=0.0, optimize_object_rotation=False)
+    cfg = JointOptConfig(n_steps=120, w_pen=0.0, optimize_object_rotation=False)
     res = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, object_masks=[mask] * T, cfg=cfg)
     # The mask fixes the image position (init: 6.6 px off; measured after: 1.4-2.1 px, the chamfer's
     # minimum sits at a ~2 % smaller projection, see docs); depth along the ray only weakly.

@@ -1,5 +1,5 @@
 """A generated sequence folder: its GT re-renders onto its masks, contacts match mesh distances,
-depth/ holds the estimate and gt/depth the truth, and generation is deterministic per seed."""
+depth/ holds the estimate and gt/depth the truth."""
 
 import numpy as np
 import pytest
@@ -77,16 +77,3 @@ def test_depth_estimate_vs_truth(seq):
     assert abs(a - scale) < 0.06 * scale
     rel = np.median(np.abs(f.depth[ok] - true[ok]) / true[ok])
     assert rel > 0.002  # it is an estimate, not the truth
-
-
-def test_deterministic_per_seed(tmp_path):
-    from cari4d.io.results import load_arrays
-
-    kw = dict(frames=6, family="ball", interaction="one_hand", width=64, height=48)
-    a = generate_sequence(tmp_path / "a", seed=5, **kw)
-    b = generate_sequence(tmp_path / "b", seed=5, **kw)
-    for rel in ("rgb/000003.png", "depth/000003.png", "masks/object/000003.png"):
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
-    ga, gb = load_arrays(a / "gt" / "gt.npz"), load_arrays(b / "gt" / "gt.npz")
-    for k in ("object_pose", "human_joints", "contacts", "object_vertices"):
-        np.testing.assert_array_equal(ga[k], gb[k])

@@ -152,9 +152,9 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
             opt.step()
             step += 1
             curve["step"].append(step)
-            curve["train"].append(float(loss))
+            curve["train"].append(float(loss.detach()))
             for k, v in terms.items():
-                curve["terms"].setdefault(k, []).append(float(v))
+                curve["terms"].setdefault(k, []).append(float(v.detach()))
             if step % cfg.save_every == 0 or step == cfg.steps:
                 if n_val:
                     curve["val"].append(validate())

@@ -22,6 +22,7 @@ import glob
 import hashlib
 import json
 import os
+import re
 import socket
 import threading
 import time
@@ -194,8 +195,7 @@ def process_item(item: BatchItem, out_root: str, cfg: BatchConfig) -> dict:
 
     Uses ``cfg.num_cpus`` torch threads (as a Ray task of that size would), restored afterwards.
     """
-    import torch
-
+    from cari4d.io.sequence import open_sequence
     from cari4d.pipeline.runner import run_sequence
 
     out_dir = Path(out_root) / item.name
@@ -203,6 +203,9 @@ def process_item(item: BatchItem, out_root: str, cfg: BatchConfig) -> dict:
     t0 = time.perf_counter()
     run_cfg = run_config(item, cfg)
     key = run_key(item, cfg)
+    open_sequence(item.path)  # a broken input fails here, in a second, before torch is imported
+    import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(cfg.num_cpus)))
     try:
@@ -269,7 +272,11 @@ def _error_text(exc: BaseException, attempts: int) -> str:
     if isinstance(cause, BaseException):
         exc = cause
     lines = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {lines[-1] if lines else ''} (a bug: full traceback in error.txt)"
+    return f"{type(exc).__name__}: {lines[0] if lines else ''} (a bug: full traceback in error.txt)"
+
+
+def _strip_ansi(text: str) -> str:
+    return re.sub(r"\x1b\[[0-9;]*m", "", text)
 
 
 # --------------------------------------------------------------------------------- progress
@@ -423,7 +430,7 @@ def _run_ray(items, out_root: Path, cfg: BatchConfig, since: float, report) -> N
                 row = ray.get(done[0])
             except Exception as exc:  # retries exhausted: record and carry on
                 (out_root / item.name).mkdir(parents=True, exist_ok=True)
-                (out_root / item.name / ERROR_FILE).write_text(f"{type(exc).__name__}: {exc}\n")
+                (out_root / item.name / ERROR_FILE).write_text(_strip_ansi(f"{type(exc).__name__}: {exc}\n"))
                 row = summary_row(item, out_root / item.name, "failed", 0.0, _error_text(exc, len(attempts)))
             row["seconds"] = round(max(0.0, time.time() - first), 2)
             row["attempts"] = len(attempts)

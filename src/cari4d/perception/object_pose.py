@@ -251,8 +251,8 @@ class BuiltinPoseConfig:
     track_rot_deg: float = 8.0
     track_trans: float = 0.02  # metres
     track_output: int = 8
-    track_align_iters: int = 1  # the previous pose is close: one correction is enough
-    track_icp_iters: int = 8
+    track_align_iters: int = 2
+    track_icp_iters: int = 10
     seed: int = 0
 
 

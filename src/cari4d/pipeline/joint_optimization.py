@@ -238,10 +238,8 @@ class AnnyJointsFast:
         depth = []
         for i, c in enumerate(posed):
             depth.append(0 if c_anchor[i] < 0 else depth[c_anchor[i]] + 1)
-        order = np.argsort(depth, kind="stable")
         assert all(c_anchor[i] < 0 or depth[c_anchor[i]] < depth[i] for i in range(len(posed)))
         self.levels = [np.nonzero(np.asarray(depth) == d)[0] for d in range(max(depth) + 1)]
-        del order
         cast = lambda x: x.to(device=dev, dtype=dt)  # noqa: E731
         self.U_posed = cast(U[posed])
         self.G_R, self.G_t = cast(G_R), cast(G_t)
@@ -573,7 +571,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     nJ = len(body_model.joint_names)
 
     # --- observations
-    active = torch.as_tensor(np.asarray(contacts, np.float32) > cfg.contact_threshold, dtype=dt, device=dev)
+    contacts = np.zeros((T, 2), np.float32) if contacts is None else np.asarray(contacts, np.float32).reshape(T, 2)
+    active = torch.as_tensor(contacts > cfg.contact_threshold, dtype=dt, device=dev)
     hand_idx = [list(body_model.hand_point_indices(s)) for s in ("left", "right")]
     n_h = min(len(h) for h in hand_idx)
     hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)

@@ -165,7 +165,8 @@ def human_align(ctx) -> HumanOutput:
     ctx.progress(0, 1)
     res = align_to_depth(params, ctx.body, _frames(ctx), ctx.camera, ctx.cfg.alignment)
     ctx.progress(1, 1)
-    info = {"offset": float(res.offset), "scale": float(res.scale), "fell_back": bool(res.fell_back)}
+    info = {"offset_mean": np.asarray(res.offset).reshape(-1, 3).mean(0).tolist(), "scale": float(res.scale),
+            "fell_back": bool(res.fell_back), "reason": res.reason}
     return HumanOutput(ctx.body.params_to_numpy(res.params.detach()), fit.detected, info)
 
 
@@ -298,7 +299,7 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     ctx.progress(3, steps)
     extra = {"scale_curve": ctx.outputs["scale"].curve, "scale": ctx.outputs["scale"].scale,
              "selection_jumps": ctx.outputs["object_track"].jumps, "loss_log": ctx.outputs["joint_opt"].loss_log,
-             "overlay_video": "overlay.mp4"}
+             "overlay_video": out / "overlay.mp4"}
     gt_path = ctx.reader.ground_truth_path()
     if gt_path is not None:
         from cari4d.io.results import load_result

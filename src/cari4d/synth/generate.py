@@ -64,7 +64,7 @@ def build_scene(frames: int, seed: int, family: str | None, interaction: str | N
     """Everything but the pixels: object, motion, camera, camera-frame GT arrays."""
     from cari4d.synth.motion import animate
     from cari4d.synth.objects import make_object
-    from cari4d.synth.render import floor_and_wall, place_camera
+    from cari4d.synth.render import Background, place_camera
 
     rng = np.random.default_rng(seed)
     fam = family or str(rng.choice(FAMILIES))
@@ -81,14 +81,15 @@ def build_scene(frames: int, seed: int, family: str | None, interaction: str | N
     cam, ext = place_camera(rng, centre, facing, frames, cfg.camera)
     eye = -ext[0, :3, :3].T @ ext[0, :3, 3]
     look = np.arctan2(centre[1] - eye[1], centre[0] - eye[0])
-    statics = floor_and_wall(rng, centre, float(look)) + list(mot.statics)
+    background = Background.draw(rng, centre, float(look))
+    statics = list(mot.statics)
     params_c = _to_camera_params(body, mot.body_params, ext)
     obj_pose_c = ext @ mot.object_pose
     from cari4d.synth.render import clothing_colors
 
     body_cols = clothing_colors(body.vertex_part_labels(), list(body.part_names), rng)
     return dict(rng=rng, family=fam, interaction=inter, obj=obj, body=body, motion=mot, camera=cam,
-                ext=ext, statics=statics, params_c=params_c, obj_pose_c=obj_pose_c,
+                ext=ext, statics=statics, background=background, params_c=params_c, obj_pose_c=obj_pose_c,
                 body_colors=body_cols)
 
 
@@ -142,16 +143,22 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     n_alone = alone.reshape(T, -1).sum(1)
     visibility = np.zeros(T)
 
+    moving = not np.allclose(ext, ext[:1])
+
     def frame_iter():
         for t in range(T):
             meshes = [MeshInstance(verts[t], body.faces, sc["body_colors"]),
                       MeshInstance(_apply(obj_pose[t], obj.vertices), obj.faces, obj.vertex_colors)]
             for v, f, c in sc["statics"]:
                 meshes.append(MeshInstance(_apply(ext[t], v), f, c))
-            r = render(cam, meshes, smooth=True)
+            r = render(cam, meshes, smooth=True, maps=("instance", "depth", "rgb"))
             hm, om = r.instance[0] == 0, r.instance[0] == 1
             visibility[t] = om.sum() / max(n_alone[t], 1)
-            d_true = r.depth[0]
+            if t == 0 or moving:
+                bg = sc["background"].render(cam, ext[t])
+            fg = r.instance[0] >= 0
+            rgb = np.where(fg[..., None], r.rgb[0], bg[0])
+            d_true = np.where(fg, r.depth[0], bg[1])
             write_depth(out_dir / "gt" / "depth" / f"{t:06d}.png", d_true)
             d_out = d_true if depth == "true" else estimate_depth(d_true, noise, cfg.depth_noise, noise_rng)
             if imperfect_masks:
@@ -161,7 +168,7 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
                     om = np.zeros_like(om)
             if progress is not None:
                 progress(t + 1, T)
-            yield Frame(t, r.rgb[0], d_out.astype(np.float32), om, hm)
+            yield Frame(t, rgb, d_out.astype(np.float32), om, hm)
 
     mesh = trimesh.Trimesh(obj.vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
     write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=mesh)

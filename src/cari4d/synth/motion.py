@@ -247,7 +247,7 @@ def _script(obj: SynthObject, interaction: str, T: int, rng, cfg: MotionConfig) 
     if not one and interaction != "push":  # room for the body in front of a wide object
         stand_d = max(stand_d, ext[1] / 2 + 0.25)
     stand = -f0 * stand_d
-    start = stand - f0 * rng.uniform(0.6, 1.4) + np.array([-f0[1], f0[0]]) * rng.uniform(-0.4, 0.4)
+    start = stand - f0 * rng.uniform(0.5, 1.1) + np.array([-f0[1], f0[0]]) * rng.uniform(-0.4, 0.4)
     root = np.zeros((T, 2))
     heading = np.full(T, heading0)
     crouch = np.zeros(T)

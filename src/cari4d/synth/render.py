@@ -10,6 +10,7 @@ mixed foreground/background depths at object edges.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,9 +70,10 @@ def place_camera(rng, centre: np.ndarray, facing: float, T: int, cfg: CameraConf
     az = facing + rng.uniform(-1.05, 1.05)  # in front of the person, the object in between
     # Narrow fields of view need more distance to keep the person in frame.
     hfov = 2 * np.arctan(cfg.width / 2 / cam.fx)
-    # Distance at which a 2.5 m tall band (person plus margin) fills the vertical field of view.
-    need = 1.25 / np.tan(min(hfov, 2 * np.arctan(cfg.height / 2 / cam.fy)) / 2)
-    dist = float(np.clip(need * rng.uniform(1.0, 1.35), *cfg.distance))
+    # Distance at which a 2.2 m tall band (person plus margin) fills the vertical field of view;
+    # farther and mediapipe starts missing the (then < 200 px tall) person.
+    need = 1.1 / np.tan(min(hfov, 2 * np.arctan(cfg.height / 2 / cam.fy)) / 2)
+    dist = float(np.clip(need * rng.uniform(1.0, 1.25), *cfg.distance))
     h = rng.uniform(*cfg.height_m)
     eye0 = centre + dist * np.array([np.cos(az), np.sin(az), 0.0])
     eye0[2] = h
@@ -112,34 +114,74 @@ def clothing_colors(part_labels: np.ndarray, part_names: list[str], rng) -> np.n
     return np.clip(col, 0, 255).astype(np.uint8)
 
 
-def floor_and_wall(rng, centre: np.ndarray, facing_cam: float):
-    """World-frame meshes [(vertices, faces, colours)] of a tiled floor and a back wall."""
-    n, size = 41, 16.0
-    g = np.linspace(-size / 2, size / 2, n)
-    X, Y = np.meshgrid(g, g, indexing="ij")
-    v = np.stack([X.ravel() + centre[0], Y.ravel() + centre[1], np.zeros(n * n)], -1)
-    idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    c1, c2 = rng.uniform(60, 200, 3), rng.uniform(60, 200, 3)
-    tile = ((np.floor(X / 0.6) + np.floor(Y / 0.6)) % 2).ravel()[:, None]
-    col = (c1 * (1 - tile * 0.35) * 0.5 + c2 * 0.5).astype(np.uint8) if rng.random() < 0.5 else \
-        np.tile(c1.astype(np.uint8), (n * n, 1))
-    floor = (v, f, col)
-    # Back wall 2.5-4 m behind the scene centre as seen from the camera.
-    back = facing_cam
-    dirv = np.array([np.cos(back), np.sin(back), 0.0])
-    side = np.array([-dirv[1], dirv[0], 0.0])
-    w0 = centre + dirv * rng.uniform(2.5, 4.0)
-    s = np.linspace(-6, 6, 13)
-    z = np.linspace(0, 3.5, 8)
-    S, Z = np.meshgrid(s, z, indexing="ij")
-    wv = w0 + S.ravel()[:, None] * side + Z.ravel()[:, None] * [0, 0, 1.0]
-    idx = np.arange(S.size).reshape(S.shape)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    wf = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    wc = np.tile(rng.uniform(90, 230, 3).astype(np.uint8), (len(wv), 1))
-    return [floor, (wv, wf, wc)]
+@dataclass
+class Background:
+    """A tiled floor (z = 0, a ``size`` m square around ``centre``) and a back wall, ray-cast in
+    closed form: they fill most of the image, and intersecting two planes per pixel is far cheaper
+    than putting them into the BVH (the mesh renderer then only casts the person's and objects'
+    bounding window)."""
+
+    centre: np.ndarray  # (3,) world
+    floor_a: np.ndarray  # (3,) float colours of the two tile kinds
+    floor_b: np.ndarray
+    tile: float  # tile size, metres (inf = plain floor)
+    wall_point: np.ndarray  # (3,) a point of the wall plane (world)
+    wall_dir: np.ndarray  # (3,) horizontal unit normal pointing away from the scene
+    wall_color: np.ndarray  # (3,)
+    size: float = 16.0
+    wall_width: float = 12.0
+    wall_height: float = 6.0
+    ambient: float = 0.3
+
+    @classmethod
+    def draw(cls, rng, centre: np.ndarray, view_dir: float) -> "Background":
+        """Random colours and wall distance; ``view_dir``: horizontal angle camera -> centre."""
+        c1, c2 = rng.uniform(60, 200, 3), rng.uniform(60, 200, 3)
+        tiled = rng.random() < 0.5
+        d = np.array([np.cos(view_dir), np.sin(view_dir), 0.0])
+        return cls(np.asarray(centre, float), c1, 0.5 * c1 + 0.5 * c2 if tiled else c1,
+                   rng.uniform(0.4, 0.8) if tiled else np.inf, centre + d * rng.uniform(2.5, 4.0), d,
+                   rng.uniform(90, 230, 3))
+
+    def render(self, camera: Camera, world_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 shaded colour and (H, W) float32 z-depth (0 where nothing is hit)."""
+        R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
+        eye = (-R.T @ t).astype(np.float32)
+        d = _rays32(camera) @ R.astype(np.float32)  # world directions; z-depth = ray parameter
+        dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_f = -eye[2] / dz
+            fx, fy = eye[0] + t_f * dx, eye[1] + t_f * dy
+            in_f = (t_f > 0) & (np.abs(fx - self.centre[0]) <= self.size / 2) & \
+                (np.abs(fy - self.centre[1]) <= self.size / 2)
+            wd = self.wall_dir.astype(np.float32)
+            denom = dx * wd[0] + dy * wd[1]
+            t_w = float((self.wall_point - eye) @ self.wall_dir) / denom
+            side = np.array([-wd[1], wd[0]], np.float32)
+            rel = (eye[0] - self.wall_point[0] + t_w * dx) * side[0] + (eye[1] - self.wall_point[1] + t_w * dy) * side[1]
+            wz = eye[2] + t_w * dz
+            in_w = (t_w > 0) & (np.abs(rel) <= self.wall_width / 2) & (wz >= 0) & (wz <= self.wall_height)
+        t_f = np.where(in_f, t_f, np.inf)
+        t_w = np.where(in_w, t_w, np.inf)
+        floor = t_f <= t_w
+        depth = np.minimum(t_f, t_w)
+        hit = np.isfinite(depth)
+        if np.isfinite(self.tile):
+            k = ((np.floor(np.nan_to_num(fx) / self.tile) + np.floor(np.nan_to_num(fy) / self.tile)) % 2) > 0.5
+        else:
+            k = np.zeros(depth.shape, bool)
+        col = np.where(floor[..., None], np.where(k[..., None], self.floor_b, self.floor_a), self.wall_color)
+        # Lambert with the light at the camera, as the mesh renderer shades.
+        norm = np.sqrt(dx * dx + dy * dy + dz * dz)
+        cos = np.where(floor, np.abs(dz), np.abs(denom)) / norm
+        rgb = col * (self.ambient + (1 - self.ambient) * cos)[..., None]
+        rgb = np.where(hit[..., None], np.clip(rgb + 0.5, 0, 255), 0).astype(np.uint8)
+        return rgb, np.where(hit, depth, 0.0).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _rays32(camera: Camera) -> np.ndarray:
+    return camera.pixel_rays().astype(np.float32)
 
 
 @dataclass
@@ -161,6 +203,13 @@ class DepthNoise:
                    coef, rng.uniform(0.2, 1.2, (k, 2)) * rng.choice([-1, 1], (k, 2)), rng.uniform(0, 2 * np.pi, k))
 
     def warp(self, H: int, W: int) -> np.ndarray:
+        """(H, W) relative depth warp (cached per image size: it is fixed for a sequence)."""
+        cache = self.__dict__.setdefault("_warp_cache", {})
+        if (H, W) not in cache:
+            cache[(H, W)] = self._warp(H, W)
+        return cache[(H, W)]
+
+    def _warp(self, H: int, W: int) -> np.ndarray:
         v, u = np.mgrid[0:H, 0:W]
         arg = (self.warp_freq[:, 0, None, None] * u / W + self.warp_freq[:, 1, None, None] * v / H) * 2 * np.pi
         return (self.warp_coef[:, None, None] * np.cos(arg + self.warp_phase[:, None, None])).sum(0)

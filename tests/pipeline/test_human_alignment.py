@@ -1,0 +1,125 @@
+"""Depth alignment of the fitted body: known offset and scale, fallback, refit."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from cari4d.geometry.render import MeshInstance, render  # noqa: E402
+from cari4d.pipeline.human_alignment import (  # noqa: E402
+    HumanAlignmentConfig, align_to_depth, icp_translation,
+)
+from cari4d.pipeline.human_fit import make_track  # noqa: E402
+from cari4d.types import Camera, Frame  # noqa: E402
+
+CAM = Camera.from_fov(160, 120, 60.0)
+
+
+@pytest.fixture(scope="module")
+def body():
+    from cari4d.body.base import load_body_model
+
+    return load_body_model("anny")
+
+
+@pytest.fixture(scope="module")
+def scene(body):
+    """Two frames of a posed body at ~3 m, its rendered depth and mask."""
+    p = body.zero_params(2)
+    p.body_pose[:, body.pose_joint_names.index("upperarm01.L"), 2] = -0.6
+    p.body_pose[1, body.pose_joint_names.index("lowerleg01.R"), 0] = 0.5
+    p.global_orient[:] = torch.tensor([0.0, 0.4, 0.0])
+    p.transl[:] = torch.tensor([[0.05, 0.0, 3.0], [0.1, 0.0, 3.05]])
+    track = make_track(p, body)
+    frames = []
+    for t in range(2):
+        r = render(CAM, [MeshInstance(track.vertices[t], track.faces)], maps=("instance", "depth"))
+        frames.append(Frame(t, np.zeros((120, 160, 3), np.uint8), depth=r.depth[0], human_mask=r.mask(0)[0]))
+    return p, track, frames
+
+
+def scaled_estimate(track, s0, d0):
+    """The track the alignment must map back: true = s0 * estimate + d0."""
+    return replace(track, vertices=((track.vertices - d0) / s0).astype(np.float32),
+                   joints=(track.joints - d0) / s0)
+
+
+def test_recovers_known_offset_and_scale(body, scene):
+    """Monocular error model of the method: a scale about the camera centre (size / depth
+    ambiguity) plus a small lateral offset."""
+    p, track, frames = scene
+    s0, d0 = 1.12, np.array([0.04, -0.03, 0.0])
+    est = scaled_estimate(track, s0, d0)
+    params = p.clone()
+    params.transl = (p.transl - torch.tensor(d0, dtype=torch.float32)) / s0
+    res = align_to_depth(params, body, frames, CAM, HumanAlignmentConfig(refit_iters=0), track=est)
+    assert not res.fell_back
+    assert res.scale == pytest.approx(s0, rel=0.01)
+    np.testing.assert_allclose(res.offset, np.tile(d0, (2, 1)), atol=0.015)
+    err = np.linalg.norm(res.track.vertices - track.vertices, axis=-1).mean()
+    assert err < 0.015, err
+    # Translation error before / after: the alignment removes >80 % of it.
+    before = np.linalg.norm(params.transl.numpy() - p.transl.numpy(), axis=-1).mean()
+    after = np.linalg.norm(res.params.transl.numpy() - p.transl.numpy(), axis=-1).mean()
+    assert after < 0.2 * before, (before, after)
+
+
+def test_depth_offset_is_removed(body, scene):
+    """A body 25 cm too close: the method turns the depth shift into a scale about the camera
+    (z_new / z_old) and ends with the body on the depth points."""
+    p, track, frames = scene
+    d0 = np.array([0.0, 0.0, 0.25])
+    est = replace(track, vertices=(track.vertices - d0).astype(np.float32), joints=track.joints - d0)
+    params = p.clone()
+    params.transl = p.transl - torch.tensor(d0, dtype=torch.float32)
+    res = align_to_depth(params, body, frames, CAM, HumanAlignmentConfig(refit_iters=0), track=est)
+    z_est = est.vertices[..., 2].mean()
+    assert res.scale == pytest.approx((z_est + 0.25) / z_est, rel=0.02)
+    before = np.linalg.norm(est.joints[:, 0] - track.joints[:, 0], axis=-1).mean()
+    after = np.linalg.norm(res.track.joints[:, 0] - track.joints[:, 0], axis=-1).mean()
+    assert before == pytest.approx(0.25, abs=1e-6) and after < 0.03, after
+
+
+def test_implausible_depth_falls_back(body, scene):
+    p, track, frames = scene
+    near = [replace(f, depth=f.depth * 0.25) for f in frames]  # ~0.75 m: below the 1 m floor
+    res = align_to_depth(p, body, near, CAM, HumanAlignmentConfig(refit_iters=0), track=track)
+    assert res.fell_back and "scale 0.2" in res.reason  # first guard: the scale range
+    wide = HumanAlignmentConfig(refit_iters=0, scale_range=(0.1, 10.0))
+    res = align_to_depth(p, body, near, CAM, wide, track=track)
+    assert res.fell_back and "mean depth 0.7" in res.reason  # second guard: METHOD.md's 1 m
+    assert res.scale == 1.0 and np.all(res.offset == 0)
+    assert res.track is track
+
+
+def test_no_depth_falls_back(body, scene):
+    p, track, frames = scene
+    res = align_to_depth(p, body, [replace(f, depth=None) for f in frames], CAM, track=track)
+    assert res.fell_back and "frames" in res.reason
+
+
+def test_refit_matches_the_scaled_body(body, scene):
+    p, track, frames = scene
+    # Estimate: the right body pushed 5 % farther along the camera rays.
+    params = p.clone()
+    params.transl = p.transl * 1.05
+    est = make_track(params, body)
+    res = align_to_depth(params, body, frames, CAM, HumanAlignmentConfig(refit_iters=40), track=est)
+    assert not res.fell_back
+    assert res.scale == pytest.approx(1 / 1.05, rel=0.03)
+    assert res.refit_error < 0.015, res.refit_error
+    root_err = np.linalg.norm(res.track.joints[:, 0] - track.joints[:, 0], axis=-1).max()
+    assert root_err < 0.04, root_err
+
+
+def test_icp_translation_recovers_a_shift():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(1)
+    body = rng.uniform(-0.3, 0.3, (2000, 3)) * [1, 2, 0.3] + [0, 0, 3]
+    shift = np.array([0.02, -0.05, 0.08])
+    obs = body[:1500] + shift  # a partial view, shifted
+    t = icp_translation(obs, cKDTree(body), (25, 10, 5), (0.3, 0.1, 0.04))
+    np.testing.assert_allclose(t, shift, atol=0.005)
