@@ -24,7 +24,18 @@ import sys
 import time
 from pathlib import Path
 
-OV = {"joint_opt": {"n_steps": 20}, "human_fit": {"steps": 20, "init_iters": 20}, "refine": {"enabled": False}}
+# The light settings of tests/distributed/test_batch.py: the batch machinery, not the method, is measured.
+OV = {
+    "joint_opt": {"n_steps": 10, "n_pen_points": 1000, "n_contact_points": 200},
+    "human_fit": {"steps": 10, "init_iters": 10},
+    "refine": {"enabled": False},
+    "pose": {"n_views": 6, "n_inplane": 2, "roi_size": 32, "icp_refine_top": 2, "num_output": 2,
+             "rgb_refine_top": 1, "icp_iters": 3, "icp_coarse_iters": 1, "model_points": 500,
+             "icp_points": 150, "icp_coarse_points": 60},
+    "selection": {"reregister_attempts": 1},
+    "scale": {"coarse_n": 5, "top_k": 1, "fine_n": 2, "extra_passes": 0, "mesh_samples": 1000,
+              "max_obs_points": 1000},
+}
 
 
 def make_sequences(work: Path, n: int, frames: int, width: int, height: int) -> list[Path]:

@@ -70,6 +70,61 @@ def make_scene(bm, T: int, device: str, seed: int = 0):
     return p, obj, contacts, cam, obs, masks
 
 
+def step_clock():
+    """A ``progress`` callback that records the wall time of every step."""
+    stamps = [time.perf_counter()]
+
+    def progress(step, n):
+        stamps.append(time.perf_counter())
+
+    return progress, stamps
+
+
+def extrapolate(stamps, n_steps: int, cfg, target_steps: int = 3000) -> dict:
+    """Per-phase step costs from per-step wall times and their extrapolation to ``target_steps``.
+
+    Steps before the penetration phase, steps inside it, and the extra time of the steps that
+    refresh the penetration pairs are timed separately, so that a short run extrapolates with the
+    phase mix and refresh count of the full run."""
+    dt = np.diff(np.asarray(stamps))
+    pen_start = int(round(n_steps * (1.0 - cfg.pen_last_fraction)))
+    pre, pen = dt[:pen_start], dt[pen_start:]
+    is_ref = (np.arange(len(pen)) % cfg.pen_refresh_steps) == 0
+    pen_plain = float(np.median(pen[~is_ref])) if (~is_ref).any() else 0.0
+    refresh = float(np.mean(pen[is_ref]) - pen_plain) if is_ref.any() else 0.0
+    pre_med = float(np.median(pre)) if len(pre) else 0.0
+    t_pen = int(round(target_steps * cfg.pen_last_fraction))
+    n_ref = -(-t_pen // cfg.pen_refresh_steps)
+    return {"ms_per_step_before_pen": 1000 * pre_med, "ms_per_step_pen": 1000 * pen_plain,
+            "seconds_per_pair_refresh": refresh,
+            "extrapolated_loop_seconds": pre_med * (target_steps - t_pen) + pen_plain * t_pen + refresh * n_ref}
+
+
+def run(optimize_joint, JointOptConfig, bm, scene, steps, device, threads, **over):
+    p, obj, contacts, cam, obs, masks = scene
+    cfg = JointOptConfig(n_steps=steps, early_stop=False, profile=True, device=device,
+                         cpu_threads=threads or None, **over)
+    progress, stamps = step_clock()
+    t1 = time.perf_counter()
+    res = optimize_joint(p, bm, obj, contacts, cam, obs2d=obs, object_masks=masks, cfg=cfg, progress=progress)
+    total = time.perf_counter() - t1
+    tm = res.timings
+    fixed = tm.get("setup", 0.0) + tm.get("outputs", 0.0)
+    ex = extrapolate(stamps, res.steps_run, cfg)
+    return res, {
+        "steps": res.steps_run, "seconds_total": total, "seconds_setup": tm.get("setup", 0.0),
+        "seconds_outputs": tm.get("outputs", 0.0), "seconds_loop": tm["loop"],
+        "ms_per_step": 1000.0 * tm["loop"] / res.steps_run,
+        "seconds_per_term": {k: v for k, v in tm.items() if k not in ("setup", "loop", "outputs")},
+        **ex, "extrapolated_seconds_3000_steps": fixed + ex["extrapolated_loop_seconds"],
+        "extrapolated": res.steps_run != 3000, "target_seconds": 180.0,
+        "pen_pairs_last_refresh": getattr(getattr(res, "pen_pairs", None), "num_pairs", None),
+        "proxy_segments": res.capsules.num_segments if res.capsules is not None else 0,
+        "final_loss": {k: v[-1] for k, v in res.loss_log.items() if k not in ("step", "lr")},
+        "first_loss": {k: v[0] for k, v in res.loss_log.items() if k not in ("step", "lr")},
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
@@ -86,30 +141,11 @@ def main() -> None:
 
     t0 = time.perf_counter()
     bm = load_body_model("anny", device=args.device)
-    p, obj, contacts, cam, obs, masks = make_scene(bm, args.frames, args.device)
+    scene = make_scene(bm, args.frames, args.device)
     t_scene = time.perf_counter() - t0
-    cfg = JointOptConfig(n_steps=args.steps, early_stop=False, profile=True, device=args.device,
-                         cpu_threads=args.threads or None)
-    t1 = time.perf_counter()
-    res = optimize_joint(p, bm, obj, contacts, cam, obs2d=obs, object_masks=masks, cfg=cfg)
-    total = time.perf_counter() - t1
-    tm = res.timings
-    fixed = tm.get("setup", 0.0) + tm.get("outputs", 0.0)
-    per_step = tm["loop"] / res.steps_run
-    out = {
-        "frames": args.frames, "steps": res.steps_run, "device": args.device,
-        "torch_threads": args.threads, "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
-        "seconds_total": total, "seconds_setup": tm.get("setup", 0.0), "seconds_outputs": tm.get("outputs", 0.0),
-        "seconds_loop": tm["loop"], "ms_per_step": 1000.0 * per_step,
-        "seconds_per_term": {k: v for k, v in tm.items() if k not in ("setup", "loop", "outputs")},
-        "seconds_scene_build": t_scene,
-        "extrapolated_seconds_3000_steps": fixed + per_step * 3000,
-        "extrapolated": res.steps_run != 3000,
-        "target_seconds": 180.0,
-        "proxy_segments": res.capsules.num_segments if res.capsules is not None else 0,
-        "final_loss": {k: v[-1] for k, v in res.loss_log.items() if k not in ("step", "lr")},
-        "first_loss": {k: v[0] for k, v in res.loss_log.items() if k not in ("step", "lr")},
-    }
+    _, r = run(optimize_joint, JointOptConfig, bm, scene, args.steps, args.device, args.threads)
+    out = {"frames": args.frames, "device": args.device, "torch_threads": args.threads, "torch": torch.__version__,
+           "machine": platform.processor() or platform.machine(), "seconds_scene_build": t_scene, **r}
     print(json.dumps(out, indent=2))
     with open(args.out, "w") as f:
         json.dump(out, f, indent=2)

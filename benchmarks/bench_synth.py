@@ -83,6 +83,8 @@ def main() -> None:
     ap.add_argument("--family", default="box")
     ap.add_argument("--interaction", default="lift_carry")
     ap.add_argument("--mp-frames", type=int, default=None, help="detect on the first N frames (default all)")
+    ap.add_argument("--mp-seqs", type=int, default=0,
+                    help="also measure detection on N extra 60-frame sequences of random families")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/synth.json"))
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated sequence here")
     ap.add_argument("--contact-sheet", type=Path, default=None, help="only render the docs contact sheet")
@@ -113,6 +115,14 @@ def main() -> None:
         total = time.perf_counter() - t0
         setup = first["t"] - t0
         det = detection_rate(out, args.mp_frames)
+        extra = []
+        for i in range(args.mp_seqs):
+            p = generate_sequence(Path(tmp) / f"x{i}", frames=60, seed=2000 + i, width=args.width,
+                                  height=args.height)
+            r = detection_rate(p)
+            r["seed"] = 2000 + i
+            r["family"] = str(__import__("numpy").load(p / "gt" / "gt.npz")["object_family"])
+            extra.append(r)
     res = {
         "benchmark": "synth",
         "frames": args.frames, "width": args.width, "height": args.height, "seed": args.seed,
@@ -122,6 +132,9 @@ def main() -> None:
         "setup_before_first_frame_s": round(setup, 2),
         "render_write_s_per_frame": round((total - setup) / args.frames, 4),
         "mediapipe_detection": det,
+        "mediapipe_detection_extra": extra,
+        "mediapipe_detection_extra_rate": (sum(r["detected"] for r in extra) / max(sum(r["frames"] for r in extra), 1)
+                                           if extra else None),
         "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
         "note": "2 shared CPU cores; other processes compete, so times are upper bounds.",
     }

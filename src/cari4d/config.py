@@ -93,7 +93,7 @@ def apply_overrides(obj: Any, overrides: dict, where: str = "config") -> Any:
 def fast_overrides() -> dict:
     """Fewer optimisation steps: for quick looks, the demo and tests."""
     return {
-        "human_fit": {"steps": 200},
+        "human_fit": {"steps": 20, "init_iters": 100},
         "joint_opt": {"n_steps": 300},
     }
 

@@ -82,6 +82,20 @@ def _seed_cache(ref_out: Path, out_dir: Path, stages) -> None:
             shutil.copy2(ref_out / "cache" / f"{s}{ext}", out_dir / "cache" / f"{s}{ext}")
 
 
+def _ray_processes_of_this_session() -> list[int]:
+    """Ray daemons whose session this process started (Ray names it session_<date>_<pid of the starter>)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if f"_{os.getpid()}/" in cmd and "session_" in cmd:
+                out.append(int(d.name))
+    return out
+
+
 def _assert_same_result(a: Path, b: Path) -> None:
     with np.load(a, allow_pickle=False) as x, np.load(b, allow_pickle=False) as y:
         assert sorted(x.files) == sorted(y.files)
@@ -98,11 +112,9 @@ def seqs(tmp_path_factory):
     from cari4d.pipeline.runner import run_sequence
     from cari4d.synth import generate_sequence
 
-    T0 = time.perf_counter()
     root = tmp_path_factory.mktemp("batch")
     src = root / "seqs"
     generate_sequence(src / "seq_a", frames=8, seed=1, width=160, height=120)
-    print("\nTIME gen", time.perf_counter() - T0)
     shutil.copytree(src / "seq_a", src / "seq_b")
     shutil.copytree(src / "seq_a", src / "empty_mask")
     write_mask(src / "empty_mask" / "masks" / "object" / "000000.png", np.zeros((120, 160), bool))
@@ -116,7 +128,6 @@ def seqs(tmp_path_factory):
                      outputs=False)
     finally:
         torch.set_num_threads(threads)
-    print("TIME ref", time.perf_counter() - T0)
     return {"root": root, "src": src, "ref": root / "ref" / "result.npz", "ref_out": root / "ref"}
 
 
@@ -160,12 +171,17 @@ def ray_batch(seqs):
     rows = run_batch([str(src / n) for n in ("empty_mask", "no_frames", "seq_a", "seq_b")], out,
                      _cfg(engine="ray", retries=1), console=console)
     watcher.join(timeout=1)
-    print("TIME ray", time.perf_counter() - t0)
-    print(buf.getvalue())
-    time.sleep(0.5)  # let the raylet's children finish exiting
+    seconds = time.perf_counter() - t0
+    workers = {json.loads(line)["pid"] for n in ("seq_a", "seq_b", "empty_mask", "no_frames")
+               for line in (out / n / "attempts.jsonl").read_text().splitlines()}
+    for _ in range(50):  # the cluster's processes exit within moments of ray.shutdown()
+        left = _ray_processes_of_this_session() + sorted(p for p in workers if Path(f"/proc/{p}").exists())
+        if not left and not _children(os.getpid()):
+            break
+        time.sleep(0.1)
     return {"rows": {r["name"]: r for r in rows}, "order": [r["name"] for r in rows], "out": out,
-            "killed": killed, "console": buf.getvalue(), "seconds": time.perf_counter() - t0,
-            "ray_left": ray.is_initialized(), "children": _children(os.getpid())}
+            "killed": killed, "console": buf.getvalue(), "seconds": seconds, "ray_left": ray.is_initialized(),
+            "children": _children(os.getpid()), "left": left, "workers": workers}
 
 
 def test_ray_batch_results_identical_to_run_sequence(seqs, ray_batch):
@@ -179,6 +195,9 @@ def test_ray_batch_results_identical_to_run_sequence(seqs, ray_batch):
         assert row["metrics"]  # synthetic sequences have ground truth
     summary = json.loads((ray_batch["out"] / "batch.json").read_text())["sequences"]
     assert [r["status"] for r in summary] == ["failed", "failed", "done", "done"]
+    md = (ray_batch["out"] / "batch.md").read_text().splitlines()
+    assert md[0].startswith("| name | status | attempts | seconds | human_observe s |") and "| CD-o (cm) |" in md[0]
+    assert md[5].startswith("| seq_b | done | 2 | ") and " (c) | " in md[5]  # cached stages marked
     assert not any(json.loads((ray_batch["out"] / "seq_a" / "run.json").read_text())["stages"][s]["cached"]
                    for s in ("human_observe", "object_track", "joint_opt"))  # seq_a ran in full on Ray
 
@@ -216,7 +235,8 @@ def test_killed_worker_is_retried_and_keeps_finished_stages(ray_batch):
 
 def test_ray_is_shut_down_and_leaves_no_processes(ray_batch):
     assert not ray_batch["ray_left"]
-    assert ray_batch["children"] == []
+    assert ray_batch["children"] == [] and ray_batch["left"] == []
+    assert len(ray_batch["workers"]) >= 2  # the killed worker and at least one other ran tasks
 
 
 def test_console_reports_progress_across_the_batch(ray_batch):

@@ -13,16 +13,17 @@ from cari4d.types import Camera, Frame
 def test_template_formats_and_normalised_detection(tmp_path, ext):
     import trimesh
 
-    box = trimesh.creation.box((1.6, 1.0, 0.5))
+    box = trimesh.creation.box((2.0, 1.0, 0.5))
     box.visual.vertex_colors = np.tile([200, 30, 30, 255], (len(box.vertices), 1)).astype(np.uint8)
     path = tmp_path / f"m.{ext}"
     box.export(path)
     mesh = build_object_mesh(None, None, template=path)
-    assert mesh.normalized  # longest half-extent 0.8 <= 1
-    assert np.isclose(mesh.half_extent, 0.8, atol=1e-6)
+    assert mesh.normalized  # longest axis spans [-1, 1]
+    assert np.isclose(mesh.half_extent, 1.0, atol=1e-6)
     assert mesh.vertex_colors is not None and tuple(mesh.vertex_colors[0]) == (200, 30, 30)
-    # The user may declare a small mesh metric.
+    # The user may declare such a mesh metric (a 2 m object), and a metric 0.8 m box is metric.
     assert not build_object_mesh(None, None, template=path, cfg=ObjectShapeConfig(metric=True)).normalized
+    assert not build_object_mesh(None, None, template=trimesh.creation.box((1.6, 1.0, 0.5))).normalized
 
 
 def test_metric_template_and_errors(tmp_path):

@@ -42,7 +42,7 @@ def known_motion(body, T, fps=30.0):
 
 
 CAM = Camera.from_fov(160, 120, 60.0)
-FAST = dict(init_iters=220, steps=10)  # the test's budget (2 CPU cores shared); defaults 150 + 100
+FAST = dict(init_iters=120, steps=5)  # the test's budget (2 shared CPU cores): ~1 cm here; defaults 150 + 100
 
 
 def test_fit_recovers_known_pose(body):
@@ -65,7 +65,7 @@ def test_missing_frames_are_filled_and_reported(body):
     obs.pose3d[[2, 3]] = 0.0
     obs.pose_conf[[2, 3]] = 0.0
     obs = fill_gaps(obs, max_gap=5)
-    cfg = HumanFitConfig(init_iters=80, steps=0, fit_shape=False)
+    cfg = HumanFitConfig(init_iters=60, steps=0, fit_shape=False)
     params, track = fit_body_to_observations(obs, CAM, body, cfg)
     assert list(track.detected) == [True, True, False, False, True]
     assert obs.interpolated[[2, 3]].all() and not obs.long_gaps

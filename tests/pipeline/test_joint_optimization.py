@@ -112,17 +112,34 @@ def test_fit_capsules_recovers_tapered_radii():
 
 
 def test_penetration_pairs_match_dense_sdf():
+    import roma
+
     g = torch.Generator().manual_seed(0)
-    joints = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5]]]).repeat(3, 1, 1)
-    proxy = L.CapsuleProxy(np.array([0, 1]), np.array([1, 2]), np.array([0.1, 0.08]), np.array([0.1, 0.06]))
-    pts = (torch.rand(3, 500, 3, generator=g) - 0.5) * torch.tensor([0.5, 1.2, 1.4]) + torch.tensor([0, 0.2, 0.3])
-    pairs = L.PenetrationPairs(proxy, margin=0.05)
-    assert pairs.refresh(pts, joints) > 0
+    joints = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5], [0.1, 0.1, 0.1]]]).repeat(3, 1, 1)
+    joints[2] += 0.05  # the body moves in the last frame
+    # Two capsules and a sphere (start = end) of radius 0.12 m at joint 3.
+    proxy = L.CapsuleProxy(np.array([0, 1, 3]), np.array([1, 2, 3]), np.array([0.1, 0.08, 0.12]),
+                           np.array([0.1, 0.06, 0.12]))
+    local = (torch.rand(2000, 3, generator=g) - 0.5) * torch.tensor([0.5, 1.2, 1.4])
+    R = roma.rotvec_to_rotmat(0.3 * torch.randn(3, 3, generator=g))
+    tr = torch.tensor([[0.0, 0.2, 0.3], [0.02, 0.2, 0.3], [0.0, 0.15, 0.35]])
+    pts = torch.einsum("tij,nj->tni", R, local) + tr[:, None]
     dense = torch.relu(-L.capsule_sdf(pts, joints, proxy)).pow(2).sum(-1).mean()
-    assert pairs.loss(pts, joints, 0).item() == pytest.approx(dense.item(), rel=1e-5)
-    # A window of the last two frames sees only those frames' pairs.
     dense2 = torch.relu(-L.capsule_sdf(pts[1:], joints[1:], proxy)).pow(2).sum(-1).mean()
-    assert pairs.loss(pts[1:], joints[1:], 1).item() == pytest.approx(dense2.item(), rel=1e-5)
+    for slack in (None, 0.02):
+        pairs = L.PenetrationPairs(proxy, margin=0.05, slack=slack)
+        assert pairs.refresh(local, R, tr, joints) > 0
+        assert pairs.loss(pts, joints, 0).item() == pytest.approx(dense.item(), rel=1e-5)
+        # A window of the last two frames sees only those frames' pairs; points posed on demand.
+        fn = lambda t, n: pts[1:][t, n]  # noqa: E731
+        assert pairs.loss(fn, joints[1:], 1).item() == pytest.approx(dense2.item(), rel=1e-5)
+    # The sphere as an attached point (index 3 >= n_joints = 3) supplied by a function.
+    pairs = L.PenetrationPairs(proxy, margin=0.05, n_joints=3)
+    pairs.refresh(local, R, tr, joints)
+    att = lambda t, a: joints[t, 3 + a]  # noqa: E731
+    assert pairs.loss(pts, joints[:, :3], 0, att).item() == pytest.approx(dense.item(), rel=1e-5)
+    # Dropping far candidates: fewer pairs with a slack, the same loss (checked above).
+    assert L.PenetrationPairs(proxy, 0.05, slack=0.0).refresh(local, R, tr, joints) < pairs.num_pairs
 
 
 def test_window_covers_ends_and_schedule():

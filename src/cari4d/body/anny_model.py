@@ -159,6 +159,7 @@ class AnnyBody:
         new._R_canon = self._R_canon.to(new.device, new.dtype)
         new._chain = (new._m.kinematic_chain_levels, new._m.kinematic_chain_indices)
         new._weights = self._weights.to(new.device, new.dtype)
+        new.__dict__.pop("_rest_cache", None)
         return new
 
     # ------------------------------------------------------------------ parameters
@@ -176,22 +177,40 @@ class AnnyBody:
 
     # ------------------------------------------------------------------ forward
     def forward(self, params: BodyParams, vertices: "bool | np.ndarray" = True) -> BodyOutput:
-        """Pose the body (see ``BodyModel.forward``). Differentiable in every field of ``params``."""
-        coeffs = self._shape_coeffs(params.shape)  # (1|T, K)
-        transforms, heads = self._kinematics(params, *self._rest_skeleton(coeffs))
+        """Pose the body (see ``BodyModel.forward``). Differentiable in every field of ``params``.
+
+        The shape-dependent rest data (blendshape coefficients, rest skeleton, rest vertices) is
+        cached while ``params.shape`` needs no gradient: a fit that holds the shape then pays
+        only for the kinematic chain and the skinning."""
+        rest = self._rest_data(params.shape)
+        transforms, heads = self._kinematics(params, rest["R"], rest["heads"])
 
         if vertices is True:
-            verts = self._skin(self._rest_vertices(coeffs, None), transforms, full=True)
+            verts = self._skin(rest.vertices(None), transforms, full=True)
             kp = verts[:, torch.as_tensor(self._keypoint_vertices, device=self.device)]
             return BodyOutput(verts, torch.cat([heads, kp], 1), None)
-        kp = self._skin(self._rest_vertices(coeffs, self._keypoint_vertices), transforms,
-                        index=self._keypoint_vertices)
+        kp = self._skin(rest.vertices(self._keypoint_vertices), transforms, index=self._keypoint_vertices)
         joints = torch.cat([heads, kp], 1)
         if vertices is False or vertices is None:
             return BodyOutput(None, joints, None)
         idx = _as_index(vertices)
-        verts = self._skin(self._rest_vertices(coeffs, idx), transforms, index=idx)
+        verts = self._skin(rest.vertices(idx), transforms, index=idx)
         return BodyOutput(verts, joints, idx)
+
+    def _rest_data(self, shape: torch.Tensor) -> "_RestData":
+        """Rest data of ``shape`` (1|T, S): the cached one when the same constant shape was used
+        last time (a shape that requires grad, or is part of a graph, is never cached)."""
+        if shape.requires_grad or shape.grad_fn is not None:
+            return _RestData(self, self._shape_coeffs(shape), cache=False)
+        c = self.__dict__.get("_rest_cache")
+        if (c is not None and c.shape.shape == shape.shape and c.shape.device == shape.device
+                and torch.equal(c.shape, shape.detach().to(c.shape.dtype))):
+            return c
+        with torch.no_grad():
+            c = _RestData(self, self._shape_coeffs(shape), cache=True)
+        c.shape = shape.detach().to(self.dtype).clone()
+        self.__dict__["_rest_cache"] = c
+        return c
 
     __call__ = forward
 
@@ -465,6 +484,37 @@ class AnnyBody:
 
     def part_colors(self) -> np.ndarray:
         return PART_PALETTE[self.vertex_part_labels()]
+
+
+class _RestData:
+    """Shape-dependent rest data of one shape: coefficients, rest bones ``R`` (N, B, 3, 3) and
+    ``heads`` (N, B, 3), rest vertices per vertex set (memoised when ``cache``; the full mesh and
+    a few index sets)."""
+
+    _MAX_SETS = 8
+
+    def __init__(self, body: "AnnyBody", coeffs: torch.Tensor, cache: bool) -> None:
+        self.body, self.coeffs, self.cache = body, coeffs, cache
+        R, heads = body._rest_skeleton(coeffs)
+        self._d = {"R": R, "heads": heads}
+        self._verts: dict = {}
+        self.shape: torch.Tensor | None = None
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        return self._d[key]
+
+    def vertices(self, index: np.ndarray | None) -> torch.Tensor:
+        if not self.cache:
+            return self.body._rest_vertices(self.coeffs, index)
+        key = None if index is None else (len(index), hash(np.asarray(index).tobytes()))
+        v = self._verts.get(key)
+        if v is None:
+            with torch.no_grad():
+                v = self.body._rest_vertices(self.coeffs, index)
+            if len(self._verts) >= self._MAX_SETS:
+                self._verts.pop(next(iter(self._verts)))
+            self._verts[key] = v
+        return v
 
 
 _MP_POSE_TO_ANNY = {

@@ -185,6 +185,8 @@ def _attempts(out_dir: Path, since: float) -> list[dict]:
 
 def _start_attempt(out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
+    # From here until this attempt finishes, result.npz may be replaced: the folder is not "finished".
+    (out_dir / DONE_FILE).unlink(missing_ok=True)
     (out_dir / PID_FILE).write_text(str(os.getpid()))
     with open(out_dir / ATTEMPTS_FILE, "a") as f:
         f.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}) + "\n")
@@ -299,14 +301,16 @@ class BatchProgress:
 
     def __enter__(self):
         if self.enabled:
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self._progress = Progress(TextColumn("{task.description:<24}"), BarColumn(), MofNCompleteColumn(),
-                                      TextColumn("{task.fields[note]:<14}"), TimeElapsedColumn(),
-                                      TimeRemainingColumn(), console=self.console, transient=True)
+            # Sequences finish minutes apart: estimate the batch's speed over the last hour.
+            self._progress = Progress(TextColumn("{task.description:<24}", markup=False), BarColumn(),
+                                      MofNCompleteColumn(), TextColumn("{task.fields[note]:<18}", markup=False),
+                                      TimeElapsedColumn(), _batch_time_remaining_column(), console=self.console,
+                                      transient=True, speed_estimate_period=3600.0)
             self._progress.__enter__()
-            self._overall = self._progress.add_task("batch", total=self.total, completed=self.count, note="")
+            self._overall = self._progress.add_task("batch", total=self.total, completed=self.count, note="",
+                                                    overall=True)
             self._thread = threading.Thread(target=self._poll_loop, name="cari4d-batch-progress", daemon=True)
             self._thread.start()
         return self
@@ -319,6 +323,8 @@ class BatchProgress:
             self._progress.__exit__(*exc)
 
     def finished(self, row: dict) -> None:
+        from rich.markup import escape
+
         with self._lock:
             self.count += 1
             if row["name"] in self._pending:
@@ -326,9 +332,9 @@ class BatchProgress:
             style = {"done": "green", "failed": "red"}.get(row["status"], "yellow")
             attempts = row.get("attempts", 1)
             extra = f", {attempts} attempts" if attempts > 1 else ""
-            err = f"  {row['error']}" if "error" in row else ""
-            self.console.print(f"[{self.count}/{self.total}] [{style}]{row['status']}[/] {row['name']} "
-                               f"({row['seconds']:.1f} s{extra}){err}")
+            err = f"  {escape(row['error'])}" if "error" in row else ""
+            self.console.print(f"\\[{self.count}/{self.total}] [{style}]{row['status']}[/] {escape(row['name'])} "
+                               f"({row['seconds']:.1f} s{extra}){err}", soft_wrap=True, highlight=False)
             if self._progress is None:
                 return
             self._progress.advance(self._overall)
@@ -355,16 +361,34 @@ class BatchProgress:
             if not attempts:
                 continue
             started = attempts[-1]["started"]
-            done = [s for s in STAGES if _mtime(out_dir / "cache" / f"{s}.pkl") >= started]
-            note = done[-1] if done else "starting"
+            # Stages run in order: once stage k is written in this attempt, all before it are done
+            # (computed now or loaded from the cache).
+            fresh = [i for i, s in enumerate(STAGES) if _mtime(out_dir / "cache" / f"{s}.pkl") >= started]
+            n_done = fresh[-1] + 1 if fresh else 0
+            note = STAGES[n_done] if n_done < len(STAGES) else "result, metrics"
+            if not fresh:
+                note = "starting"
             if len(attempts) > 1:
                 note = f"{note} (try {len(attempts)})"
             with self._lock:
                 if name not in self._pending or self._progress is None:
                     continue
                 if name not in self._running:
-                    self._running[name] = self._progress.add_task(name, total=len(STAGES), note=note)
-                self._progress.update(self._running[name], completed=len(done), note=note)
+                    self._running[name] = self._progress.add_task(name, total=len(STAGES) + 1, note=note)
+                self._progress.update(self._running[name], completed=n_done, note=note)
+
+
+def _batch_time_remaining_column():
+    from rich.progress import TimeRemainingColumn
+    from rich.text import Text
+
+    class BatchTimeRemaining(TimeRemainingColumn):
+        """Time left for the whole batch only (stages differ too much in cost for a per-sequence estimate)."""
+
+        def render(self, task):
+            return super().render(task) if task.fields.get("overall") else Text("")
+
+    return BatchTimeRemaining()
 
 
 def _mtime(p: Path) -> float:
@@ -464,13 +488,14 @@ def run_batch(inputs: list[str], out: Path, cfg: BatchConfig | None = None, cons
     todo = []
     for item in items:  # also validates every sequence's overrides before anything runs
         if is_finished(out / item.name, run_key(item, cfg)):
-            rows[item.name] = summary_row(item, out / item.name, "skipped", 0.0)
+            rows[item.name] = {**summary_row(item, out / item.name, "skipped", 0.0), "attempts": 0}
         else:
-            rows[item.name] = {"name": item.name, "sequence": str(item.path), "status": "pending", "seconds": 0.0}
+            rows[item.name] = {"name": item.name, "sequence": str(item.path), "status": "pending", "seconds": 0.0,
+                               "attempts": 0}
             todo.append(item)
     where = (cfg.address or f"local cluster, {cfg.workers} workers") if cfg.engine == "ray" else "sequential"
     console.print(f"batch: {len(items)} sequences, {len(items) - len(todo)} already finished, {len(todo)} to run "
-                  f"({cfg.engine} engine, {where}) -> {out}")
+                  f"({cfg.engine} engine, {where}) -> {out}", markup=False, highlight=False, soft_wrap=True)
     summary = _SummaryWriter(out, items, rows)
     summary.write(force=True)
     try:
@@ -505,20 +530,28 @@ class _SummaryWriter:
 
 
 def _print_totals(console, rows: list[dict], out: Path) -> None:
+    from rich.markup import escape
+
     counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "skipped", "failed")}
     style = "red" if counts["failed"] else "green"
     console.print(f"[{style}]batch finished[/]: {counts['done']} done, {counts['skipped']} skipped, "
-                  f"{counts['failed']} failed; summary in {out / 'batch.md'}")
+                  f"{counts['failed']} failed; summary in {escape(str(out / 'batch.md'))}", highlight=False,
+                  soft_wrap=True)
 
 
 def write_summary(out: Path, rows: list[dict]) -> None:
     """OUT/batch.json (all fields) and OUT/batch.md (a table: status, times per stage, metrics)."""
+    from cari4d.eval.benchmark import TABLE_COLUMNS
+    from cari4d.eval.metrics import UNITS
+    from cari4d.eval.report import DISPLAY
     from cari4d.pipeline.runner import STAGES
 
     atomic_write_bytes(out / "batch.json", json.dumps({"sequences": rows}, indent=2, default=str).encode())
-    metric_keys = sorted({k for r in rows for k in r.get("metrics", {})})
+    # The paper's metrics (batch.json has them all).
+    metric_keys = [k for k in TABLE_COLUMNS[:7] if any(k in r.get("metrics", {}) for r in rows)]
     stage_keys = [s for s in (*STAGES, "outputs") if any(s in r.get("stage_seconds", {}) for r in rows)]
-    head = ["name", "status", "attempts", "seconds"] + [f"{s} s" for s in stage_keys] + metric_keys
+    head = (["name", "status", "attempts", "seconds"] + [f"{s} s" for s in stage_keys]
+            + [f"{DISPLAY.get(k, k)} ({UNITS[k]})" if k in UNITS else DISPLAY.get(k, k) for k in metric_keys])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["name"], r["status"], str(r.get("attempts", "")), f"{r['seconds']:.1f}"]
@@ -536,7 +569,7 @@ def write_summary(out: Path, rows: list[dict]) -> None:
 
 
 def _fmt(v) -> str:
-    return f"{v:.3f}" if isinstance(v, (int, float)) else str(v)
+    return f"{v:.2f}" if isinstance(v, (int, float)) else str(v)
 
 
 def run_batch_cli(inputs, out, engine="ray", address=None, workers=2, retries=1, num_cpus=1.0, num_gpus=0.0,

@@ -2,9 +2,12 @@
 
 Backends (``ObjectShapeConfig.backend``):
 
-- ``template``: the user's mesh (obj / ply / glb through trimesh). A mesh whose longest bounding-box
-  half-extent is <= ``normalized_max_half_extent`` (1, METHOD.md section 1) is treated as normalised
-  and needs :func:`cari4d.pipeline.scale_search.search_scale`, unless ``metric=True`` says otherwise.
+- ``template``: the user's mesh (obj / ply / glb through trimesh). A normalised mesh has its longest
+  axis within [-1, 1] (METHOD.md section 1) and touches it: a longest bounding-box half-extent within
+  ``normalized_half_extent_tolerance`` of 1 is treated as normalised and needs
+  :func:`cari4d.pipeline.scale_search.search_scale`; any other mesh is taken as metric. ``metric``
+  (True / False) overrides the guess. (A metric object exactly 2 m long would be mistaken for a
+  normalised one: say ``metric=True`` for it.)
 - ``rgbd``: no template. Frame 0's masked depth is back-projected into a front height field; the
   unseen back is the front mirrored about a plane at the silhouette's depth or, deeper, at
   ``z_min + thickness_ratio x (smaller lateral extent) / 2`` (a sphere comes out as a sphere, a box seen
@@ -57,7 +60,7 @@ class ObjectMesh:
 class ObjectShapeConfig:
     backend: str = "template"  # "template" | "rgbd"
     metric: bool | None = None  # None: decide from the extent; True/False: the user says so
-    normalized_max_half_extent: float = 1.0  # METHOD.md 1: normalised = longest axis within [-1, 1]
+    normalized_half_extent_tolerance: float = 0.05  # METHOD.md 1: normalised = longest axis spans [-1, 1]
     # rgbd backend
     grid_cells: int = 48  # the mask's longer bbox side is split into this many grid cells
     max_depth: float = 3.8  # far plane (METHOD.md 2: 3.8 m lab, 8 m otherwise)
@@ -121,7 +124,7 @@ def build_object_mesh(frame0: Frame, camera: Camera, template=None, cfg: ObjectS
     if template is not None and cfg.backend == "template":
         mesh = _as_object_mesh(template)
         if cfg.metric is None:
-            mesh.normalized = mesh.half_extent <= cfg.normalized_max_half_extent
+            mesh.normalized = abs(mesh.half_extent - 1.0) <= cfg.normalized_half_extent_tolerance
         else:
             mesh.normalized = not cfg.metric
         return mesh

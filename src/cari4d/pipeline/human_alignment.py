@@ -53,6 +53,16 @@ class HumanAlignmentConfig:
     refit_iters: int = 60  # Adam steps of the parameter refit (0: translation only, shape kept)
     refit_lr: float = 0.01
     refit_w_shape: float = 1e-3
+    # Depth term of the refit (ours): the observed human-mask depth points pull on a subset of
+    # the body surface, which fixes what the image cannot show (orientation in depth, limb depth,
+    # size). 0 = the refit only matches the scaled joints (the reference's behaviour).
+    refit_w_depth: float = 4.0  # weight of the robust point-to-surface term (metres^2 / sigma^2 units)
+    refit_depth_sigma: float = 0.05  # Geman-McClure scale, metres: points much farther are outliers
+    refit_vertices: int = 1000  # body vertices in the depth term (evenly spread over the mesh)
+    refit_points: int = 400  # observed depth points per frame (random subset of the voxelised cloud)
+    refit_w_2d: float = 0.01  # keep the image of the fit (px^2 against the projected fitted joints)
+    refit_w_joints: float = 10.0  # weak pull to the scaled fitted joints (m^2)
+    refit_w_acc: float = 1e4  # joint acceleration (as the fit)
     seed: int = 0
 
 
@@ -208,7 +218,11 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         new_params.transl.copy_(s * params.transl + torch.as_tensor(d, dtype=params.transl.dtype,
                                                                      device=params.transl.device))
     err = 0.0
-    if cfg.refit_iters > 0:
+    if cfg.refit_iters > 0 and cfg.refit_w_depth > 0:
+        obs_pts = _refit_points(frames, camera, cfg, T)
+        new_params, err = refit_to_depth(new_params, body_model, new_joints, obs_pts, camera, cfg)
+        new_track = make_track(new_params, body_model, detected=track.detected)
+    elif cfg.refit_iters > 0:
         new_params, err = refit_to_joints(new_params, body_model, new_joints, cfg)
         new_track = make_track(new_params, body_model, detected=track.detected)
     else:
@@ -244,6 +258,82 @@ def _interp_offsets(d: np.ndarray, known: np.ndarray) -> np.ndarray:
     ts = np.arange(len(d))
     k = np.nonzero(known)[0]
     return np.stack([np.interp(ts, k, d[k, i]) for i in range(3)], -1)
+
+
+def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int) -> np.ndarray:
+    """(T, refit_points, 4) observed depth points (x, y, z, weight); weight 0 = padding."""
+    rng = np.random.default_rng(cfg.seed)
+    out = np.zeros((T, cfg.refit_points, 4))
+    for t in range(T):
+        pts = _depth_points(frames[t], camera, cfg.mask_erode)
+        if pts is None or len(pts) < cfg.min_points:
+            continue
+        pts = _voxel_down(pts, cfg.voxel)
+        if len(pts) > cfg.refit_points:
+            pts = pts[rng.choice(len(pts), cfg.refit_points, replace=False)]
+        out[t, :len(pts), :3] = pts
+        out[t, :len(pts), 3] = 1.0
+    return out
+
+
+def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np.ndarray, camera: Camera,
+                   cfg: HumanAlignmentConfig):
+    """Refit shape, pose and translation to the depth points, keeping the fit's image.
+
+    L = w_depth * mean GM(|q - nn_body(q)|) over observed points q (obs_points (T, N, 4), weight
+        in the last column) against ``refit_vertices`` body vertices (Geman-McClure, scale sigma)
+      + w_2d |proj(J) - proj(J_target)|^2 (px^2) + w_joints |J - J_target|^2 + w_acc |acc(J)|^2
+      + pose prior (to the input pose) + knee/elbow limits + shape prior; target_joints (T, J, 3)
+    are the scaled fitted joints. The nearest neighbours are recomputed every step (the body
+    subset is small). Returns (params, mean joint distance to target_joints in metres).
+    """
+    import torch
+
+    from cari4d.pipeline.human_fit import (
+        HumanFitConfig, _clamp_shape, cosine_lr, hinge_axes, hinge_limit_loss, shape_prior,
+    )
+
+    p = params.clone()
+    dev, dt = p.transl.device, p.transl.dtype
+    names = ["global_orient", "body_pose", "transl", "shape"]
+    p.requires_grad_(names)
+    leaves = [getattr(p, n) for n in names]
+    _, bounds = shape_prior(body_model, HumanFitConfig())
+    tgt = torch.as_tensor(target_joints, dtype=dt, device=dev)
+    tgt_uv = camera.project(tgt)
+    q = torch.as_tensor(obs_points[..., :3], dtype=dt, device=dev)
+    qw = torch.as_tensor(obs_points[..., 3], dtype=dt, device=dev)
+    vidx = np.unique(np.linspace(0, body_model.num_vertices - 1, cfg.refit_vertices).round().astype(np.int64))
+    shape0, pose0 = p.shape.detach().clone(), p.body_pose.detach().clone()
+    with torch.no_grad():
+        zero = body_model.forward(body_model.zero_params(1).to(device=dev, dtype=dt), vertices=False).joints[0]
+    hinges = [(b, torch.as_tensor(a, dtype=dt, device=dev), torch.as_tensor(d, dtype=dt, device=dev), m)
+              for b, a, d, m in hinge_axes(body_model, zero.cpu().numpy())]
+    sig2 = cfg.refit_depth_sigma ** 2
+    opt = torch.optim.Adam(leaves, lr=cfg.refit_lr)
+    for step in range(cfg.refit_iters):
+        for g in opt.param_groups:
+            g["lr"] = cosine_lr(step, cfg.refit_iters, cfg.refit_lr)
+        opt.zero_grad(set_to_none=True)
+        out = body_model.forward(p, vertices=vidx)
+        J, V = out.joints, out.vertices
+        d2 = torch.cdist(q, V).amin(-1) ** 2  # (T, N)
+        loss = cfg.refit_w_depth * ((d2 / (d2 + sig2)) * qw).sum() / qw.sum().clamp(min=1.0)
+        loss = loss + cfg.refit_w_2d * ((camera.project(J) - tgt_uv) ** 2).sum(-1).mean()
+        loss = loss + cfg.refit_w_joints * ((J - tgt) ** 2).sum(-1).mean()
+        if J.shape[0] >= 3:
+            loss = loss + cfg.refit_w_acc * ((J[2:] - 2 * J[1:-1] + J[:-2]) ** 2).sum(-1).mean()
+        loss = loss + cfg.refit_w_shape * ((p.shape - shape0) ** 2).sum() \
+            + 1e-3 * ((p.body_pose - pose0) ** 2).sum(-1).mean()
+        if hinges:
+            loss = loss + 10.0 * hinge_limit_loss(p.body_pose, hinges, 0.05, 1.0, 0.05)
+        loss.backward()
+        opt.step()
+        _clamp_shape(p, body_model, bounds)
+    p = p.detach()
+    with torch.no_grad():
+        err = float((body_model.forward(p, vertices=False).joints - tgt).norm(dim=-1).mean())
+    return p, err
 
 
 def refit_to_joints(params, body_model, target_joints: np.ndarray, cfg: HumanAlignmentConfig):

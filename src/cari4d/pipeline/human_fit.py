@@ -78,8 +78,23 @@ class HumanFitConfig:
     limit_margin: float = 0.05  # radians of allowed hyperextension
     w_limit_abduction: float = 1.0  # relative weight of sideways bending of a hinge
     w_limit_twist: float = 0.05  # relative weight of twist about the bone
-    w_shape: float = 1e-2  # shape stays near the model's default
+    w_shape: float = 1e-2  # shape stays near its initial (adult) value
     fit_shape: bool = True
+    # Shape start and bounds by shape name (names a model lacks are ignored; bounds are
+    # intersected with the model's own ``shape_bounds``). anny's default shape (all 0.5) is a
+    # teenager; age 2/3 is a young adult (docs/body.md). A monocular fit cannot see size (depth
+    # and size trade off), so the shape starts at an average adult and stays in the adult range;
+    # the depth alignment then fixes the size.
+    shape_init: dict = field(default_factory=lambda: {"age": 0.67})
+    shape_bounds: dict = field(default_factory=lambda: {"age": (0.5, 0.9), "height": (0.15, 0.85),
+                                                        "weight": (0.2, 0.8), "muscle": (0.2, 0.8),
+                                                        "proportions": (0.3, 0.7)})
+    shape_in_stage1: bool = False  # stage 1 holds the shape (the body model caches its rest data)
+    # mediapipe's world landmarks are poor on the limbs (legs 20-40 cm off on synth sequences)
+    # but give the torso's orientation: limb landmarks get this fraction of ``w_3d``.
+    w_3d_limb_scale: float = 0.1
+    flip_from_2d: bool = True  # turn the initial orientation 180 deg when it contradicts the 2D left/right order
+    flip_min_px: float = 4.0  # 2D shoulder+hip width (px) below which the order is not trusted
     gap_weight: float = 0.1  # weight of interpolated landmarks inside long gaps
     # Fingers
     fit_hands: bool = True
@@ -172,6 +187,28 @@ def _root_orient_init(canon: np.ndarray, obs3d: np.ndarray, w: np.ndarray) -> np
     ww = torch.as_tensor(w[:, sel], dtype=torch.float64) + 1e-6
     R, _ = roma.rigid_points_registration(x, y, weights=ww)
     return R.numpy()
+
+
+def flip_to_2d_order(R: np.ndarray, hip: np.ndarray, obs: HumanObservations, camera: Camera,
+                     min_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Turn frames whose orientation contradicts the 2D left/right order by 180 deg about the body's
+    vertical axis.
+
+    R (T, 3, 3) initial orientations (canonical x = the body's left), hip (T, 3) hip-centre
+    positions. A body facing the camera shows its left shoulder and hip on the image's right
+    (+u); the sign of the 2D left-minus-right width (shoulders + hips, confident landmarks) must
+    match the sign of the projected body-left axis. Frames with a 2D width below ``min_px`` (side
+    views) are left alone. Returns (R, flipped (T,) bool).
+    """
+    p2, conf = obs.pose2d.astype(np.float64), obs.pose_conf
+    pairs = ((MP_LEFT_SHOULDER, MP_RIGHT_SHOULDER), (MP_LEFT_HIP, MP_RIGHT_HIP))
+    width = sum(np.where(np.minimum(conf[:, a], conf[:, b]) > 0.3, p2[:, a, 0] - p2[:, b, 0], 0.0) for a, b in pairs)
+    left = R[:, :, 0]  # (T, 3) the body's left in camera axes
+    uv = camera.project(np.stack([hip + 0.15 * left, hip - 0.15 * left], 1))
+    model_width = uv[:, 0, 0] - uv[:, 1, 0]
+    flip = (np.abs(width) >= min_px) & (np.sign(width) != np.sign(model_width)) & (np.abs(model_width) > 0.5)
+    Ry = np.diag([-1.0, 1.0, -1.0])  # 180 deg about the canonical vertical (y)
+    return np.where(flip[:, None, None], R @ Ry, R), flip
 
 
 def translation_init(obs: HumanObservations, camera: Camera, rel3d: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -275,6 +312,13 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     rel3d = obs.pose3d.astype(np.float64)
     R0 = _root_orient_init(canon, rel3d, np.maximum(w3, 1e-3 * valid[None]))
     H = translation_init(obs, camera, rel3d, np.maximum(w2, 1e-3 * valid[None]) * valid[None])
+    if cfg.flip_from_2d:
+        R0, flipped = flip_to_2d_order(R0, H, obs, camera, cfg.flip_min_px)
+        if flipped.any():
+            log.info("initial orientation turned to the 2D left/right order in %d frames", int(flipped.sum()))
+    w3 = w3 * _limb_scale(cfg.w_3d_limb_scale)[None]
+    shape_init, bounds = shape_prior(body_model, cfg)
+    params.shape = torch.as_tensor(shape_init, dtype=params.shape.dtype, device=dev)[None].clone()
     import roma
 
     with torch.no_grad():
@@ -305,10 +349,7 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
         pose_names.append("hand_pose")
     params.requires_grad_(pose_names)
     pose_leaves = [getattr(params, n) for n in pose_names]
-    shape_leaves = []
-    if cfg.fit_shape:
-        params.shape.requires_grad_(True)
-        shape_leaves = [params.shape]
+    shape_leaves = [params.shape] if cfg.fit_shape else []
 
     def closure(acc_scale=1.0):
         terms = _loss_terms(params, body_model, camera, tg, mp_idx, hinges, shape0, hand_idx, cfg, acc_scale)
@@ -319,13 +360,15 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     # Stage 1: high learning rate from the rest pose; the shape moves slower so that it does not
     # absorb the error of a pose still far from the landmarks.
     groups = [{"params": pose_leaves, "lr": cfg.init_lr}]
-    if shape_leaves:
+    if shape_leaves and cfg.shape_in_stage1:
+        params.shape.requires_grad_(True)
         groups.append({"params": shape_leaves, "lr": cfg.init_lr * cfg.shape_lr_scale})
-    _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale), cfg, "init", body_model, params)
+    _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale), cfg, "init", body_model, params, bounds)
     cfg.timings["init_opt"] = time.perf_counter() - t1
     # Stage 2 (METHOD.md): everything, small learning rate, cosine schedule.
+    params.shape.requires_grad_(bool(shape_leaves))
     groups = [{"params": pose_leaves + shape_leaves, "lr": cfg.lr}]
-    _run_adam(groups, cfg.steps, closure, cfg, "refine", body_model, params)
+    _run_adam(groups, cfg.steps, closure, cfg, "refine", body_model, params, bounds)
     cfg.timings["optimise"] = time.perf_counter() - t1
     params = params.detach()
     t2 = time.perf_counter()
@@ -335,7 +378,31 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     return params, track
 
 
-def _run_adam(groups, steps: int, closure, cfg, label: str, body_model, params) -> None:
+def _limb_scale(scale: float) -> np.ndarray:
+    """(33,) 3D-landmark weight factors: 1 on the torso (shoulders, hips), ``scale`` elsewhere."""
+    f = np.full(33, scale)
+    f[list(_TORSO)] = 1.0
+    return f
+
+
+def shape_prior(body_model, cfg: HumanFitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(S,) initial shape and (S, 2) bounds from ``cfg.shape_init`` / ``cfg.shape_bounds`` by name,
+    within the model's ``shape_bounds`` (no bounds: +-inf)."""
+    names = list(getattr(body_model, "shape_names", []))
+    init = body_model.zero_params(1).shape[0].detach().cpu().numpy().astype(np.float64)
+    S = init.shape[0]
+    own = getattr(body_model, "shape_bounds", None)
+    bounds = np.array(own, float) if own is not None else np.tile([-np.inf, np.inf], (S, 1))
+    for i, n in enumerate(names[:S]):
+        if n in cfg.shape_init:
+            init[i] = cfg.shape_init[n]
+        if n in cfg.shape_bounds:
+            lo, hi = cfg.shape_bounds[n]
+            bounds[i] = max(bounds[i, 0], lo), min(bounds[i, 1], hi)
+    return np.clip(init, bounds[:, 0], bounds[:, 1]), bounds
+
+
+def _run_adam(groups, steps: int, closure, cfg, label: str, body_model, params, bounds=None) -> None:
     import torch
 
     if steps <= 0:
@@ -348,18 +415,26 @@ def _run_adam(groups, steps: int, closure, cfg, label: str, body_model, params) 
         opt.zero_grad(set_to_none=True)
         terms = closure()
         opt.step()
-        _clamp_shape(params, body_model)
+        _clamp_shape(params, body_model, bounds)
         if cfg.log_every and (step % cfg.log_every == 0 or step == steps - 1):
             _log_terms(cfg, f"{label} {step}", terms)
 
 
-def _clamp_shape(params, body_model) -> None:
-    """Keep anny-style phenotype shapes in their [0, 1] range (other models: unchanged)."""
+def _clamp_shape(params, body_model, bounds: np.ndarray | None = None) -> None:
+    """Keep a shape that is being optimised inside ``bounds`` (S, 2) (default: the model's
+    ``shape_bounds`` for anny, whose phenotypes are clamped to [0, 1] anyway; others unchanged)."""
     import torch
 
-    if getattr(body_model, "name", "") == "anny" and params.shape.requires_grad:
-        with torch.no_grad():
-            params.shape.clamp_(0.0, 1.0)
+    if not params.shape.requires_grad:
+        return
+    if bounds is None:
+        if getattr(body_model, "name", "") != "anny":
+            return
+        bounds = np.tile([0.0, 1.0], (params.shape.shape[-1], 1))
+    with torch.no_grad():
+        lo = torch.as_tensor(bounds[:, 0], dtype=params.shape.dtype, device=params.shape.device)
+        hi = torch.as_tensor(bounds[:, 1], dtype=params.shape.dtype, device=params.shape.device)
+        params.shape.copy_(torch.maximum(torch.minimum(params.shape, hi), lo))
 
 
 def _log_terms(cfg, label, terms) -> None:

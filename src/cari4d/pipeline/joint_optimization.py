@@ -70,6 +70,9 @@ class JointOptConfig:
     n_pen_points: int = 6000
     pen_margin: float = 0.03  # metres; candidate pairs closer than this are kept between refreshes
     pen_refresh_steps: int = 25
+    # candidate pairs more than this farther than the point's nearest primitive are dropped
+    # (metres; None keeps all): the loss takes the minimum over primitives (docs: accuracy)
+    pen_pair_slack: float | None = 0.02
     pen_clearance: float = 0.005  # metres; the proxy falls short of the mesh by ~1 cm at p90 (docs)
     pen_exclude_hands: bool = True  # the contact term owns the hands (see docs)
     capsule_radius_scale: float = 1.0
@@ -110,6 +113,7 @@ class JointOptResult:
     steps_run: int = 0
     stopped_early: bool = False
     capsules: object = None  # the CapsuleProxy used for penetration
+    pen_pairs: object = None  # the PenetrationPairs (candidates of the last refresh)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -316,21 +320,40 @@ class AnnyJointsFast:
         u = (PR[0, slot].transpose(-1, -2) @ (p - Pt[0, slot])[..., None])[..., 0]
         self.att_slot, self.att_u = slot, u
 
-    def __call__(self, global_orient, body_pose, hand_pose, transl):
-        """(W, 3), (W, 21, 3), (W, 2, 15, 3) | None, (W, 3) -> joints (W, 131 + S, 3) camera frame
-        (S attached points last)."""
+    def state(self, global_orient, body_pose, hand_pose, transl):
+        """Per-frame bone frames of a window: (slot rotations (W, slots, 3, 3), slot origins
+        (W, slots, 3), global rotation (W, 3, 3), transl (W, 3)); the input of `joints` and
+        `attached_at`, so a step can pose only the attached points it needs."""
         import roma
-        import torch
 
         PR, Pt = self._slots(body_pose, hand_pose)
+        G = roma.rotvec_to_rotmat(global_orient.to(self.dtype)) @ self.R_canon
+        return PR, Pt, G, transl.to(self.dtype)
+
+    def joints(self, state, attached: bool = True):
+        """Joints (W, 131 [+ S attached points], 3) camera frame from `state`."""
+        import torch
+
+        PR, Pt, G, tr = state
         heads = (PR[:, self.head_slot] @ self.head_off[..., None])[..., 0] + Pt[:, self.head_slot]
         kp = torch.einsum("wapq,kaq->wkp", PR, self.kp_u) + torch.einsum("ka,wap->wkp", self.kp_s, Pt)
         parts = [heads, kp]
-        if len(self.att_slot):
+        if attached and len(self.att_slot):
             parts.append((PR[:, self.att_slot] @ self.att_u[..., None])[..., 0] + Pt[:, self.att_slot])
         joints = torch.cat(parts, 1)
-        G = roma.rotvec_to_rotmat(global_orient.to(self.dtype)) @ self.R_canon
-        return (G[:, None] @ joints[..., None])[..., 0] + transl.to(self.dtype)[:, None]
+        return (G[:, None] @ joints[..., None])[..., 0] + tr[:, None]
+
+    def attached_at(self, state, t, a):
+        """Camera-frame positions (M, 3) of attached points a (M,) in window frames t (M,)."""
+        PR, Pt, G, tr = state
+        slot = self.att_slot[a]
+        x = (PR[t, slot] @ self.att_u[a][..., None])[..., 0] + Pt[t, slot]
+        return (G[t] @ x[..., None])[..., 0] + tr[t]
+
+    def __call__(self, global_orient, body_pose, hand_pose, transl):
+        """(W, 3), (W, 21, 3), (W, 2, 15, 3) | None, (W, 3) -> joints (W, 131 + S, 3) camera frame
+        (S attached points last)."""
+        return self.joints(self.state(global_orient, body_pose, hand_pose, transl))
 
 
 def make_joint_function(body_model, params, cfg: JointOptConfig):
@@ -595,7 +618,13 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     if cfg.w_pen > 0 and cfg.pen_last_fraction > 0:
         proxy = fit_body_proxy(body_model, bp.shape, fast if cfg.pen_spheres else None, cfg.pen_exclude_hands,
                                cfg.capsule_radius_scale)
-        pairs = L.PenetrationPairs(proxy, cfg.pen_margin, clearance=cfg.pen_clearance)
+        pairs = L.PenetrationPairs(proxy, cfg.pen_margin, clearance=cfg.pen_clearance, slack=cfg.pen_pair_slack,
+                                   n_joints=nJ if fast is not None else None)
+    # Object samples: the terms use nested prefixes of one sample set; the dense ones only
+    # need the largest of the mask / acceleration / contact prefixes in each step.
+    n_dense = max(cfg.n_mask_points if mt is not None else 0, cfg.n_acc_points)
+    P_contact = P[: cfg.n_contact_points]
+    P_pen = P[: cfg.n_pen_points]
     timings["setup"] = time.perf_counter() - t_setup
 
     opt = torch.optim.Adam(variables, lr=cfg.lr)
@@ -614,6 +643,14 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     def window_joints(s, e):
         return joints_fn(bp.frames(slice(s, e)))
 
+    def window_state(s, e):
+        """Joints (B, J, 3) of the window and a function posing attached proxy points (or None)."""
+        w = bp.frames(slice(s, e))
+        if fast is None:
+            return joints_fn(w)[:, :nJ], None
+        st = fast.state(w.global_orient, w.body_pose, w.hand_pose, w.transl)
+        return fast.joints(st, attached=False), lambda t, a: fast.attached_at(st, t, a)
+
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)
         pen_on = step >= pen_start
@@ -622,21 +659,22 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                 with torch.no_grad():
                     jall = torch.cat([window_joints(a, min(a + 256, T)) for a in range(0, T, 256)])
                     R, tr = object_pose(0, T)
-                    q = torch.einsum("tij,nj->tni", R, P[: cfg.n_pen_points]) + tr[:, None]
-                    pairs.refresh(q, jall)
+                    pairs.refresh(P_pen, R, tr, jall)
             timed("pen_refresh", refresh)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(cfg, step)
 
-        Jall = timed("body_joints", lambda: window_joints(s, e))  # (B, J + attached proxy points, 3)
-        J = Jall[:, :nJ]
+        J, attached = timed("body_joints", lambda: window_state(s, e))  # (B, J, 3)
         R, tr = timed("object_pose", lambda: object_pose(s, e))
-        Q = torch.einsum("bij,nj->bni", R, P) + tr[:, None]  # (B, N, 3) camera frame
+        Q = torch.einsum("bij,nj->bni", R, P[:n_dense]) + tr[:, None]  # (B, N, 3) camera frame
         zero = Q.sum() * 0.0
         terms = {}
-        terms["contact"] = timed("contact", lambda: L.contact_loss(
-            J[:, hand_idx], Q[:, : cfg.n_contact_points], active[s:e], cfg.contact_reduce)
-            if bool(active[s:e].any()) else zero)
+        def contact_term():
+            with torch.no_grad():  # the search points; the chosen ones are posed with gradients
+                Qc = torch.einsum("bij,nj->bni", R, P_contact) + tr[:, None]
+            return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce,
+                                  object_fn=lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t])
+        terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
         if kp is not None:
             uv, valid, jidx = kp
             terms["j2d"] = timed("j2d", lambda: L.joints2d_loss(
@@ -652,7 +690,9 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             terms["mask"] = timed("mask", mask_term)
         else:
             terms["mask"] = zero
-        terms["pen"] = timed("pen", lambda: pairs.loss(Q[:, : cfg.n_pen_points], Jall, s)) if pen_on else zero
+        def pen_points(t, n):  # only the candidate samples are posed
+            return (R[t] @ P_pen[n][..., None])[..., 0] + tr[t]
+        terms["pen"] = timed("pen", lambda: pairs.loss(pen_points, J, s, attached)) if pen_on else zero
         terms["acc_body"] = timed("acc_body", lambda: L.acceleration_loss(J))
         terms["acc_object"] = timed("acc_object", lambda: L.acceleration_loss(
             tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))
@@ -714,4 +754,4 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                        None if detected is None else np.asarray(detected, bool))
     obj_out = replace(obj, pose=pose)
     timings["outputs"] = time.perf_counter() - t_out
-    return JointOptResult(final, human, obj_out, loss_log, timings, steps_run, stopped_early, proxy)
+    return JointOptResult(final, human, obj_out, loss_log, timings, steps_run, stopped_early, proxy, pairs)

@@ -23,22 +23,60 @@ import torch
 
 
 def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor, active: torch.Tensor,
-                 reduce: str = "min") -> torch.Tensor:
+                 reduce: str = "min", object_fn=None) -> torch.Tensor:
     """Squared distance (m^2) from each hand to the nearest posed object surface sample.
 
     hand_points (B, H, P, 3) camera frame (H hands, P contact points per hand); object_points
     (B, N, 3); active (B, H) float weights (1 where contact is predicted). For each hand the
     distance is the ``min`` over its contact points (the hand touches with whichever point is
     closest; pulling all of them onto the surface would crush the hand) or the ``mean``.
+    ``object_fn`` (frame (M,), sample (M,)) -> (M, 3), if given, poses the chosen samples with
+    gradients, so ``object_points`` may be a detached tensor (only the search uses it).
     Returns sum over hands of active * d^2, averaged over the B frames.
     """
     B = hand_points.shape[0]
     t, h = (active > 0).nonzero(as_tuple=True)  # only (frame, hand) pairs in contact are evaluated
     if len(t) == 0:
         return hand_points.sum() * 0.0
-    d2 = torch.cdist(hand_points[t, h], object_points[t]).pow(2).amin(-1)  # (n, P)
-    per_hand = d2.amin(-1) if reduce == "min" else d2.mean(-1)
+    x = hand_points[t, h]  # (n, P, 3)
+    # Only the nearest sample of each hand point gets a gradient (as through cdist + amin): the
+    # search runs without autograd and only the chosen pairs are differentiated.
+    with torch.no_grad():
+        d2 = sq_dist_rows(x, object_points[t])  # (n, P, N), less |x|^2
+        if reduce == "min":  # one (hand point, sample) pair per hand; amin first: argmin is slow
+            p = (d2.amin(-1) + x.pow(2).sum(-1)).argmin(-1, keepdim=True)  # (n, 1)
+            q = d2.gather(1, p[..., None].expand(-1, -1, d2.shape[-1])).argmin(-1)  # (n, 1)
+        else:
+            p = torch.arange(x.shape[1], device=x.device).expand(len(t), -1)
+            q = d2.min(-1).indices
+    xs = x.gather(1, p[..., None].expand(-1, -1, 3))
+    tq = t[:, None].expand_as(q)
+    ys = object_fn(tq.reshape(-1), q.reshape(-1)).reshape(*q.shape, 3) if object_fn is not None \
+        else object_points[tq, q]
+    d = (xs - ys).pow(2).sum(-1)
+    per_hand = d[:, 0] if reduce == "min" else d.mean(-1)
     return (active[t, h] * per_hand).sum() / B
+
+
+def sq_dist_rows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """|y|^2 - 2 x.y (n, P, N) for x (n, P, D), y (n, N, D): the squared distances less |x|^2,
+    which does not change a search over y. One bmm and one in-place add (on CPU these passes
+    over (n, P, N) are the cost; cdist adds a sqrt, a clamp and the |x|^2 term)."""
+    d = torch.bmm(-2.0 * x, y.transpose(1, 2))
+    return d.add_(y.pow(2).sum(-1)[:, None])
+
+
+def nearest_sq_dist(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Squared distance from each x (n, P, D) to its nearest y (n, N, D) -> (n, P).
+
+    The nearest neighbour is searched without autograd and only the chosen pairs are
+    differentiated: the same value and gradient as ``cdist(x, y).pow(2).amin(-1)`` (which
+    back-propagates through the argmin only) without the (n, P, N) backward pass.
+    """
+    with torch.no_grad():
+        idx = sq_dist_rows(x, y).min(-1).indices  # (n, P); faster than argmin on CPU
+    near = torch.gather(y, 1, idx[..., None].expand(*idx.shape, y.shape[-1]))
+    return (x - near).pow(2).sum(-1)
 
 
 def joints2d_loss(joints: torch.Tensor, fx: float, fy: float, cx: float, cy: float,
@@ -204,7 +242,7 @@ def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: t
     # A mask pixel is inside when its centre is: the silhouette edge lies half a pixel further out.
     a = torch.relu(sample_roi_map(targets_dt, targets_roi, uv) - 0.5).pow(2).mean(-1)
     tol = torch.as_tensor(tolerance, dtype=uv.dtype, device=uv.device).reshape(-1, 1)
-    d2 = torch.relu(torch.cdist(pixels, uv).amin(-1) - tol).pow(2)  # (B, M)
+    d2 = torch.relu(nearest_sq_dist(pixels, uv).clamp(min=1e-12).sqrt() - tol).pow(2)  # (B, M)
     b = (pix_valid * d2).sum(-1) / pix_valid.sum(-1).clamp(min=1.0)
     per_frame = a + b if scale is None else (a + b) * scale.pow(2)
     if area is not None:
@@ -329,74 +367,167 @@ def fit_capsules(rest_vertices: np.ndarray, rest_joints: np.ndarray, start: np.n
     return proxy
 
 
-class PenetrationPairs:
-    """Sparse (frame, object point, capsule) candidates for the penetration term.
+def _dense_unique(t: torch.Tensor, i: torch.Tensor, T: int, n: int):
+    """Unique (t, i) pairs of indices t < T, i < n, in (t, i) order, through a (T n) table:
+    returns (unique t, unique i, index of each input pair into the unique list)."""
+    key = t * n + i
+    mark = torch.zeros(T * n, dtype=torch.long, device=t.device)
+    mark[key] = 1
+    rank = torch.cumsum(mark, 0) - 1
+    u = mark.nonzero()[:, 0]
+    return u // n, u % n, rank[key]
 
-    Evaluating every object point against every capsule in every step costs O(T N K); only pairs
+
+class PenetrationPairs:
+    """Sparse (frame, object point, primitive) candidates for the penetration term.
+
+    Evaluating every object point against every primitive in every step costs O(T N K); only pairs
     closer than ``margin`` matter, and poses move by millimetres per Adam step, so the candidate
     set is recomputed (without gradients) every few steps and the loss evaluated on it.
+
+    The object is rigid, so the search runs in the object frame, where the surface samples are
+    fixed and grouped once into voxel clusters: primitives are moved into the object frame, tested
+    against the object's box, then against the clusters' bounding spheres, and only the surviving
+    (frame, primitive, cluster) triples are evaluated point by point. Of the pairs closer than the
+    margin, those more than ``slack`` farther than the point's nearest primitive are dropped
+    (the loss takes the minimum over primitives; None keeps all).
+
+    Primitives whose start index is >= ``n_joints`` are attached points (spheres) whose positions
+    are not in the window's joint tensor: `loss` then gets them from its ``attached`` function.
+    Candidates are kept sorted by frame, so a window's candidates are contiguous slices.
     """
 
     def __init__(self, proxy: CapsuleProxy, margin: float = 0.05, chunk: int = 2_000_000,
-                 clearance: float = 0.0):
+                 clearance: float = 0.0, slack: float | None = None, n_joints: int | None = None):
         self.proxy = proxy
         self.margin = margin + clearance
         self.clearance = clearance
+        self.slack = slack
         self.chunk = chunk
-        self.t = self.n = self.k = None
+        self.n_joints = n_joints
+        self._clusters = None
+        self._prim = None
+        self.num_pairs = 0
+        self.pt_t = None
+
+    def _prims(self, dev, dt):
+        """The proxy's arrays as tensors (start, end, r0, r1), converted once."""
+        if self._prim is None or self._prim[2].device != dev or self._prim[2].dtype != dt:
+            p = self.proxy
+            self._prim = (torch.as_tensor(p.start, device=dev), torch.as_tensor(p.end, device=dev),
+                          torch.as_tensor(p.r0, device=dev, dtype=dt), torch.as_tensor(p.r1, device=dev, dtype=dt))
+        return self._prim
+
+    def _cluster(self, P: torch.Tensor):
+        """Voxel clusters of the object-frame samples P (N, 3): centres (C, 3), radii (C,),
+        members (C, M) padded with -1. Cached for the same tensor."""
+        if self._clusters is not None and self._clusters[0] is P:
+            return self._clusters[1:]
+        ext = (P.amax(0) - P.amin(0)).max().clamp(min=1e-6)
+        cell = torch.floor((P - P.amin(0)) / (ext / 6.0)).long()
+        _, inv, cnt = torch.unique(cell, dim=0, return_inverse=True, return_counts=True)
+        C, M = len(cnt), int(cnt.max())
+        order = torch.argsort(inv, stable=True)
+        start = torch.cumsum(cnt, 0) - cnt
+        rank = torch.arange(len(P), device=P.device) - start[inv[order]]
+        members = torch.full((C, M), -1, dtype=torch.long, device=P.device)
+        members[inv[order], rank] = order
+        centre = torch.zeros(C, 3, dtype=P.dtype, device=P.device).index_add_(0, inv, P) / cnt[:, None]
+        rad = torch.zeros(C, dtype=P.dtype, device=P.device).scatter_reduce(
+            0, inv, (P - centre[inv]).norm(dim=-1), "amax", include_self=False)
+        self._clusters = (P, centre, rad, members)
+        return centre, rad, members
 
     @torch.no_grad()
-    def refresh(self, points: torch.Tensor, joints: torch.Tensor) -> int:
-        """Recompute the candidates. points (T, N, 3) posed object samples, joints (T, J, 3).
+    def refresh(self, P: torch.Tensor, R: torch.Tensor, tr: torch.Tensor, joints: torch.Tensor) -> int:
+        """Recompute the candidates. P (N, 3) object-frame samples, posed by R (T, 3, 3) and
+        tr (T, 3) (world = R p + t); joints (T, J, 3) including any attached points.
         Returns the number of candidate pairs."""
-        dev, dt = points.device, points.dtype
+        dev, dt = P.device, P.dtype
         p = self.proxy
-        st, en = torch.as_tensor(p.start, device=dev), torch.as_tensor(p.end, device=dev)
-        r0 = torch.as_tensor(p.r0, device=dev, dtype=dt)
-        r1 = torch.as_tensor(p.r1, device=dev, dtype=dt)
-        a, b = joints[:, st], joints[:, en]  # (T, K, 3)
+        st, en, r0, r1 = self._prims(dev, dt)
+        Rt = R.transpose(-1, -2)
+        loc = lambda x: (Rt[:, None] @ (x - tr[:, None])[..., None])[..., 0]  # noqa: E731
+        a, b = loc(joints[:, st]), loc(joints[:, en])  # (T, K, 3) object frame
         reach = torch.maximum(r0, r1) + self.margin
+        # 1: primitive bounding boxes against the object's box, in the object frame.
         lo = torch.minimum(a, b) - reach[:, None]
         hi = torch.maximum(a, b) + reach[:, None]
-        olo, ohi = points.amin(1), points.amax(1)  # (T, 3)
-        # Broad phase: capsule bounding boxes against the object's bounding box, per frame.
-        hit = ((lo <= ohi[:, None]) & (hi >= olo[:, None])).all(-1)  # (T, K)
+        hit = ((lo <= P.amax(0)) & (hi >= P.amin(0))).all(-1)  # (T, K)
         tk = hit.nonzero()
-        ts, ns, ks = [], [], []
-        N = points.shape[1]
-        step = max(1, self.chunk // max(N, 1))
-        for c in range(0, len(tk), step):
-            t, k = tk[c : c + step, 0], tk[c : c + step, 1]
-            sdf = segment_sdf(points[t], a[t, k][:, None], b[t, k][:, None], r0[k][:, None], r1[k][:, None])
-            i, n = (sdf < self.margin).nonzero(as_tuple=True)
-            ts.append(t[i]), ns.append(n), ks.append(k[i])
-        cat = lambda xs: torch.cat(xs) if xs else torch.zeros(0, dtype=torch.long, device=dev)  # noqa: E731
-        self.t, self.n, self.k = cat(ts), cat(ns), cat(ks)
-        return int(len(self.t))
+        t, k = tk[:, 0], tk[:, 1]
+        # 2: primitive against the clusters' bounding spheres.
+        centre, rad, members = self._cluster(P)
+        at, bt = a[t, k][:, None], b[t, k][:, None]
+        d = segment_sdf(centre[None], at, bt, r0[k][:, None], r1[k][:, None])  # (n, C)
+        i, c = (d - rad[None] < self.margin).nonzero(as_tuple=True)
+        t, k = t[i], k[i]
+        # 3: exact proxy distances of the surviving clusters' points, in chunks.
+        ts, ns, ks, ds = [], [], [], []
+        step = max(1, self.chunk // members.shape[1])
+        for q in range(0, len(t), step):
+            tq, kq, mq = t[q : q + step], k[q : q + step], members[c[q : q + step]]  # (n, M)
+            sdf = segment_sdf(P[mq.clamp(min=0)], a[tq, kq][:, None], b[tq, kq][:, None],
+                              r0[kq][:, None], r1[kq][:, None])
+            j, m = ((sdf < self.margin) & (mq >= 0)).nonzero(as_tuple=True)
+            ts.append(tq[j]), ns.append(mq[j, m]), ks.append(kq[j]), ds.append(sdf[j, m])
+        cat = lambda xs, d=torch.long: torch.cat(xs) if xs else torch.zeros(0, dtype=d, device=dev)  # noqa: E731
+        t, n, k, sd = cat(ts), cat(ns), cat(ks), cat(ds, dt)  # ordered by frame (nonzero is row-major)
+        T, N, K = R.shape[0], len(P), len(p.start)
+        if self.slack is not None and len(t):
+            nearest = torch.full((T * N,), float("inf"), device=dev, dtype=dt)
+            nearest = nearest.scatter_reduce(0, t * N + n, sd, "amin", include_self=False)
+            keep = sd <= nearest[t * N + n] + self.slack
+            t, n, k = t[keep], n[keep], k[keep]
+        # Unique (frame, point) and (frame, primitive) by marking dense tables: no sort needed.
+        self.pt_t, self.pt_n, self.pair_p = _dense_unique(t, n, T, N)
+        self.pr_t, self.pr_k, self.pair_q = _dense_unique(t, k, T, K)
+        self.pair_t, self.pair_k = t, k
+        self.num_pairs = int(len(t))
+        return self.num_pairs
 
-    def loss(self, points: torch.Tensor, joints: torch.Tensor, frame0: int) -> torch.Tensor:
+    def loss(self, points, joints: torch.Tensor, frame0: int, attached=None) -> torch.Tensor:
         """Penetration (m^2): per frame the sum over object points of ReLU(clearance - sdf)^2,
-        where sdf is the min over candidate capsules; averaged over the window. A small clearance
+        where sdf is the min over candidate primitives; averaged over the window. A small clearance
         makes up for the proxy's shortfall between its spheres.
 
-        points (B, N, 3), joints (B, J, 3) of window frames frame0 .. frame0 + B - 1.
+        points: (B, N, 3) posed samples of window frames frame0 .. frame0 + B - 1, or a function
+        (t (M,) window frame, n (M,) sample index) -> (M, 3) that poses only the needed samples;
+        joints (B, J, 3) of the window; attached: function (t, a) -> (M, 3) positions of attached
+        points a (primitive index - ``n_joints``), needed when the proxy has them and ``joints``
+        does not contain them.
         """
-        B, N = points.shape[:2]
-        if self.t is None:
+        if self.pt_t is None:
             raise RuntimeError("PenetrationPairs.refresh must be called before loss")
-        sel = (self.t >= frame0) & (self.t < frame0 + B)
-        t, n, k = self.t[sel] - frame0, self.n[sel], self.k[sel]
-        if len(t) == 0:
-            return points.sum() * 0.0
-        p = self.proxy
-        dev, dt = points.device, points.dtype
-        st, en = torch.as_tensor(p.start, device=dev)[k], torch.as_tensor(p.end, device=dev)[k]
-        r0 = torch.as_tensor(p.r0, device=dev, dtype=dt)[k]
-        r1 = torch.as_tensor(p.r1, device=dev, dtype=dt)[k]
-        sdf = segment_sdf(points[t, n], joints[t, st], joints[t, en], r0, r1)
-        flat = t * N + n
-        # Where capsules overlap (at joints) a point is only as deep as in its shallowest capsule.
-        per_point = torch.full((B * N,), float("inf"), device=dev, dtype=dt)
-        per_point = per_point.scatter_reduce(0, flat, sdf, "amin", include_self=False)
+        B = joints.shape[0]
+        dev, dt = joints.device, joints.dtype
+        sl = lambda x: (int(torch.searchsorted(x, frame0)), int(torch.searchsorted(x, frame0 + B)))  # noqa: E731
+        pa, pb = sl(self.pt_t)
+        qa, qb = sl(self.pr_t)
+        ca, cb = sl(self.pair_t)
+        if cb == ca:
+            return joints.sum() * 0.0
+        pt_t, pt_n = self.pt_t[pa:pb] - frame0, self.pt_n[pa:pb]
+        X = points(pt_t, pt_n) if callable(points) else points[pt_t, pt_n]
+        pr_t, pr_k = self.pr_t[qa:qb] - frame0, self.pr_k[qa:qb]
+        st_all, en_all, r0_all, r1_all = self._prims(dev, dt)
+        st, en = st_all[pr_k], en_all[pr_k]
+        att = (st >= self.n_joints) if (self.n_joints is not None and attached is not None) else None
+        if att is not None and bool(att.any()):
+            cap = ~att
+            A = joints.new_zeros(len(st), 3)
+            A = A.index_put((cap.nonzero()[:, 0],), joints[pr_t[cap], st[cap]])
+            sph = attached(pr_t[att], st[att] - self.n_joints)
+            A = A.index_put((att.nonzero()[:, 0],), sph)
+            Bn = A.index_put((cap.nonzero()[:, 0],), joints[pr_t[cap], en[cap]])  # spheres: end = start
+        else:
+            A, Bn = joints[pr_t, st], joints[pr_t, en]
+        pp, pq = self.pair_p[ca:cb] - pa, self.pair_q[ca:cb] - qa
+        k = self.pair_k[ca:cb]
+        r0, r1 = r0_all[k], r1_all[k]
+        sdf = segment_sdf(X[pp], A[pq], Bn[pq], r0, r1)
+        # Where primitives overlap a point is only as deep as in its shallowest one.
+        per_point = torch.full((pb - pa,), float("inf"), device=dev, dtype=dt)
+        per_point = per_point.scatter_reduce(0, pp, sdf, "amin", include_self=False)
         depth = torch.relu(self.clearance - per_point[torch.isfinite(per_point)])
         return depth.pow(2).sum() / B

@@ -97,12 +97,15 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
                       interaction: str | None = None, width: int = 640, height: int = 480,
                       depth: str = "estimate", imperfect_masks: bool = False,
                       progress: Callable[[int, int], None] | None = None,
-                      cfg: SynthConfig | None = None) -> Path:
+                      cfg: SynthConfig | None = None, template: str = "normalized") -> Path:
     """Generate one synthetic sequence folder at ``out_dir``; deterministic per ``seed``.
 
     ``depth``: ``"estimate"`` writes the simulated monocular estimate to depth/ (true depth always
-    goes to gt/depth/), ``"true"`` writes the true depth to depth/. ``progress(done, total)`` is
-    called after every frame.
+    goes to gt/depth/), ``"true"`` writes the true depth to depth/. ``template``: what goes to
+    object_mesh.ply — ``"normalized"`` (default: the object scaled so that its longest half-extent
+    is 1, as an image-to-3D model would give it, so the metric scale must be recovered),
+    ``"metric"`` (the true mesh) or ``"none"`` (no template: the object is built from frame 0).
+    ``progress(done, total)`` is called after every frame.
     """
     import torch
     import trimesh
@@ -116,6 +119,8 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
 
     if depth not in ("estimate", "true"):
         raise ValueError(f"depth must be 'estimate' or 'true', got {depth!r}")
+    if template not in ("normalized", "metric", "none"):
+        raise ValueError(f"template must be 'normalized', 'metric' or 'none', got {template!r}")
     from dataclasses import replace
 
     cfg = cfg or SynthConfig()
@@ -170,7 +175,11 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
                 progress(t + 1, T)
             yield Frame(t, rgb, d_out.astype(np.float32), om, hm)
 
-    mesh = trimesh.Trimesh(obj.vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
+    mesh = None
+    if template != "none":
+        half = float((obj.vertices.max(0) - obj.vertices.min(0)).max() / 2)
+        verts = obj.vertices / half if template == "normalized" else obj.vertices
+        mesh = trimesh.Trimesh(verts, obj.faces, vertex_colors=obj.vertex_colors, process=False)
     write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=mesh)
     mot = sc["motion"]
     gt = HOITrack(

@@ -324,12 +324,12 @@ def _script(obj: SynthObject, interaction: str, T: int, rng, cfg: MotionConfig) 
         p_end = c1 + 0.13 if interaction == "lift_carry" else min(l1 + 0.45, 0.85)
         # Put down: back to the support (a new pedestal if it had one) under the hold position.
         down_at = hold[-1].copy() if interaction == "lift_carry" else rest0.copy()
+        low_put = low
         if interaction == "lift_carry":
+            # Put down on the floor: a second pedestal would stand between camera and person.
             down_at[:3, :3] = hold_R[-1]
-            down_at[2, 3] = rest0[2, 3]
-            if support > 0:
-                statics.append(_pedestal(down_at[:2, 3], heading[-1] - np.pi / 2,
-                                         max(ext[0], ext[1]) + 0.1, support, rng))
+            down_at[2, 3] = -obj.vertices[:, 2].min()
+            low_put = float(np.clip((1.05 - down_at[2, 3] - grasp[:, 2].max()) / 0.75, 0.0, 1.0))
         put = _ramp(t, p_end - 0.12, p_end)
         lift_s = lift[:, None, None]
         obj_pose = rest0[None] * (1 - lift_s) + hold * lift_s
@@ -339,7 +339,7 @@ def _script(obj: SynthObject, interaction: str, T: int, rng, cfg: MotionConfig) 
         obj_pose = np.where(down > 0, obj_pose * (1 - down) + down_at[None] * down, obj_pose)
         obj_pose[:, :3, :3] = np.where(down > 0, hold[:, :3, :3], obj_pose[:, :3, :3])
         obj_pose[t >= p_end] = down_at
-        crouch += low * put * (1 - _ramp(t, p_end + 0.02, p_end + 0.12))
+        crouch += low_put * put * (1 - _ramp(t, p_end + 0.02, p_end + 0.12))
         rel_end = p_end + 0.02
         attach[t > rel_end] = 0
         for h in hands:

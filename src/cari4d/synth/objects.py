@@ -239,6 +239,17 @@ def _bucket(rng):
 
 
 def _irregular(rng):
+    # Redraw the (rare) shapes whose thin bridges the mesher cannot close; deterministic per rng.
+    for _ in range(4):
+        out = _irregular_once(rng)
+        import trimesh
+
+        if trimesh.Trimesh(out[0], out[1], process=False).is_watertight:
+            break
+    return out
+
+
+def _irregular_once(rng):
     size = rng.uniform(0.15, 0.45)
     parts = []
     for _ in range(int(rng.integers(3, 6))):
