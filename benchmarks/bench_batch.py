@@ -10,7 +10,8 @@ work per sequence. Ray's cluster start is timed apart from the batch.
 
 Writes JSON: wall seconds per mode (batch only, and with the cluster start), speed-up
 ray1 / ray2, Ray's overhead per sequence vs local ((ray1 - local) / N, with and without the
-cluster start), mean per-sequence seconds as the rows report them, and the machine's load.
+cluster start), mean per-sequence seconds as the rows report them, and the machine's load. All
+modes run a frozen copy of src/cari4d taken at the start (the working tree may change meanwhile).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -95,21 +97,32 @@ def main() -> None:
     ap.add_argument("--_dest", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._mode:  # child process: one mode, result JSON on the last stdout line
-        print(json.dumps(run_mode(args._mode, args._seqs, args._dest)))
+        import cari4d
+
+        result = run_mode(args._mode, args._seqs, args._dest)
+        result["package"] = str(Path(cari4d.__file__).parent)
+        print(json.dumps(result))
         return
 
     t0 = time.perf_counter()
     seqs = [str(p) for p in make_sequences(args.work, args.n, args.frames, args.width, args.height)]
     gen_s = time.perf_counter() - t0
+    # Every mode (and its Ray workers, which inherit PYTHONPATH) runs one frozen copy of the package,
+    # so that edits to the working tree during the benchmark cannot make the modes differ.
+    snapshot = args.work / f"src_{int(time.time())}"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "src" / "cari4d", snapshot / "cari4d",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "PYTHONPATH": str(snapshot)}
     results, load = {}, {}
     for mode in args.modes.split(","):
         dest = args.work / f"out_{mode}_{int(time.time())}"
         load[mode] = os.getloadavg()[0]
         proc = subprocess.run([sys.executable, __file__, "--_mode", mode, "--_dest", str(dest), "--_seqs", *seqs],
-                              capture_output=True, text=True)
+                              capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             raise SystemExit(f"mode {mode} failed:\n{proc.stderr[-3000:]}")
         results[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+        results[mode]["load_average_1min_at_start"] = load[mode]
         print(mode, {k: v for k, v in results[mode].items() if k != "sequence_seconds"}, flush=True)
 
     n = args.n
@@ -128,7 +141,7 @@ def main() -> None:
     report = {
         "sequences": n, "frames": args.frames, "size": [args.width, args.height], "config_overrides": OV,
         "threads_per_sequence": 1, "generation_seconds": round(gen_s, 1), "modes": results, **summary,
-        "load_average_1min_at_start": load, "cpus": os.cpu_count(), "platform": platform.platform(),
+        "cpus": os.cpu_count(), "platform": platform.platform(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

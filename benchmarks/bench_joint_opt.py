@@ -71,22 +71,23 @@ def make_scene(bm, T: int, device: str, seed: int = 0):
 
 
 def step_clock():
-    """A ``progress`` callback that records the wall time of every step."""
-    stamps = [time.perf_counter()]
+    """A ``progress`` callback that records the wall and CPU (process) time after every step;
+    on a shared machine the CPU time is the steadier measure."""
+    stamps = [(time.perf_counter(), time.process_time())]
 
     def progress(step, n):
-        stamps.append(time.perf_counter())
+        stamps.append((time.perf_counter(), time.process_time()))
 
     return progress, stamps
 
 
-def extrapolate(stamps, n_steps: int, cfg, target_steps: int = 3000) -> dict:
+def extrapolate(stamps, n_steps: int, cfg, target_steps: int = 3000, clock: int = 0) -> dict:
     """Per-phase step costs from per-step wall times and their extrapolation to ``target_steps``.
 
     Steps before the penetration phase, steps inside it, and the extra time of the steps that
     refresh the penetration pairs are timed separately, so that a short run extrapolates with the
     phase mix and refresh count of the full run."""
-    dt = np.diff(np.asarray(stamps))
+    dt = np.diff(np.asarray(stamps)[:, clock])
     pen_start = int(round(n_steps * (1.0 - cfg.pen_last_fraction)))
     pre, pen = dt[:pen_start], dt[pen_start:]
     is_ref = (np.arange(len(pen)) % cfg.pen_refresh_steps) == 0
@@ -111,12 +112,14 @@ def run(optimize_joint, JointOptConfig, bm, scene, steps, device, threads, **ove
     tm = res.timings
     fixed = tm.get("setup", 0.0) + tm.get("outputs", 0.0)
     ex = extrapolate(stamps, res.steps_run, cfg)
+    ex_cpu = {"cpu_" + k: v for k, v in extrapolate(stamps, res.steps_run, cfg, clock=1).items()}
     return res, {
         "steps": res.steps_run, "seconds_total": total, "seconds_setup": tm.get("setup", 0.0),
         "seconds_outputs": tm.get("outputs", 0.0), "seconds_loop": tm["loop"],
         "ms_per_step": 1000.0 * tm["loop"] / res.steps_run,
         "seconds_per_term": {k: v for k, v in tm.items() if k not in ("setup", "loop", "outputs")},
-        **ex, "extrapolated_seconds_3000_steps": fixed + ex["extrapolated_loop_seconds"],
+        **ex, "extrapolated_seconds_3000_steps": fixed + ex["extrapolated_loop_seconds"], **ex_cpu,
+        "cpu_seconds_loop": stamps[-1][1] - stamps[0][1],
         "extrapolated": res.steps_run != 3000, "target_seconds": 180.0,
         "pen_pairs_last_refresh": getattr(getattr(res, "pen_pairs", None), "num_pairs", None),
         "proxy_segments": res.capsules.num_segments if res.capsules is not None else 0,

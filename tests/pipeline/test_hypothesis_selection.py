@@ -117,7 +117,8 @@ def test_selection_recovers_through_occlusion_and_flips(sequence):
     cam, mesh, gt, frames, humans, frame_of = sequence
     gen = SyntheticGenerator(gt, frame_of)
     done = []
-    res = select_object_track(frames, cam, mesh, gen, SelectionConfig(), human_masks=humans,
+    paper = SelectionConfig(register_every_frame=True)
+    res = select_object_track(frames, cam, mesh, gen, paper, human_masks=humans,
                               progress=lambda d, n: done.append(d))
     err = rot_err(res.poses, gt)
     visible = np.array([t not in OCC for t in range(T)])
@@ -137,7 +138,7 @@ def test_selection_recovers_through_occlusion_and_flips(sequence):
     assert np.allclose(res.poses[30:70, :3, 3], gt[30:70, :3, 3])
     # Without interpolation (the paper): the backward tracker drifted 2 deg/frame from frame 70's pose.
     raw = select_object_track(frames, cam, mesh, SyntheticGenerator(gt, frame_of),
-                              SelectionConfig(interpolate_hidden=False), human_masks=humans)
+                              SelectionConfig(register_every_frame=True, interpolate_hidden=False), human_masks=humans)
     assert set(raw.source[30:90]) == {"backward"}
     assert np.isclose(geodesic_angle(raw.poses[69, :3, :3], gt[70, :3, :3]), np.radians(2.0))
     assert np.isclose(geodesic_angle(raw.poses[68, :3, :3], gt[70, :3, :3]), np.radians(4.0))
@@ -150,6 +151,46 @@ def test_selection_recovers_through_occlusion_and_flips(sequence):
     assert np.isclose(top1[10], 180.0) and np.isclose(top1[95], 180.0)
     track = rot_err(plain_tracking(frames, cam, mesh, SyntheticGenerator(gt, frame_of), humans), gt)
     assert track[70:].min() > 20.0
+
+
+class FlippingTracker(SyntheticGenerator):
+    """The tracker of SyntheticGenerator, but it jumps to the 180-degree flip at FLIPS (a silhouette-
+    preserving failure only the temporal filter can catch)."""
+
+    def track(self, obs, mesh, previous):
+        h = super().track(obs, mesh, previous)
+        t = self.frame_of[id(obs.rgb)]
+        if t in FLIPS:
+            return PoseHypotheses(flip(self.gt[t])[None], np.ones(1))
+        return h
+
+
+def test_tracking_first_default_recovers_and_registers_rarely(sequence):
+    """Default (not the paper): frames after a reliable one are tracked; registration only where the
+    tracked candidates fail the filters (flips, occlusion), at jump targets and every 30 frames."""
+    cam, mesh, gt, frames, humans, frame_of = sequence
+    gen = FlippingTracker(gt, frame_of)
+    res = select_object_track(frames, cam, mesh, gen, SelectionConfig(), human_masks=humans)
+    err = rot_err(res.poses, gt)
+    visible = np.array([t not in OCC for t in range(T)])
+    assert err.max() < 1e-6  # flips rejected, the gap interpolated exactly as in the paper's mode
+    assert np.all(res.reliable[visible]) and not np.any(res.reliable[~visible])
+    # Flipped tracks fail the temporal filter: frame 10 falls back to registration, whose top-1 is the
+    # flip too, so it takes the second candidate (as the paper's mode does).
+    assert res.source[10] == "register" and res.chosen[10] == 1
+    assert res.source[95] == "register" and res.chosen[95] == 1
+    assert set(res.source[1:10]) == {"track"} and set(res.source[11:30]) == {"track"}
+    # The same single jump over the occlusion: 30 -> 60 (hidden) -> 90, then backward tracking.
+    assert [(j["gap_start"], j["target"], j["chain"]) for j in res.jumps] == [(30, 90, 2)]
+    assert set(res.source[30:70]) == {"interpolated"} and set(res.source[70:90]) == {"backward"}
+    # Registrations: frame 0, 10 (flip), 30 (+5 re-registrations), jump targets 60 and 90, 95 (flip;
+    # also within 30 frames of 90, so no safety-net registration): 11, against 47 in the paper's mode.
+    assert gen.calls["register"] == 1 + 1 + 6 + 2 + 1
+    # Safety net: with register_interval=4 frames 1-9 register at 4 and 8 (plus the rest as above).
+    g4 = FlippingTracker(gt, frame_of)
+    r4 = select_object_track(frames, cam, mesh, g4, SelectionConfig(register_interval=4), human_masks=humans)
+    assert r4.source[4] == "register" and r4.source[8] == "register" and r4.source[5] == "track"
+    assert rot_err(r4.poses, gt).max() < 1e-6
 
 
 def test_relaxed_iou_reregistration():
@@ -178,7 +219,7 @@ def test_relaxed_iou_reregistration():
         def track(self, obs, mesh, previous):
             return PoseHypotheses(previous[None], np.ones(1))
 
-    cfg = SelectionConfig()
+    cfg = SelectionConfig(register_every_frame=True)  # the tracked pose would pass at frame 1
     res = select_object_track(frames, cam, mesh, Gen(), cfg)
     thr = [cfg.iou_threshold + (cfg.relaxed_iou_min - cfg.iou_threshold) * a / 5 for a in range(1, 6)]
     expected = next(a for a in range(1, 6) if thr[a - 1] <= iou)

@@ -247,12 +247,14 @@ class BuiltinPoseConfig:
     erode_px_at_1m: float = 2.0
     max_depth: float = 3.8  # METHOD.md 2 far plane (8 m in the wild)
     min_mask_px: int = 10  # fewer observed pixels than this: no registration possible
-    track_perturbations: int = 15
+    track_perturbations: int = 7
     track_rot_deg: float = 8.0
     track_trans: float = 0.02  # metres
     track_output: int = 8
     track_align_iters: int = 2
     track_icp_iters: int = 10
+    track_icp_points: int = 200  # observed depth points used by tracking's ICP
+    icp_tol: float = 1e-4  # ICP stops once every hypothesis's update is below this (rad / m)
     seed: int = 0
 
 
@@ -280,6 +282,32 @@ class _RoiObs:
     area: float
     centroid: np.ndarray  # (2,) crop px
     median_depth: float
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(K, H, W) values, (K, H, W) bool -> (K,) median of each image's masked values (nan if none),
+    by one sort of all images (masked-out pixels sorted to the end as inf)."""
+    K = len(values)
+    v = np.sort(np.where(mask, values, np.inf).reshape(K, -1), axis=1)
+    n = mask.reshape(K, -1).sum(1)
+    lo = v[np.arange(K), np.clip((n - 1) // 2, 0, None)]
+    hi = v[np.arange(K), np.clip(n // 2, 0, None)]
+    return np.where(n > 0, (lo + hi) / 2.0, np.nan)
+
+
+def _solve_spd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, n, n) symmetric positive definite, (K, n) -> (K, n) solutions by Gaussian elimination
+    batched over K (LAPACK's per-matrix calls cost ~0.5 ms each for 6x6 systems here)."""
+    A, b = A.copy(), b.copy()
+    n = A.shape[-1]
+    for i in range(n):  # over the 6 unknowns, not over data
+        f = A[:, i + 1 :, i] / A[:, i, i, None]
+        A[:, i + 1 :, i:] -= f[:, :, None] * A[:, None, i, i:]
+        b[:, i + 1 :] -= f * b[:, i, None]
+    x = np.zeros_like(b)
+    for i in range(n - 1, -1, -1):
+        x[:, i] = (b[:, i] - (A[:, i, i + 1 :] * x[:, i + 1 :]).sum(-1)) / A[:, i, i]
+    return x
 
 
 def _chroma(rgb: np.ndarray) -> np.ndarray:
@@ -378,15 +406,17 @@ class BuiltinPoseGenerator:
                        np.array([xs.mean(), ys.mean()]), med)
 
     # ---- render-and-compare
-    def _render(self, cam: Camera, model: _Model, poses: np.ndarray):
+    def _render(self, cam: Camera, model: _Model, poses: np.ndarray, maps=None):
         from cari4d.geometry.render import render_object_poses
 
-        return render_object_poses(cam, model.vertices, model.faces, poses, vertex_colors=model.colors)
+        return render_object_poses(cam, model.vertices, model.faces, poses, vertex_colors=model.colors, maps=maps)
 
-    def _evaluate(self, ro: _RoiObs, model: _Model, poses: np.ndarray) -> dict:
-        """Render poses (K, 4, 4) in the crop; per-hypothesis stats and score."""
+    def _evaluate(self, ro: _RoiObs, model: _Model, poses: np.ndarray, color: bool = True) -> dict:
+        """Render poses (K, 4, 4) in the crop; per-hypothesis stats and score (without the colour
+        term when ``color`` is False: translation alignment needs only masks and depth)."""
         cfg = self.cfg
-        out = self._render(ro.camera, model, poses)
+        color = color and model.colors is not None and cfg.w_color > 0
+        out = self._render(ro.camera, model, poses, ("instance", "depth", "rgb") if color else ("instance", "depth"))
         rend = (out.instance >= 0) & ro.free[None]  # (K, S, S)
         inter = (rend & ro.mask[None]).sum((1, 2))
         union = (rend | ro.mask[None]).sum((1, 2))
@@ -403,10 +433,9 @@ class BuiltinPoseGenerator:
             res = np.clip(np.abs(rdepth - ro.depth[None]), 0, cfg.depth_clip) / cfg.depth_clip
             n_ok = ok.sum((1, 2))
             depth_term = np.where(n_ok > 0, (res * ok).sum((1, 2)) / np.maximum(n_ok, 1), 1.0)
-            for k in np.nonzero(area > 0)[0]:  # median per hypothesis: K small calls on crop pixels
-                med_r[k] = np.median(rdepth[k][rend[k] & (rdepth[k] > 0)]) if (rend[k] & (rdepth[k] > 0)).any() else np.nan
+            med_r = _masked_median(rdepth, rend & (rdepth > 0))
         color_term = np.zeros(len(poses))
-        if model.colors is not None and cfg.w_color > 0:
+        if color:
             diff = np.abs(_chroma(out.rgb[..., :3]) - ro.chroma[None]).sum(-1) / (2.0 / 3.0)
             nb = both.sum((1, 2))
             color_term = np.where(nb > 0, (diff * both).sum((1, 2)) / np.maximum(nb, 1), 1.0)
@@ -420,7 +449,7 @@ class BuiltinPoseGenerator:
         poses = poses.copy()
         cam = ro.camera
         for _ in range(self.cfg.align_iters if iters is None else iters):
-            ev = self._evaluate(ro, model, poses)
+            ev = self._evaluate(ro, model, poses, color=False)
             seen = ev["area"] > 0
             t = poses[:, :3, 3]
             z = t[:, 2].copy()
@@ -448,35 +477,37 @@ class BuiltinPoseGenerator:
         K = len(poses)
         n_it = cfg.icp_iters if iters is None else iters
         kn = 4
+        # Everything in the object frame (dot products are rotation invariant): no rotation of the
+        # kn neighbours per hypothesis, and the 6x6 systems map back by blockdiag(R, R).
         for it in range(n_it):
             frac = it / max(n_it - 1, 1)
             max_d = model.diameter * (cfg.icp_max_corr_start * (1 - frac) + cfg.icp_max_corr_end * frac)
             R, t = poses[:, :3, :3], poses[:, :3, 3]
-            q = np.matmul(P[None] - t[:, None], R)  # object frame (K, N, 3): R^T (p - t)
+            q = np.einsum("kni,kij->knj", P[None] - t[:, None], R)  # R^T (p - t), (K, N, 3)
             # k nearest model points; the first front-facing one is used (the camera sees one side).
             dist, idx = model.tree.query(q.reshape(-1, 3), k=kn)
             idx = idx.reshape(K, -1, kn)
             dist = dist.reshape(K, -1, kn)
-            Rt = R.transpose(0, 2, 1)[:, None]  # (K, 1, 3, 3) for row-vector products
-            m_cam = np.matmul(model.points[idx], Rt) + t[:, None, None]  # (K, N, kn, 3)
-            n_cam = np.matmul(model.normals[idx], Rt)
-            front = (n_cam * m_cam).sum(-1) < 0
-            first = np.argmax(front, axis=-1)[..., None]  # 0 when none is front-facing (rejected below)
-            mc = np.take_along_axis(m_cam, first[..., None], axis=2)[:, :, 0]
-            nc = np.take_along_axis(n_cam, first[..., None], axis=2)[:, :, 0]
-            d = np.take_along_axis(dist, first, axis=2)[..., 0]
-            ok = np.take_along_axis(front, first, axis=2)[..., 0] & (d < max_d)
-            r = ((P[None] - mc) * nc).sum(-1)  # (K, N)
+            eye = -np.einsum("kji,kj->ki", R, t)  # camera centre in the object frame
+            mo, no = model.points[idx], model.normals[idx]  # (K, N, kn, 3)
+            front = ((mo - eye[:, None, None]) * no).sum(-1) < 0
+            first = np.argmax(front, axis=-1)  # 0 when none is front-facing (rejected below)
+            kk, nn = np.ogrid[:K, : q.shape[1]]
+            mc, nc = mo[kk, nn, first], no[kk, nn, first]
+            ok = front[kk, nn, first] & (dist[kk, nn, first] < max_d)
+            r = ((q - mc) * nc).sum(-1)  # (K, N)
             w = ok * np.where(np.abs(r) < cfg.icp_huber, 1.0, cfg.icp_huber / np.maximum(np.abs(r), 1e-12))
-            J = np.concatenate([np.cross(mc - t[:, None], nc), nc], -1)  # (K, N, 6)
+            J = np.concatenate([np.cross(mc, nc), nc], -1)  # (K, N, 6) object frame
             Jw = J * w[..., None]
-            A = np.matmul(Jw.transpose(0, 2, 1), J) + 1e-6 * np.eye(6)
-            b = np.matmul(Jw.transpose(0, 2, 1), r[..., None])[..., 0]
-            x = np.linalg.solve(A, b[..., None])[..., 0]
+            A = np.einsum("kni,knj->kij", Jw, J) + 1e-6 * np.eye(6)
+            b = np.einsum("kni,kn->ki", Jw, r)
+            x = _solve_spd(A, b)
             x[ok.sum(1) < 6] = 0.0
-            dR = rotvec_to_matrix(x[:, :3])
+            if np.abs(x).max() < cfg.icp_tol:
+                break
+            dR = rotvec_to_matrix(np.einsum("kij,kj->ki", R, x[:, :3]))
             poses[:, :3, :3] = np.matmul(dR, R)
-            poses[:, :3, 3] = t + x[:, 3:]
+            poses[:, :3, 3] = t + np.einsum("kij,kj->ki", R, x[:, 3:])
         return poses
 
     def _rgb_refine(self, ro: _RoiObs, model: _Model, poses: np.ndarray, scores: np.ndarray) -> tuple:
@@ -564,7 +595,7 @@ class BuiltinPoseGenerator:
         rgbd = ro.points is not None
         poses = self._align_translation(ro, model, poses, rgbd, cfg.track_align_iters)
         if rgbd:
-            poses = self._icp(ro, model, poses, cfg.track_icp_iters)
+            poses = self._icp(ro, model, poses, cfg.track_icp_iters, cfg.track_icp_points)
             scores = self._evaluate(ro, model, poses)["score"]
         else:
             scores = self._evaluate(ro, model, poses)["score"]

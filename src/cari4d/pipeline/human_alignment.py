@@ -58,7 +58,7 @@ class HumanAlignmentConfig:
     # size). 0 = the refit only matches the scaled joints (the reference's behaviour).
     refit_w_depth: float = 4.0  # weight of the robust point-to-surface term (metres^2 / sigma^2 units)
     refit_depth_sigma: float = 0.05  # Geman-McClure scale, metres: points much farther are outliers
-    refit_vertices: int = 1000  # body vertices in the depth term (evenly spread over the mesh)
+    refit_vertices: int = 500  # body vertices in the depth term (area-uniform; <= 512 keeps anny's fast dense skinning)
     refit_points: int = 400  # observed depth points per frame (random subset of the voxelised cloud)
     refit_w_2d: float = 0.01  # keep the image of the fit (px^2 against the projected fitted joints)
     refit_w_joints: float = 10.0  # weak pull to the scaled fitted joints (m^2)
@@ -260,6 +260,20 @@ def _interp_offsets(d: np.ndarray, known: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(ts, k, d[k, i]) for i in range(3)], -1)
 
 
+def surface_vertex_subset(body_model, n: int, seed: int = 0) -> np.ndarray:
+    """About ``n`` distinct vertex indices spread uniformly over the zero-pose surface (one vertex
+    of each of n area-weighted sample faces)."""
+    import torch
+
+    from cari4d.geometry.sampling import sample_surface
+
+    with torch.no_grad():
+        v = body_model.forward(body_model.zero_params(1), vertices=True).vertices[0].cpu().numpy()
+    faces = np.asarray(body_model.faces)
+    _, face_idx, _ = sample_surface(v.astype(np.float64), faces, n, seed=seed)
+    return np.unique(faces[face_idx, 0])
+
+
 def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int) -> np.ndarray:
     """(T, refit_points, 4) observed depth points (x, y, z, weight); weight 0 = padding."""
     rng = np.random.default_rng(cfg.seed)
@@ -303,7 +317,7 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     tgt_uv = camera.project(tgt)
     q = torch.as_tensor(obs_points[..., :3], dtype=dt, device=dev)
     qw = torch.as_tensor(obs_points[..., 3], dtype=dt, device=dev)
-    vidx = np.unique(np.linspace(0, body_model.num_vertices - 1, cfg.refit_vertices).round().astype(np.int64))
+    vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed)
     shape0, pose0 = p.shape.detach().clone(), p.body_pose.detach().clone()
     with torch.no_grad():
         zero = body_model.forward(body_model.zero_params(1).to(device=dev, dtype=dt), vertices=False).joints[0]
@@ -317,7 +331,9 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
         opt.zero_grad(set_to_none=True)
         out = body_model.forward(p, vertices=vidx)
         J, V = out.joints, out.vertices
-        d2 = torch.cdist(q, V).amin(-1) ** 2  # (T, N)
+        with torch.no_grad():  # correspondences only; cdist's own backward is slow
+            nn = torch.cdist(q, V).argmin(-1)  # (T, N)
+        d2 = ((q - torch.gather(V, 1, nn[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
         loss = cfg.refit_w_depth * ((d2 / (d2 + sig2)) * qw).sum() / qw.sum().clamp(min=1.0)
         loss = loss + cfg.refit_w_2d * ((camera.project(J) - tgt_uv) ** 2).sum(-1).mean()
         loss = loss + cfg.refit_w_joints * ((J - tgt) ** 2).sum(-1).mean()

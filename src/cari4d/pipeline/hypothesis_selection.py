@@ -14,6 +14,11 @@ times, alternating RGB-only and RGB-D, with the IoU threshold relaxed linearly t
 candidate with IoU >= ``jump_iou_threshold`` and visibility >= ``jump_visibility`` (jumps chain for long
 occlusions), take it, track backwards to the gap (filtering tracked hypotheses only where some pass),
 then continue forwards from the jump target.
+
+Speed (default, not in the paper): a frame following a reliable one is first tracked from it (the
+generator's cheap ``track``) and the tracked candidates go through the same filters (IoU threshold
+``track_iou_threshold``); the full registration above runs only when none passes, at jump targets, and
+at least every ``register_interval`` frames. ``register_every_frame=True`` is the paper's algorithm.
 """
 
 from __future__ import annotations
@@ -50,6 +55,15 @@ class SelectionConfig:
     # tracker held without seeing anything.
     interpolate_hidden: bool = True
     hidden_visibility: float = 0.1
+    # Speed (not in the paper, which registers every frame: ``register_every_frame=True``). By default a
+    # frame whose previous frame is reliable is first tracked from that pose (the generator's cheap
+    # ``track``: previous pose + perturbations); its candidates go through the same IoU + temporal
+    # filters, with IoU >= ``track_iou_threshold`` (stricter than delta_m, so a drifting track falls
+    # back early). Only when none passes does the frame get the paper's full registration. Every
+    # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
+    register_every_frame: bool = False
+    track_iou_threshold: float = 0.6
+    register_interval: int = 30
 
 
 @dataclass
@@ -60,7 +74,7 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    source: np.ndarray | None = None  # (T,) str: register / reregister:N / jump / backward / forward-track / top1 / interpolated
+    source: np.ndarray | None = None  # (T,) str: track / register / reregister:N / jump / backward / forward-track / top1 / interpolated
 
 
 def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
@@ -118,6 +132,7 @@ class _Selector:
         self.done = np.zeros(T, bool)
         self.jumps: list[dict] = []
         self.last_visible: int | None = None
+        self.last_registered = -(10**9)
         f = max(1, int(np.ceil(max(camera.width, camera.height) / cfg.iou_max_side)))
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
@@ -147,7 +162,7 @@ class _Selector:
         from cari4d.geometry.render import render_object_poses
 
         _, om, hs = self._frame(t)
-        out = render_object_poses(self.small_cam, self.mesh.vertices, self.mesh.faces, hyps.poses)
+        out = render_object_poses(self.small_cam, self.mesh.vertices, self.mesh.faces, hyps.poses, maps=("instance",))
         rend = out.instance >= 0
         return occlusion_aware_iou(rend, om, hs), visibility_of(rend, hs)
 
@@ -199,9 +214,30 @@ class _Selector:
             self.progress(int(self.done.sum()), self.T)
 
     # ---- steps
+    def try_track(self, t: int, prev: int | None) -> bool:
+        """The cheap path: candidates tracked from the previous frame's reliable pose."""
+        cfg = self.cfg
+        if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
+            return False
+        if cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
+            return False
+        obs, _, _ = self._frame(t)
+        h = self.gen.track(obs, self.mesh, self.poses[prev])
+        iou, vis = self.evaluate(t, h)
+        gate = self.temporal_gate(t, prev)
+        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold),
+                      self.poses[prev, :3, :3] if gate else None, 1)
+        if j is None:
+            return False
+        self.record(t, h.poses[j], iou[j], vis[j], True, -1, "track")
+        return True
+
     def try_frame(self, t: int) -> bool:
         cfg = self.cfg
         prev = self.last_done(t)
+        if self.try_track(t, prev):
+            return True
+        self.last_registered = t
         gate = self.temporal_gate(t, prev)
         prev_R = self.poses[prev, :3, :3] if gate else None
         elapsed = t - prev if prev is not None else 0
@@ -246,6 +282,7 @@ class _Selector:
             j = self.pick(hyps, iou, vis, cfg.jump_iou_threshold, prev_R, elapsed, vis_thr=cfg.jump_visibility)
             if j is not None:
                 self.record(k, hyps.poses[j], iou[j], vis[j], True, j, "jump")
+                self.last_registered = k
                 self.jumps.append({"gap_start": int(gap), "target": int(k), "chain": int(chain),
                                    "backward_frames": int(k - gap), "iou": float(iou[j]), "visibility": float(vis[j])})
                 return k

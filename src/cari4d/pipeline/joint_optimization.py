@@ -72,7 +72,7 @@ class JointOptConfig:
     pen_refresh_steps: int = 25
     # candidate pairs more than this farther than the point's nearest primitive are dropped
     # (metres; None keeps all): the loss takes the minimum over primitives (docs: accuracy)
-    pen_pair_slack: float | None = 0.02
+    pen_pair_slack: float | None = 0.01
     pen_clearance: float = 0.005  # metres; the proxy falls short of the mesh by ~1 cm at p90 (docs)
     pen_exclude_hands: bool = True  # the contact term owns the hands (see docs)
     capsule_radius_scale: float = 1.0

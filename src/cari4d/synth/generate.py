@@ -178,8 +178,8 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     mesh = None
     if template != "none":
         half = float((obj.vertices.max(0) - obj.vertices.min(0)).max() / 2)
-        verts = obj.vertices / half if template == "normalized" else obj.vertices
-        mesh = trimesh.Trimesh(verts, obj.faces, vertex_colors=obj.vertex_colors, process=False)
+        tpl_vertices = obj.vertices / half if template == "normalized" else obj.vertices
+        mesh = trimesh.Trimesh(tpl_vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
     write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=mesh)
     mot = sc["motion"]
     gt = HOITrack(
