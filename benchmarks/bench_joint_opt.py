@@ -4,9 +4,10 @@ A synthetic scene: the anny body waving its right arm, a 20 cm box held in the r
 (contact on), 2D keypoints from the projected joints with 2 px noise, object masks from the
 projected box silhouette at 640x480, object poses with 1 cm / 3 deg jitter. Prints and writes a
 JSON with seconds in total and per term (forward of each term; the backward pass and the Adam
-step are one shared entry), per-step milliseconds and, for a reduced ``--steps`` run, the
-extrapolation to 3 000 steps (the penetration phase scales with the step count, so the
-extrapolation keeps the phase mix).
+step are one shared entry), per-step milliseconds (wall and CPU) and, for a reduced ``--steps``
+run, the extrapolation to 3 000 steps per phase (steps before / in the penetration phase and the
+extra cost of the pair refreshes, so a short run extrapolates with the full run's phase mix).
+`run` takes the optimiser as arguments, so two implementations can be timed in one process.
 
     PYTHONPATH=src python benchmarks/bench_joint_opt.py --steps 3000 --device cpu --out bench.json
     PYTHONPATH=src python benchmarks/bench_joint_opt.py --device cuda   # no code change needed

@@ -2,7 +2,12 @@
 
     PYTHONPATH=src python benchmarks/bench_object_track.py [--out benchmarks/results/object_track.json]
         [--frames 40] [--families box,chair] [--views 40] [--width 640 --height 480]
-        [--scale-objects 8 [--scale-only]]
+        [--paper] [--strategies top1,tracking,selection]
+        [--scale-objects 8 [--scale-only] [--scale-fine-register]]
+
+``--paper``: selection registers in every frame (``SelectionConfig(register_every_frame=True)``, the
+paper's algorithm); default: the tracking-first selection. ``--scale-fine-register``: the scale
+search registers from scratch at every scale (``ScaleSearchConfig(fine_track=False)``, the paper).
 
 Scenes are rendered here (the synth package's full human sequences need the body model and take
 minutes each): a procedural object from ``cari4d.synth.objects.make_object`` turns and drifts in front
@@ -51,21 +56,24 @@ from cari4d.types import Camera, Frame  # noqa: E402
 class CachedGenerator:
     """Memoises register() per (frame, mode, seed) and times track()."""
 
-    def __init__(self, gen):
-        self.gen, self.name = gen, gen.name
+    def __init__(self, gen, memoise: bool = True):
+        self.gen, self.name, self.memoise = gen, gen.name, memoise
         self.cache: dict = {}
         self.track_times: list[float] = []
         self.register_times: list[float] = []
+        self.calls = {"register": 0, "track": 0}
 
     def register(self, obs, mesh, seed=0):
         key = (id(obs.rgb), obs.mode, seed)
-        if key not in self.cache:
+        self.calls["register"] += 1
+        if key not in self.cache or not self.memoise:
             t0 = time.perf_counter()
             self.cache[key] = self.gen.register(obs, mesh, seed)
             self.register_times.append(time.perf_counter() - t0)
         return self.cache[key]
 
     def track(self, obs, mesh, previous):
+        self.calls["track"] += 1
         t0 = time.perf_counter()
         out = self.gen.track(obs, mesh, previous)
         self.track_times.append(time.perf_counter() - t0)
@@ -125,39 +133,46 @@ def run(args) -> dict:
         obj, gt, frames = make_scene(fam, 7 + i, args.frames, cam, rng)
         samples, _, _ = sample_surface(obj.vertices, obj.faces, 2000, seed=0)
         vis_frac = np.array([f.object_mask.sum() for f in frames]) / max(1, max(f.object_mask.sum() for f in frames))
+        strategies = args.strategies.split(",")
         gen = CachedGenerator(BuiltinPoseGenerator(gcfg))
         t0 = time.perf_counter()
-        sel = select_object_track(frames, cam, obj, gen, SelectionConfig())
+        sel = select_object_track(frames, cam, obj, gen, SelectionConfig(register_every_frame=args.paper))
         t_sel = time.perf_counter() - t0
-        top1 = np.stack([gen.register(PoseObservation.from_frame(f, cam), obj).poses[0]
-                         if f.object_mask.sum() >= gcfg.min_mask_px else np.eye(4) for f in frames])
-        # Frames where registration is impossible (fully hidden) hold the previous top-1.
-        for t in range(1, len(frames)):
-            if frames[t].object_mask.sum() < gcfg.min_mask_px:
-                top1[t] = top1[t - 1]
-        tracker = CachedGenerator(BuiltinPoseGenerator(gcfg))
-        track = np.tile(np.eye(4), (len(frames), 1, 1))
-        track[0] = top1[0]
-        for t in range(1, len(frames)):
-            track[t] = tracker.track(PoseObservation.from_frame(frames[t], cam), obj, track[t - 1]).poses[0]
-        tt = np.array(tracker.track_times)
-        results.append({
-            "family": fam, "frames": len(frames), "faces": int(len(obj.faces)), "symmetry": obj.symmetry,
-            "fully_hidden_frames": int((vis_frac == 0).sum()),
-            "visible_fraction": vis_frac.round(3).tolist(),
-            "top1": errors(obj, top1, gt, samples),
-            "tracking": errors(obj, track, gt, samples),
-            "selection": errors(obj, sel.poses, gt, samples),
-            "selection_jumps": sel.jumps,
-            "selection_reliable_fraction": float(sel.reliable.mean()),
-            "selection_seconds": t_sel,
-            "register_seconds_median": float(np.median(gen.register_times)),
-            "track_seconds_per_frame": {"median": float(np.median(tt)), "p90": float(np.percentile(tt, 90)),
-                                        "max": float(tt.max())},
-        })
-        print(fam, {k: results[-1][k]["rot_deg"]["median"] for k in ("top1", "tracking", "selection")},
-              "track s/frame", results[-1]["track_seconds_per_frame"]["median"], flush=True)
+        sel_calls = dict(gen.calls)
+        row = {"family": fam, "frames": len(frames), "faces": int(len(obj.faces)), "symmetry": obj.symmetry,
+               "fully_hidden_frames": int((vis_frac == 0).sum()), "visible_fraction": vis_frac.round(3).tolist(),
+               "selection": errors(obj, sel.poses, gt, samples), "selection_jumps": sel.jumps,
+               "selection_sources": {k: int(v) for k, v in zip(*np.unique([str(x).split(":")[0] for x in sel.source],
+                                                                         return_counts=True))},
+               "selection_reliable_fraction": float(sel.reliable.mean()),
+               "selection_seconds": t_sel, "selection_seconds_per_frame": t_sel / len(frames),
+               "selection_calls": sel_calls,
+               "register_seconds_median": float(np.median(gen.register_times)) if gen.register_times else None}
+        if "top1" in strategies or "tracking" in strategies:
+            top1 = np.stack([gen.register(PoseObservation.from_frame(f, cam), obj).poses[0]
+                             if f.object_mask.sum() >= gcfg.min_mask_px else np.eye(4) for f in frames])
+            # Frames where registration is impossible (fully hidden) hold the previous top-1.
+            for t in range(1, len(frames)):
+                if frames[t].object_mask.sum() < gcfg.min_mask_px:
+                    top1[t] = top1[t - 1]
+            row["register_seconds_median"] = float(np.median(gen.register_times))
+            if "top1" in strategies:
+                row["top1"] = errors(obj, top1, gt, samples)
+        if "tracking" in strategies:
+            tracker = CachedGenerator(BuiltinPoseGenerator(gcfg))
+            track = np.tile(np.eye(4), (len(frames), 1, 1))
+            track[0] = top1[0]
+            for t in range(1, len(frames)):
+                track[t] = tracker.track(PoseObservation.from_frame(frames[t], cam), obj, track[t - 1]).poses[0]
+            tt = np.array(tracker.track_times)
+            row["tracking"] = errors(obj, track, gt, samples)
+            row["track_seconds_per_frame"] = {"median": float(np.median(tt)), "p90": float(np.percentile(tt, 90)),
+                                              "max": float(tt.max())}
+        results.append(row)
+        print(fam, {k: row[k]["rot_deg"]["mean"] for k in ("top1", "tracking", "selection") if k in row},
+              "selection s/frame", round(row["selection_seconds_per_frame"], 3), sel_calls, flush=True)
     return {"benchmark": "object_track", "image": [args.width, args.height], "views": args.views,
+            "selection_mode": "paper (register every frame)" if args.paper else "tracking-first",
             "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
             "results": results}
 
@@ -167,12 +182,14 @@ def run_scale(args) -> dict:
     from cari4d.geometry.render import render_object_poses
     from cari4d.geometry.rotations import random_rotation
     from cari4d.perception.object_shape import ObjectMesh
-    from cari4d.pipeline.scale_search import search_scale
+    from cari4d.pipeline.scale_search import ScaleSearchConfig, search_scale
     from cari4d.synth.objects import FAMILIES, make_object
     from cari4d.synth.render import DepthNoise, DepthNoiseConfig, estimate_depth
 
     cam = Camera.from_fov(args.scale_width, args.scale_width * 3 // 4, 60)
-    gen = BuiltinPoseGenerator(BuiltinPoseConfig(n_views=args.scale_views, roi_size=48))
+    # Counts calls only: every scale registers a differently scaled mesh in the same frame.
+    gen = CachedGenerator(BuiltinPoseGenerator(BuiltinPoseConfig(n_views=args.scale_views, roi_size=48)), memoise=False)
+    scfg = ScaleSearchConfig(fine_track=not args.scale_fine_register)
     rows = []
     for i in range(args.scale_objects):
         fam = FAMILIES[i % len(FAMILIES)]
@@ -189,15 +206,17 @@ def run_scale(args) -> dict:
         noise = DepthNoise.draw(rng, dcfg)
         depth = estimate_depth(out.depth[0], noise, dcfg, rng)
         t0 = time.perf_counter()
-        res = search_scale(Frame(0, out.rgb[0], depth, mask, None), cam, unit, gen)
+        gen.calls = {"register": 0, "track": 0}
+        res = search_scale(Frame(0, out.rgb[0], depth, mask, None), cam, unit, gen, scfg)
         rows.append({"family": fam, "true_scale": half, "depth_scale_error": float(noise.scale - 1),
                      "found": res.scale, "rel_error": float(res.scale / half - 1),
                      "rel_error_vs_depth": float(res.scale / (half * noise.scale) - 1),
-                     "seconds": time.perf_counter() - t0, "evaluated": len(res.curve)})
+                     "seconds": time.perf_counter() - t0, "evaluated": len(res.curve), "calls": dict(gen.calls)})
         print(rows[-1], flush=True)
     err = np.abs([r["rel_error"] for r in rows])
     err_d = np.abs([r["rel_error_vs_depth"] for r in rows])
-    return {"image": [cam.width, cam.height], "views": args.scale_views, "objects": rows,
+    return {"image": [cam.width, cam.height], "views": args.scale_views, "fine_track": scfg.fine_track,
+            "seconds_per_search_median": float(np.median([r["seconds"] for r in rows])), "objects": rows,
             "within_5pct": float(np.mean(err < 0.05)), "within_5pct_vs_depth_scale": float(np.mean(err_d < 0.05)),
             "median_abs_rel_error": float(np.median(err))}
 
@@ -210,6 +229,9 @@ def main():
     p.add_argument("--views", type=int, default=40)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--paper", action="store_true", help="selection registers every frame (the paper)")
+    p.add_argument("--strategies", default="top1,tracking,selection")
+    p.add_argument("--scale-fine-register", action="store_true", help="scale search registers at every scale")
     p.add_argument("--scale-objects", type=int, default=0, help="also run the scale search on this many objects")
     p.add_argument("--scale-only", action="store_true")
     p.add_argument("--scale-width", type=int, default=160)

@@ -159,10 +159,19 @@ def batch(
     address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start a local one)"),
     workers: int = typer.Option(2, help="parallel sequences on a local cluster"),
     retries: int = typer.Option(1, help="retries per failed sequence"),
+    num_cpus: float = typer.Option(1.0, help="CPUs per sequence"),
+    num_gpus: float = typer.Option(0.0, help="GPUs per sequence"),
+    memory_gb: Optional[float] = typer.Option(None, help="memory per sequence (Ray scheduling)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
+    fast: bool = typer.Option(False, help="fewer optimisation steps"),
+    device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
+    outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html per sequence"),
 ) -> None:
     """Reconstruct many sequences on Ray (or sequentially with --engine local)."""
     run_batch_cli = _entry("cari4d.distributed.batch", "run_batch_cli", "batch")
-    run_batch_cli(inputs, out, engine=engine, address=address, workers=workers, retries=retries)
+    run_batch_cli(inputs, out, engine=engine, address=address, workers=workers, retries=retries,
+                  num_cpus=num_cpus, num_gpus=num_gpus, memory_gb=memory_gb, config=config, fast=fast,
+                  device=device, outputs=outputs)
 
 
 @app.command()

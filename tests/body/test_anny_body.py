@@ -367,3 +367,24 @@ def test_vertex_index_argument_forms(body):
     torch.testing.assert_close(body.forward(p, vertices=torch.tensor(idx)).vertices, a)
     with pytest.raises(ValueError):
         body.hand_point_indices("middle")
+
+
+def test_rest_data_cache_matches_uncached_and_follows_shape_changes(body):
+    """A constant shape reuses its rest data; values equal the uncached (grad) path, and an
+    in-place change of the shape is seen (the cache compares values, not tensor identity)."""
+    p = random_params(body, 2, seed=3)
+    p.shape[0, body.shape_names.index("height")] = 0.1
+    idx = np.arange(0, body.num_vertices, 97)
+    a = body.forward(p, vertices=idx)
+    assert body._rest_data(p.shape) is body._rest_data(p.shape.clone())  # cached by value
+    g = p.clone()
+    g.shape.requires_grad_(True)
+    b = body.forward(g, vertices=idx)
+    assert body._rest_data(g.shape) is not body._rest_data(p.shape)  # grad: never cached
+    torch.testing.assert_close(a.joints, b.joints.detach(), atol=0.0, rtol=0.0)
+    torch.testing.assert_close(a.vertices, b.vertices.detach(), atol=0.0, rtol=0.0)
+    h0 = float(np.ptp(body.forward(p).vertices[0, :, 1].numpy()))
+    with torch.no_grad():
+        p.shape[0, body.shape_names.index("height")] = 0.9  # in place, same tensor object
+    h1 = float(np.ptp(body.forward(p).vertices[0, :, 1].numpy()))
+    assert h1 > h0 + 0.1, (h0, h1)

@@ -123,3 +123,27 @@ def test_icp_translation_recovers_a_shift():
     obs = body[:1500] + shift  # a partial view, shifted
     t = icp_translation(obs, cKDTree(body), (25, 10, 5), (0.3, 0.1, 0.04))
     np.testing.assert_allclose(t, shift, atol=0.005)
+
+
+def test_depth_refit_fixes_orientation_in_depth(body, scene):
+    """A fit turned 25 deg about the vertical (what a monocular fit gets wrong: the image barely
+    changes) is turned back by the refit's depth term; without it, it stays wrong."""
+    import roma
+
+    p, track, frames = scene
+    wrong = p.clone()
+    turn = roma.rotvec_to_rotmat(torch.tensor([0.0, np.radians(25.0), 0.0], dtype=torch.float32))
+    wrong.global_orient = roma.rotmat_to_rotvec(turn @ roma.rotvec_to_rotmat(p.global_orient)).float()
+    est = make_track(wrong, body)
+
+    def angle_deg(params):
+        R = roma.rotvec_to_rotmat(params.global_orient.double())
+        return np.degrees(roma.rotmat_geodesic_distance(R, roma.rotvec_to_rotmat(p.global_orient.double())).numpy())
+
+    assert angle_deg(wrong) == pytest.approx([25.0, 25.0], abs=1e-3)
+    res = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=60), track=est)
+    off = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=60, refit_w_depth=0), track=est)
+    err = lambda r: np.linalg.norm(r.track.vertices - track.vertices, axis=-1).mean()  # noqa: E731
+    assert angle_deg(res.params).max() < 12.0, angle_deg(res.params)  # measured 9-10 deg (from 25)
+    assert angle_deg(off.params).min() > 20.0, angle_deg(off.params)
+    assert err(res) < 0.85 * err(off), (err(res), err(off))  # measured 9.1 vs 12.0 cm

@@ -33,7 +33,7 @@ def known_motion(body, T, fps=30.0):
                     "spine03": [0.2, 0.1, 0.0], "head": [0.1, 0.3, 0.0]}.items():
         bp[:, body.pose_joint_names.index(name)] = torch.tensor(v) * wave
     p.body_pose = bp
-    p.shape = torch.tensor([[0.5, 0.5, 0.5, 0.5, 0.6, 0.5]])
+    p.shape = torch.tensor([[0.5, 0.67, 0.5, 0.5, 0.5, 0.5]])  # the fit's adult start (size is not observable here)
     p.global_orient = torch.tensor([[0.1, 0.5, 0.05]]).repeat(T, 1)
     p.transl = torch.tensor([[0.1, 0.0, 3.0]]) + torch.cat([0.2 * torch.sin(np.pi * t), 0 * t, 0.1 * t], 1)
     with torch.no_grad():
@@ -42,7 +42,7 @@ def known_motion(body, T, fps=30.0):
 
 
 CAM = Camera.from_fov(160, 120, 60.0)
-FAST = dict(init_iters=120, steps=5)  # the test's budget (2 shared CPU cores): ~1 cm here; defaults 150 + 100
+FAST = dict(init_iters=200, steps=5)  # the test's budget (2 shared CPU cores, ~5 s); defaults 150 + 100
 
 
 def test_fit_recovers_known_pose(body):
@@ -117,3 +117,46 @@ def test_translation_init_solves_a_known_position():
     obs.pose2d[:] = CAM.project(rel + H[:, None])
     got = translation_init(obs, CAM, rel, np.ones((2, 33)))
     np.testing.assert_allclose(got, H, atol=1e-3)
+
+
+def test_flip_to_2d_order_turns_a_back_facing_start():
+    """A start facing away while the 2D left shoulder/hip lie on the image's right (a body facing
+    the camera) is turned by 180 deg about the vertical; a consistent start is kept."""
+    from cari4d.perception.human_pose import HumanObservations
+    from cari4d.pipeline.human_fit import flip_to_2d_order
+
+    obs = HumanObservations.empty(2)
+    hip = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
+    # Facing the camera: left landmarks (11, 23) at +x.
+    pts = np.zeros((2, 33, 3)) + hip[:, None]
+    pts[:, [11, 23], 0], pts[:, [12, 24], 0] = 0.18, -0.18
+    obs.pose2d[:] = CAM.project(pts)
+    obs.pose_conf[:] = 1.0
+    back = np.diag([-1.0, 1.0, -1.0])  # facing away: the body's left is the camera's -x
+    R0 = np.stack([back, np.eye(3)])
+    R, flipped = flip_to_2d_order(R0, hip, obs, CAM, min_px=4.0)
+    assert list(flipped) == [True, False]
+    np.testing.assert_allclose(R[0], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(R[1], np.eye(3), atol=1e-12)
+    # A side view (2D width below min_px) is not trusted.
+    obs.pose2d[:, [11, 12, 23, 24], 0] = obs.pose2d[:, [11], 0]
+    _, flipped = flip_to_2d_order(R0, hip, obs, CAM, min_px=4.0)
+    assert not flipped.any()
+
+
+def test_shape_prior_starts_adult_within_bounds(body):
+    from cari4d.pipeline.human_fit import shape_prior
+
+    init, bounds = shape_prior(body, HumanFitConfig())
+    age = body.shape_names.index("age")
+    assert init[age] == pytest.approx(0.67) and tuple(bounds[age]) == (0.5, 0.9)
+    assert init[body.shape_names.index("gender")] == pytest.approx(0.5)
+    cfg = HumanFitConfig(shape_init={"age": 0.2, "nonexistent": 1.0})
+    init, _ = shape_prior(body, cfg)
+    assert init[age] == pytest.approx(0.5)  # clipped to the adult lower bound
+    # The adult start is taller than anny's default (teenage) body: 1.63 m -> > 1.75 m.
+    p = body.zero_params(1)
+    p.shape = torch.as_tensor(shape_prior(body, HumanFitConfig())[0], dtype=torch.float32)[None]
+    with torch.no_grad():
+        h = float(np.ptp(body.forward(p).vertices[0, :, 1].numpy()))
+    assert 1.75 < h < 1.95, h

@@ -193,6 +193,30 @@ def test_tracking_first_default_recovers_and_registers_rarely(sequence):
     assert rot_err(r4.poses, gt).max() < 1e-6
 
 
+class GarbageFirstTracker(SyntheticGenerator):
+    """While hidden, the tracker ranks a pose 60 degrees off first and the drifted held pose second."""
+
+    def track(self, obs, mesh, previous):
+        h = super().track(obs, mesh, previous)
+        if obs.mask.any():
+            return h
+        bad = previous.copy()
+        bad[:3, :3] = rotvec_to_matrix(np.array([np.radians(60.0), 0.0, 0.0])) @ previous[:3, :3]
+        return PoseHypotheses(np.stack([bad, h.poses[0]]), np.array([1.0, 0.5]))
+
+
+def test_backward_tracking_keeps_the_candidate_nearest_the_pose_tracked_from(sequence):
+    """Where no backward-tracked candidate passes the filters, the one nearest the next frame's pose is
+    kept (not the top-ranked one): the paper leaves this case open."""
+    cam, mesh, gt, frames, humans, frame_of = sequence
+    raw = select_object_track(frames, cam, mesh, GarbageFirstTracker(gt, frame_of),
+                              SelectionConfig(interpolate_hidden=False), human_masks=humans)
+    assert set(raw.source[30:70]) == {"backward"} and not raw.reliable[30:70].any()
+    # The 2 deg/frame drift of the held pose, not 60 deg jumps.
+    assert np.isclose(geodesic_angle(raw.poses[69, :3, :3], gt[70, :3, :3]), np.radians(2.0))
+    assert np.isclose(geodesic_angle(raw.poses[50, :3, :3], gt[70, :3, :3]), np.radians(40.0))
+
+
 def test_relaxed_iou_reregistration():
     """Candidates with IoU ~0.3 are only accepted once the threshold has been relaxed below it."""
     cam = Camera.from_fov(80, 60, 60)

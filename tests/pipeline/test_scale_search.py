@@ -49,8 +49,24 @@ def test_recovers_known_scale_within_5_percent(scene):
     # A lighter rotation grid than the default keeps the test fast (the default is 40 x 6).
     gen = BuiltinPoseGenerator(BuiltinPoseConfig(n_views=12, n_inplane=4, roi_size=48, icp_refine_top=6,
                                                  num_output=4, rgb_refine_top=2))
-    res = search_scale(f0, cam, mesh, gen)
+    calls = {"register": 0, "track": 0}
+
+    class Counting:
+        name = "counting"
+
+        def register(self, obs, m, seed=0):
+            calls["register"] += 1
+            return gen.register(obs, m, seed)
+
+        def track(self, obs, m, previous):
+            calls["track"] += 1
+            return gen.track(obs, m, previous)
+
+    res = search_scale(f0, cam, mesh, Counting())
     assert abs(res.scale - true_scale) / true_scale < 0.05
+    # Registration only on the coarse grid (inside the size gate); fine / extra passes track.
+    n_coarse = sum(s <= 0.15 * 3 * 1.2 for s in np.linspace(0.03, 3.0, 30))  # generous bound of the gate
+    assert 0 < calls["register"] <= n_coarse and calls["track"] >= 8
     assert np.linalg.norm(res.pose[:3, 3] - pose[:3, 3]) < 0.02
     scores = dict(res.curve)
     assert min(scores, key=scores.get) == res.scale
@@ -68,6 +84,9 @@ def test_grid_follows_method(scene):
         name = "oracle"
 
         def register(self, obs, m, seed=0):
+            return PoseHypotheses(far[None], np.ones(1))
+
+        def track(self, obs, m, previous):
             return PoseHypotheses(far[None], np.ones(1))
 
     cfg = ScaleSearchConfig(size_gate=0.0, extra_passes=0)

@@ -254,7 +254,8 @@ class BuiltinPoseConfig:
     track_align_iters: int = 2
     track_icp_iters: int = 10
     track_icp_points: int = 200  # observed depth points used by tracking's ICP
-    icp_tol: float = 1e-4  # ICP stops once every hypothesis's update is below this (rad / m)
+    track_polish_top: int = 2  # the best this many tracked poses get icp_polish_iters on icp_points
+    icp_tol: float = 2e-5  # ICP stops once every hypothesis's update is below this (rad / m)
     seed: int = 0
 
 
@@ -597,6 +598,10 @@ class BuiltinPoseGenerator:
         if rgbd:
             poses = self._icp(ro, model, poses, cfg.track_icp_iters, cfg.track_icp_points)
             scores = self._evaluate(ro, model, poses)["score"]
+            if cfg.track_polish_top > 0:  # the cheap ICP above used fewer points: polish the best
+                top = np.argsort(-scores)[: cfg.track_polish_top]
+                poses[top] = self._icp(ro, model, poses[top], cfg.icp_polish_iters)
+                scores[top] = self._evaluate(ro, model, poses[top])["score"]
         else:
             scores = self._evaluate(ro, model, poses)["score"]
             top = np.argsort(-scores)[: max(1, cfg.rgb_refine_top // 2)]

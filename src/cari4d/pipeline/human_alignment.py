@@ -51,7 +51,7 @@ class HumanAlignmentConfig:
     mask_erode: int = 1  # pixels of human mask erosion (depth edges mix foreground and background)
     max_frames: int = 0  # 0 = every frame with depth; else evenly spaced frames for the scale
     refit_iters: int = 60  # Adam steps of the parameter refit (0: translation only, shape kept)
-    refit_lr: float = 0.01
+    refit_lr: float = 0.003  # Adam moves every weakly constrained parameter by ~lr per step: keep it small
     refit_w_shape: float = 1e-3
     # Depth term of the refit (ours): the observed human-mask depth points pull on a subset of
     # the body surface, which fixes what the image cannot show (orientation in depth, limb depth,
@@ -60,9 +60,15 @@ class HumanAlignmentConfig:
     refit_depth_sigma: float = 0.05  # Geman-McClure scale, metres: points much farther are outliers
     refit_vertices: int = 500  # body vertices in the depth term (area-uniform; <= 512 keeps anny's fast dense skinning)
     refit_points: int = 400  # observed depth points per frame (random subset of the voxelised cloud)
+    refit_normal_step: int = 2  # pixels between the depth samples that give the observed normals
+    refit_point_to_point: float = 0.1  # weight of the point-to-point part of the depth residual
     refit_w_2d: float = 0.01  # keep the image of the fit (px^2 against the projected fitted joints)
     refit_w_joints: float = 10.0  # weak pull to the scaled fitted joints (m^2)
-    refit_w_acc: float = 1e4  # joint acceleration (as the fit)
+    # Joint acceleration: 0 by default, the fit already smooths. With METHOD.md's 1e4 a refit
+    # started at the true pose of a fast 30-frame synthetic motion drifted 14 cm away from it.
+    refit_w_acc: float = 0.0
+    refit_w_limit: float = 10.0  # knee/elbow limits (as the fit)
+    refit_global_lr_scale: float = 4.0  # learning rate of global_orient and transl relative to refit_lr
     seed: int = 0
 
 
@@ -181,6 +187,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         use = np.unique(np.linspace(0, T - 1, cfg.max_frames).round().astype(int))
     scales = np.full(T, np.nan)
     offsets = np.full((T, 3), np.nan)
+    clouds = {}  # t -> (voxelised observed points, visible body points): reused for the global scale
     for t in use:
         obs = _depth_points(frames[t], camera, cfg.mask_erode)
         if obs is None or len(obs) < cfg.min_points:
@@ -191,6 +198,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
             pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol)]
         if len(pts) < cfg.min_points:
             continue
+        clouds[t] = (_voxel_down(obs, cfg.voxel), pts)
         scales[t], offsets[t] = align_frame(pts, obs, cfg)
     timings = {"align": time.perf_counter() - t0}
     ok = np.isfinite(scales)
@@ -206,7 +214,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         return fallback(f"scale {s:.3f} outside {cfg.scale_range}")
     # Residual translations for the global scale: re-run the second ICP only where the frame's own
     # scale differs (cheap enough to redo for all aligned frames).
-    d = _offsets_for_scale(track, faces, face_idx, bary, frames, camera, cfg, s, np.nonzero(ok)[0])
+    d = _offsets_for_scale(clouds, T, cfg, s)
     d = _interp_offsets(d, np.isfinite(d[:, 0]))
     new_joints = s * track.joints + d[:, None]
     mean_depth = float(new_joints[..., 2].mean())
@@ -234,19 +242,13 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     return AlignmentResult(new_params, new_track, d, s, False, "", scales, err, timings)
 
 
-def _offsets_for_scale(track, faces, face_idx, bary, frames, camera, cfg, s, frames_idx) -> np.ndarray:
+def _offsets_for_scale(clouds: dict, T: int, cfg: HumanAlignmentConfig, s: float) -> np.ndarray:
+    """(T, 3) translation of each aligned frame for the sequence scale ``s`` (NaN elsewhere);
+    clouds[t] = (voxelised observed points, visible body points)."""
     from scipy.spatial import cKDTree
 
-    from cari4d.geometry.sampling import points_from_barycentric
-
-    T = track.num_frames
     d = np.full((T, 3), np.nan)
-    for t in frames_idx:
-        obs = _voxel_down(_depth_points(frames[t], camera, cfg.mask_erode), cfg.voxel)
-        verts = track.vertices[t].astype(np.float64)
-        pts = points_from_barycentric(verts, faces, face_idx, bary)
-        if cfg.visible_only:
-            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol)]
+    for t, (obs, pts) in clouds.items():
         body = _voxel_down(s * pts, cfg.voxel)
         # Start from the z-median shift, as in the per-frame alignment.
         dz = np.array([0.0, 0.0, np.median(obs[:, 2]) - np.median(body[:, 2])])
@@ -274,19 +276,42 @@ def surface_vertex_subset(body_model, n: int, seed: int = 0) -> np.ndarray:
     return np.unique(faces[face_idx, 0])
 
 
+def _points_and_normals(frame: Frame, camera: Camera, erode: int, step: int):
+    """Human-mask depth points (N, 3) with unit normals (N, 3) facing the camera, from central
+    differences ``step`` pixels wide on the back-projected depth map (pixels whose neighbours
+    are all on the person); None without depth or mask."""
+    if frame.depth is None or frame.human_mask is None:
+        return None
+    from scipy.ndimage import binary_erosion
+
+    m = frame.human_mask.astype(bool) & (frame.depth > 0)
+    xyz = camera.backproject(np.where(m, frame.depth, 0.0)).astype(np.float64)
+    m = binary_erosion(m, iterations=max(erode, step))
+    du = np.roll(xyz, -step, 1) - np.roll(xyz, step, 1)
+    dv = np.roll(xyz, -step, 0) - np.roll(xyz, step, 0)
+    n = np.cross(du, dv)[m]
+    p = xyz[m]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True).clip(min=1e-12)
+    n *= -np.sign((n * p).sum(-1, keepdims=True) + 1e-12)  # towards the camera
+    return p, n
+
+
 def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int) -> np.ndarray:
-    """(T, refit_points, 4) observed depth points (x, y, z, weight); weight 0 = padding."""
+    """(T, refit_points, 7) observed depth points: x, y, z, normal (3), weight (0 = padding)."""
     rng = np.random.default_rng(cfg.seed)
-    out = np.zeros((T, cfg.refit_points, 4))
+    out = np.zeros((T, cfg.refit_points, 7))
     for t in range(T):
-        pts = _depth_points(frames[t], camera, cfg.mask_erode)
-        if pts is None or len(pts) < cfg.min_points:
+        pn = _points_and_normals(frames[t], camera, cfg.mask_erode, cfg.refit_normal_step)
+        if pn is None or len(pn[0]) < cfg.min_points:
             continue
-        pts = _voxel_down(pts, cfg.voxel)
-        if len(pts) > cfg.refit_points:
-            pts = pts[rng.choice(len(pts), cfg.refit_points, replace=False)]
-        out[t, :len(pts), :3] = pts
-        out[t, :len(pts), 3] = 1.0
+        pts, nrm = pn
+        # One point per voxel (the first), so that near body parts do not dominate.
+        keys = np.floor(pts / cfg.voxel).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        if len(first) > cfg.refit_points:
+            first = rng.choice(first, cfg.refit_points, replace=False)
+        k = len(first)
+        out[t, :k, :3], out[t, :k, 3:6], out[t, :k, 6] = pts[first], nrm[first], 1.0
     return out
 
 
@@ -316,7 +341,8 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     tgt = torch.as_tensor(target_joints, dtype=dt, device=dev)
     tgt_uv = camera.project(tgt)
     q = torch.as_tensor(obs_points[..., :3], dtype=dt, device=dev)
-    qw = torch.as_tensor(obs_points[..., 3], dtype=dt, device=dev)
+    qn = torch.as_tensor(obs_points[..., 3:6], dtype=dt, device=dev)
+    qw = torch.as_tensor(obs_points[..., 6], dtype=dt, device=dev)
     vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed)
     shape0, pose0 = p.shape.detach().clone(), p.body_pose.detach().clone()
     with torch.no_grad():
@@ -324,16 +350,23 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     hinges = [(b, torch.as_tensor(a, dtype=dt, device=dev), torch.as_tensor(d, dtype=dt, device=dev), m)
               for b, a, d, m in hinge_axes(body_model, zero.cpu().numpy())]
     sig2 = cfg.refit_depth_sigma ** 2
-    opt = torch.optim.Adam(leaves, lr=cfg.refit_lr)
+    # The whole-body orientation and position are what the depth fixes most; they move faster.
+    base = [cfg.refit_lr * cfg.refit_global_lr_scale, cfg.refit_lr]
+    opt = torch.optim.Adam([{"params": leaves[:1] + leaves[2:3], "lr": base[0]},
+                            {"params": leaves[1:2] + leaves[3:], "lr": base[1]}])
     for step in range(cfg.refit_iters):
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(step, cfg.refit_iters, cfg.refit_lr)
+        for g, lr in zip(opt.param_groups, base):
+            g["lr"] = cosine_lr(step, cfg.refit_iters, lr)
         opt.zero_grad(set_to_none=True)
         out = body_model.forward(p, vertices=vidx)
         J, V = out.joints, out.vertices
         with torch.no_grad():  # correspondences only; cdist's own backward is slow
             nn = torch.cdist(q, V).argmin(-1)  # (T, N)
-        d2 = ((q - torch.gather(V, 1, nn[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
+        r = q - torch.gather(V, 1, nn[..., None].expand(-1, -1, 3))
+        # Point-to-plane (the observed surface's normal): a sparse vertex subset must not pull
+        # the body smaller to bring more vertices near the points; a little point-to-point
+        # keeps the correspondence from sliding off.
+        d2 = (r * qn).sum(-1) ** 2 + cfg.refit_point_to_point * (r ** 2).sum(-1)
         loss = cfg.refit_w_depth * ((d2 / (d2 + sig2)) * qw).sum() / qw.sum().clamp(min=1.0)
         loss = loss + cfg.refit_w_2d * ((camera.project(J) - tgt_uv) ** 2).sum(-1).mean()
         loss = loss + cfg.refit_w_joints * ((J - tgt) ** 2).sum(-1).mean()
@@ -342,7 +375,7 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
         loss = loss + cfg.refit_w_shape * ((p.shape - shape0) ** 2).sum() \
             + 1e-3 * ((p.body_pose - pose0) ** 2).sum(-1).mean()
         if hinges:
-            loss = loss + 10.0 * hinge_limit_loss(p.body_pose, hinges, 0.05, 1.0, 0.05)
+            loss = loss + cfg.refit_w_limit * hinge_limit_loss(p.body_pose, hinges, 0.05, 1.0, 0.05)
         loss.backward()
         opt.step()
         _clamp_shape(p, body_model, bounds)

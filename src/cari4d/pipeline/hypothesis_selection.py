@@ -301,7 +301,10 @@ class _Selector:
             if cfg.backward_filter:
                 j = self.pick(h, iou, vis, cfg.iou_threshold, self.poses[i + 1, :3, :3], 1)
             ok = j is not None
-            j = j if ok else 0
+            if not ok:  # nothing passes (few pixels seen): the candidate nearest the pose tracked from
+                from cari4d.geometry.rotations import geodesic_angle
+
+                j = int(np.argmin(geodesic_angle(h.poses[:, :3, :3], self.poses[i + 1, :3, :3][None])))
             passed += ok
             self.record(i, h.poses[j], iou[j], vis[j], ok, -1, "backward")
         if self.jumps:

@@ -10,7 +10,9 @@ finger pose; global orientation, body translation and shape fixed by default (sw
 Speed: the loop only needs joints, so it runs the body's joints-only path; for anny it uses an
 exact compressed kinematic chain over the posed bones only (`AnnyJointsFast`, checked against the
 model's own forward at start-up) because the model's full 104-bone chain dominated the step time.
-Penetration uses the capsule SDF proxy of `cari4d.pipeline.losses` with sparse candidate pairs.
+Penetration uses the capsule SDF proxy of `cari4d.pipeline.losses` with sparse candidate pairs,
+searched in the object frame every few steps; a step poses only the candidate object samples and
+attached proxy spheres, and nearest-neighbour searches (contact, mask) run without autograd.
 The loss terms and their units are documented in `cari4d.pipeline.losses` and docs/joint_optimization.md.
 """
 
@@ -67,7 +69,10 @@ class JointOptConfig:
     contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3  # in-the-wild video: use w_j2d = 0.006
-    n_pen_points: int = 6000
+    n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
+    # the penetration sum is scaled to a sum over this many points (the paper's ~6 000), so that
+    # fewer samples estimate the same surface integral and w_pen keeps its meaning
+    pen_sum_points: int = 6000
     pen_margin: float = 0.03  # metres; candidate pairs closer than this are kept between refreshes
     pen_refresh_steps: int = 25
     # candidate pairs more than this farther than the point's nearest primitive are dropped
@@ -555,7 +560,9 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     t_setup = time.perf_counter()
     # --- object samples (object frame) and initial poses
-    n_max = max(cfg.n_pen_points, cfg.n_contact_points, cfg.n_mask_points, cfg.n_acc_points)
+    # One sample set, each term a prefix of it; its size does not follow n_pen_points so that
+    # the other terms' samples stay the same when the penetration uses fewer.
+    n_max = max(cfg.n_pen_points, cfg.pen_sum_points, cfg.n_contact_points, cfg.n_mask_points, cfg.n_acc_points)
     pts, _, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
     P = torch.as_tensor(pts, dtype=dt, device=dev)
     pose0 = torch.as_tensor(obj.pose, dtype=dt, device=dev)
@@ -692,7 +699,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             terms["mask"] = zero
         def pen_points(t, n):  # only the candidate samples are posed
             return (R[t] @ P_pen[n][..., None])[..., 0] + tr[t]
-        terms["pen"] = timed("pen", lambda: pairs.loss(pen_points, J, s, attached)) if pen_on else zero
+        pen_scale = cfg.pen_sum_points / cfg.n_pen_points
+        terms["pen"] = timed("pen", lambda: pen_scale * pairs.loss(pen_points, J, s, attached)) if pen_on else zero
         terms["acc_body"] = timed("acc_body", lambda: L.acceleration_loss(J))
         terms["acc_object"] = timed("acc_object", lambda: L.acceleration_loss(
             tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))

@@ -446,8 +446,7 @@ class PenetrationPairs:
         dev, dt = P.device, P.dtype
         p = self.proxy
         st, en, r0, r1 = self._prims(dev, dt)
-        Rt = R.transpose(-1, -2)
-        loc = lambda x: (Rt[:, None] @ (x - tr[:, None])[..., None])[..., 0]  # noqa: E731
+        loc = lambda x: torch.einsum("tji,tkj->tki", R, x - tr[:, None])  # noqa: E731  R^T (x - t)
         a, b = loc(joints[:, st]), loc(joints[:, en])  # (T, K, 3) object frame
         reach = torch.maximum(r0, r1) + self.margin
         # 1: primitive bounding boxes against the object's box, in the object frame.

@@ -9,6 +9,7 @@ that reads the sequence, the cache and the config. Order:
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import time
@@ -60,10 +61,16 @@ class RunContext:
     @property
     def body(self):
         if self._body is None:
-            from cari4d.body import load_body_model
-
-            self._body = load_body_model(self.cfg.body_model, device=self.cfg.device)
+            self._body = cached_body_model(self.cfg.body_model, self.cfg.device)
         return self._body
+
+
+@functools.lru_cache(maxsize=4)
+def cached_body_model(name: str, device: str):
+    """One body model per process: batch workers reuse it across sequences."""
+    from cari4d.body import load_body_model
+
+    return load_body_model(name, device=device)
 
 
 class ProgressDisplay:

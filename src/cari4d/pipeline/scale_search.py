@@ -12,6 +12,8 @@ scales plus ``linspace(0.8 min, 1.2 max, 8)`` (11 candidates). Lower is better.
 
 ``extra_passes`` (default 1, not in the paper) repeats the fine pass around the best scale at half the
 width: the paper's fine grid has ~10 % spacing, and one more pass gets the scale to a few percent.
+``fine_track`` (default, not in the paper): the fine and extra passes refine the best pose so far
+with the generator's ``track`` instead of registering from scratch at each scale (~10x cheaper).
 """
 
 from __future__ import annotations
@@ -40,6 +42,10 @@ class ScaleSearchConfig:
     visible_only: bool = True
     min_iou: float = 1e-3
     size_gate: float = 3.0  # skip scales whose projected diagonal is off the mask's by more than this factor (0: never)
+    # Not in the paper (which registers from scratch at every scale): the fine and extra passes refine
+    # the best pose found so far with the generator's cheap ``track`` instead (rotation does not depend
+    # on the scale; track re-aligns the translation to the mask and depth). False: register everywhere.
+    fine_track: bool = True
     depth_radius: int = 2
     depth_sigma: float = 0.02
     erode_px_at_1m: float = 2.0
@@ -67,8 +73,10 @@ def _observed_points(frame0: Frame, camera: Camera, cfg: ScaleSearchConfig) -> t
 
 
 def score_scale(frame0: Frame, camera: Camera, mesh, scale: float, generator, obs_points: np.ndarray,
-                cfg: ScaleSearchConfig, obs_valid: np.ndarray | None = None) -> tuple[float, np.ndarray]:
-    """(score, pose) of one candidate scale; score is inf when registration fails.
+                cfg: ScaleSearchConfig, obs_valid: np.ndarray | None = None,
+                start_pose: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """(score, pose) of one candidate scale; score is inf when registration fails. ``start_pose``
+    (4, 4): refine it with ``generator.track`` instead of registering from scratch.
 
     With ``visible_only`` the mesh points are the rendered surface where the observed (eroded)
     depth is valid too: the erosion would otherwise penalise the correct scale's silhouette ring
@@ -79,7 +87,7 @@ def score_scale(frame0: Frame, camera: Camera, mesh, scale: float, generator, ob
 
     scaled = mesh.scaled(scale)
     obs = PoseObservation.from_frame(frame0, camera)
-    hyps = generator.register(obs, scaled)
+    hyps = generator.register(obs, scaled) if start_pose is None else generator.track(obs, scaled, start_pose)
     if len(hyps) == 0:
         return float("inf"), np.eye(4)
     pose = hyps.poses[0]
@@ -130,12 +138,15 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
         px = camera.fx * s * unit_diag / z_med
         return mask_diag / cfg.size_gate <= px <= mask_diag * cfg.size_gate
 
-    def run(scales):
+    def run(scales, refine: bool = False):
+        start = None
+        if refine and cfg.fine_track and np.isfinite(evaluated[best(1)[0]][0]):
+            start = evaluated[best(1)[0]][1]
         for s in scales:
             s = float(round(s, 6))
             if s > 0 and s not in evaluated:
                 if plausible(s):
-                    evaluated[s] = score_scale(frame0, camera, mesh, s, generator, obs_points, cfg, obs_valid)
+                    evaluated[s] = score_scale(frame0, camera, mesh, s, generator, obs_points, cfg, obs_valid, start)
                 else:
                     evaluated[s] = (float("inf"), np.eye(4))
 
@@ -144,11 +155,11 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
 
     run(np.linspace(cfg.coarse_min, cfg.coarse_max, cfg.coarse_n))
     top = best(cfg.top_k)
-    run(np.linspace(cfg.fine_low * min(top), cfg.fine_high * max(top), cfg.fine_n))
+    run(np.linspace(cfg.fine_low * min(top), cfg.fine_high * max(top), cfg.fine_n), refine=True)
     width = (cfg.fine_high * max(top) - cfg.fine_low * min(top)) / max(cfg.fine_n - 1, 1)
     for _ in range(cfg.extra_passes):
         c = best(1)[0]
-        run(np.linspace(c - width, c + width, cfg.extra_n))
+        run(np.linspace(c - width, c + width, cfg.extra_n), refine=True)
         width /= 2.0
     s_best = best(1)[0]
     curve = sorted((s, sc) for s, (sc, _) in evaluated.items() if np.isfinite(sc))
