@@ -179,7 +179,7 @@ def batch(
 def train(
     out: Path = typer.Option(Path("out/coconet"), "--out", "-o"),
     data: Optional[Path] = typer.Option(None, help="folder of synthetic sequences (default: generate)"),
-    steps: int = typer.Option(2000),
+    steps: int = typer.Option(600, help="training steps (the shipped model: 600)"),
     resume: bool = typer.Option(True),
 ) -> None:
     """Train the CoCoNet refinement and contact network on synthetic data."""

@@ -139,3 +139,20 @@ def test_hypotheses_container():
     assert h.scores.tolist() == [0.9, 0.5, 0.1]
     assert len(list(h)) == 3 and len(h.top(2)) == 2
     assert len(PoseHypotheses.concat([h, PoseHypotheses.empty(), h])) == 6
+
+
+def test_masked_median_and_batched_solver_by_hand():
+    from cari4d.perception.object_pose import _masked_median, _solve_spd
+
+    v = np.array([[[5.0, 1.0], [3.0, 9.0]], [[2.0, 8.0], [4.0, 6.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    m = np.array([[[1, 1], [1, 0]], [[1, 1], [1, 1]], [[0, 0], [0, 0]]], bool)
+    med = _masked_median(v, m)
+    assert med[0] == 3.0 and med[1] == 5.0 and np.isnan(med[2])  # {1,3,5}; {2,4,6,8}; nothing
+    A = np.array([[[4.0, 2.0], [2.0, 3.0]]])
+    b = np.array([[2.0, 5.0]])  # 4x + 2y = 2, 2x + 3y = 5 -> x = -0.5, y = 2
+    assert np.allclose(_solve_spd(A, b), [[-0.5, 2.0]])
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(5, 6, 6))
+    S = M @ M.transpose(0, 2, 1) + np.eye(6)
+    r = rng.normal(size=(5, 6))
+    assert np.allclose(_solve_spd(S, r), np.linalg.solve(S, r[..., None])[..., 0])

@@ -22,9 +22,11 @@ class RefineConfig:
     enabled: bool = True
     checkpoint: str | None = None  # None: the packaged default when present
     window: int = 32  # frames per temporal window (reference: 96; inference on non-overlapping windows)
-    apply_object: bool = True
-    apply_body_pose: bool = True
-    apply_body_transl: bool = True
+    # The shipped checkpoint (docs/coconet.md) predicts contacts well but its pose deltas did not
+    # reduce held-out errors, so they are off by default; a better-trained model can switch them on.
+    apply_object: bool = False
+    apply_body_pose: bool = False
+    apply_body_transl: bool = False
     apply_shape: bool = False  # the shape head is trained but off by default (one shared shape)
     use_contacts: bool = True  # CoCoNet's contacts feed the joint optimisation
 

@@ -23,23 +23,26 @@ from cari4d.pipeline.cache import atomic_write_bytes
 
 @dataclass
 class LossWeights:
-    """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1."""
+    """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1.
+
+    Contact is 1.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
+    (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md)."""
 
     obj_rot6d: float = 0.8
     obj_transl: float = 1.0
     body_rot6d: float = 2.0
     body_transl: float = 1.0
     shape: float = 0.1
-    contacts: float = 0.1
+    contacts: float = 1.0
 
 
 @dataclass
 class TrainConfig:
-    steps: int = 2000
+    steps: int = 600
     batch: int = 4  # windows per step
-    lr: float = 3e-4  # reference 1e-4 with batch 16 on 8 GPUs; a smaller batch from scratch wants more
+    lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
-    warmup: int = 100  # reference 200
+    warmup: int = 50  # reference 200
     save_every: int = 100
     seed: int = 0
     val_fraction: float = 0.1
@@ -202,7 +205,7 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bo
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = TrainConfig(steps=steps)
+    cfg = TrainConfig(steps=steps, data=DataConfig(window=16, stride=8, draws=3))
     if data is None:
         seqs = default_training_sequences(out / "sequences", console=console)
     else:

@@ -95,7 +95,9 @@ def save_result(path: str | Path, track: HOITrack) -> Path:
     os.close(fd)
     try:
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
+        from cari4d.pipeline.cache import publish
+
+        publish(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -19,7 +19,8 @@ that is ``R (s X_c) + s transl + d_t``: the translation maps exactly (``transl' 
 the size change ``s X_c`` is a shape change (``refit_iters=0`` keeps the shape and returns the
 exactly transformed track). anny has no uniform-scale parameter (its ``height``
 phenotype changes stature and some proportions), so the shape, pose and translation are refitted
-to the aligned joints for ``refit_iters`` Adam steps (the reference's fitter uses 3 iterations of
+(``refit_to_depth``, the default: to the human-mask depth points, point-to-plane against a body
+vertex subset, keeping the fit's image; ``refit_w_depth=0``: only to the aligned joints) for ``refit_iters`` Adam steps (the reference's fitter uses 3 iterations of
 a closed-form solver; ours is gradient-based). The residual of that refit is reported.
 """
 
@@ -188,8 +189,13 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     scales = np.full(T, np.nan)
     offsets = np.full((T, 3), np.nan)
     clouds = {}  # t -> (voxelised observed points, visible body points): reused for the global scale
+    want_refit = cfg.refit_iters > 0 and cfg.refit_w_depth > 0
+    refit_pn = {}  # t -> (points, normals) for the depth refit: each frame is read once
     for t in use:
-        obs = _depth_points(frames[t], camera, cfg.mask_erode)
+        frame = frames[t]
+        if want_refit:
+            refit_pn[t] = _points_and_normals(frame, camera, cfg.mask_erode, cfg.refit_normal_step)
+        obs = _depth_points(frame, camera, cfg.mask_erode)
         if obs is None or len(obs) < cfg.min_points:
             continue
         verts = track.vertices[t].astype(np.float64)
@@ -226,8 +232,8 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         new_params.transl.copy_(s * params.transl + torch.as_tensor(d, dtype=params.transl.dtype,
                                                                      device=params.transl.device))
     err = 0.0
-    if cfg.refit_iters > 0 and cfg.refit_w_depth > 0:
-        obs_pts = _refit_points(frames, camera, cfg, T)
+    if want_refit:
+        obs_pts = _refit_points(frames, camera, cfg, T, refit_pn)
         new_params, err = refit_to_depth(new_params, body_model, new_joints, obs_pts, camera, cfg)
         new_track = make_track(new_params, body_model, detected=track.detected)
     elif cfg.refit_iters > 0:
@@ -296,12 +302,14 @@ def _points_and_normals(frame: Frame, camera: Camera, erode: int, step: int):
     return p, n
 
 
-def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int) -> np.ndarray:
-    """(T, refit_points, 7) observed depth points: x, y, z, normal (3), weight (0 = padding)."""
+def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int, known: dict | None = None) -> np.ndarray:
+    """(T, refit_points, 7) observed depth points: x, y, z, normal (3), weight (0 = padding);
+    ``known`` {t: (points, normals) or None} saves reading those frames again."""
     rng = np.random.default_rng(cfg.seed)
     out = np.zeros((T, cfg.refit_points, 7))
+    known = known or {}
     for t in range(T):
-        pn = _points_and_normals(frames[t], camera, cfg.mask_erode, cfg.refit_normal_step)
+        pn = known[t] if t in known else _points_and_normals(frames[t], camera, cfg.mask_erode, cfg.refit_normal_step)
         if pn is None or len(pn[0]) < cfg.min_points:
             continue
         pts, nrm = pn

@@ -4,7 +4,8 @@ One shared shape, per-frame pose / orientation / translation, optimised with Ada
 all frames at once on the body model's joints-only path (no skinning inside the loop):
 
     L = w_2d   * mean_conf>=0.4 ( conf * |proj(J) - pose2d|^2 )          [px^2]
-      + w_3d   * mean ( conf * |(J - J_hip) - pose3d|^2 )                 [m^2, root-relative]
+      + w_3d   * mean ( conf * f * |(J - J_hip) - pose3d|^2 )             [m^2, root-relative;
+                 f = 1 on shoulders and hips, w_3d_limb_scale elsewhere: mediapipe's 3D limbs are poor]
       + w_acc  * mean |J[t+1] - 2 J[t] + J[t-1]|^2                        [m^2 / frame^4]
       + w_pose * mean |body_pose|^2 + w_limit * hinge(knees, elbows) + w_shape * |shape - shape0|^2
       + hands (when the model has finger bones and the hand landmarks are confident)
@@ -14,8 +15,11 @@ Weights from METHOD.md: 2D weight 0.01 on keypoints with confidence >= 0.4, acce
 network estimate (NLF); ours starts from the rest pose, so a first stage (``init_iters`` at
 ``init_lr``, shape held) brings the pose near the landmarks before the METHOD.md refinement.
 
+Shape: starts at an average adult (``shape_init``) inside ``shape_bounds``; stage 1 holds it (the
+body model then caches its rest data), stage 2 and the depth alignment adjust it.
+
 Initialisation: per-frame root orientation from a rigid registration of the model's torso
-landmarks to the 3D world landmarks; depth of the hip centre from the 2D size of the torso
+landmarks to the 3D world landmarks, turned 180 deg where it contradicts the 2D left/right order; depth of the hip centre from the 2D size of the torso
 (z = f * torso_3d / torso_px), then refined by the linear least-squares translation that
 best reprojects all confident root-relative landmarks.
 

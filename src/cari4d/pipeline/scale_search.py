@@ -13,7 +13,8 @@ scales plus ``linspace(0.8 min, 1.2 max, 8)`` (11 candidates). Lower is better.
 ``extra_passes`` (default 1, not in the paper) repeats the fine pass around the best scale at half the
 width: the paper's fine grid has ~10 % spacing, and one more pass gets the scale to a few percent.
 ``fine_track`` (default, not in the paper): the fine and extra passes refine the best pose so far
-with the generator's ``track`` instead of registering from scratch at each scale (~10x cheaper).
+with the generator's ``track`` instead of registering from scratch at each scale (a track costs
+~1/10 of a registration; a whole search ~2.5x less).
 """
 
 from __future__ import annotations
