@@ -5,6 +5,11 @@
         [--paper] [--strategies top1,tracking,selection]
         [--scale-objects 8 [--scale-only] [--scale-fine-register]]
 
+``--sequence DIR [--start S] [--frames N] [--seq-depth gt|seq]``: instead of the rendered scenes, selection on
+frames S..S+N-1 of a synthetic sequence folder (``cari4d.synth.generate_sequence``) with the ground-truth
+metric mesh from ``DIR/gt/gt.npz`` (a pose-only measurement) and the true depth ``DIR/gt/depth``
+(``seq``: the folder's depth/, the simulated estimate); seconds/frame include the first frame's imports.
+
 ``--paper``: selection registers in every frame (``SelectionConfig(register_every_frame=True)``, the
 paper's algorithm); default: the tracking-first selection. ``--scale-fine-register``: the scale
 search registers from scratch at every scale (``ScaleSearchConfig(fine_track=False)``, the paper).
@@ -177,6 +182,49 @@ def run(args) -> dict:
             "results": results}
 
 
+def run_sequence(args) -> dict:
+    """Selection on a slice of a synthetic sequence folder; errors against its ground truth."""
+    from cari4d.io.images import read_depth
+    from cari4d.io.results import load_result
+    from cari4d.io.sequence import open_sequence
+    from cari4d.perception.object_shape import ObjectMesh
+
+    seq = Path(args.sequence)
+    reader = open_sequence(seq)
+    gt = load_result(seq / "gt" / "gt.npz").object
+    n = min(args.frames, len(reader) - args.start)
+
+    class Frames:
+        def __len__(self):
+            return n
+
+        def __getitem__(self, i):
+            f = reader[args.start + i]
+            if args.seq_depth == "gt":
+                f.depth = read_depth(seq / "gt" / "depth" / f"{args.start + i:06d}.png")
+            return f
+
+    mesh = ObjectMesh(np.asarray(gt.vertices), np.asarray(gt.faces), gt.vertex_colors, normalized=False)
+    gen = CachedGenerator(BuiltinPoseGenerator(BuiltinPoseConfig(n_views=args.views)), memoise=False)
+    stamps = []
+    t0 = time.perf_counter()
+    sel = select_object_track(Frames(), reader.camera, mesh, gen, SelectionConfig(register_every_frame=args.paper),
+                              progress=lambda d, T: stamps.append(time.perf_counter()))
+    dt = time.perf_counter() - t0
+    samples, _, _ = sample_surface(mesh.vertices, mesh.faces, 2000, seed=0)
+    per_frame = np.diff([t0] + stamps)
+    tracked = [i for i, x in enumerate(sel.source) if x == "track"]
+    src = [str(x).split(":")[0] for x in sel.source]
+    return {"benchmark": "object_track_sequence", "sequence": str(seq), "start": args.start, "frames": n,
+            "depth": args.seq_depth, "image": [reader.camera.width, reader.camera.height],
+            "selection_mode": "paper (register every frame)" if args.paper else "tracking-first",
+            "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
+            "seconds": dt, "seconds_per_frame": dt / n,
+            "tracked_frame_seconds_median": float(np.median(per_frame[tracked])) if tracked else None,
+            "calls": gen.calls, "sources": {k: src.count(k) for k in sorted(set(src))},
+            "selection": errors(mesh, sel.poses, gt.pose[args.start : args.start + n], samples)}
+
+
 def run_scale(args) -> dict:
     """Scale search on procedural objects normalised to half-extent 1, with the simulated depth estimate."""
     from cari4d.geometry.render import render_object_poses
@@ -230,6 +278,9 @@ def main():
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--paper", action="store_true", help="selection registers every frame (the paper)")
+    p.add_argument("--sequence", default=None, help="a synthetic sequence folder instead of the rendered scenes")
+    p.add_argument("--start", type=int, default=0)
+    p.add_argument("--seq-depth", choices=("gt", "seq"), default="gt")
     p.add_argument("--strategies", default="top1,tracking,selection")
     p.add_argument("--scale-fine-register", action="store_true", help="scale search registers at every scale")
     p.add_argument("--scale-objects", type=int, default=0, help="also run the scale search on this many objects")
@@ -237,6 +288,14 @@ def main():
     p.add_argument("--scale-width", type=int, default=160)
     p.add_argument("--scale-views", type=int, default=20)
     args = p.parse_args()
+    if args.sequence:
+        res = run_sequence(args)
+        print(json.dumps({k: v for k, v in res.items() if k != "selection"}),
+              {k: res["selection"][k] for k in ("rot_deg", "trans_cm", "cd_o_cm", "ok_10deg_5cm")}, flush=True)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+        print("wrote", args.out)
+        return
     res = {} if args.scale_only else run(args)
     if args.scale_objects:
         res["scale_search"] = run_scale(args)
