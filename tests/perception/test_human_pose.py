@@ -33,9 +33,10 @@ def test_short_gaps_are_interpolated_long_ones_marked():
     np.testing.assert_allclose(out.pose2d[3, 0], [30.0, 30.0], atol=1e-4)
     np.testing.assert_allclose(out.pose2d[13, 5], [135.0, 135.0], atol=1e-4)
     np.testing.assert_allclose(out.pose_conf[3], 0.45, atol=1e-6)  # 0.9 x 0.5
-    assert (out.pose_conf[10:17] == 0).all() and out.pose_conf[19].max() == 0  # long gap / end: untrusted
-    np.testing.assert_allclose(out.pose2d[19, 0], [180.0, 180.0])  # held at the end
-    assert out.long_gaps == [(10, 17), (19, 20)]
+    assert (out.pose_conf[10:17] == 0).all()  # long gap: untrusted
+    np.testing.assert_allclose(out.pose2d[19, 0], [180.0, 180.0])  # short gap at the end: held
+    np.testing.assert_allclose(out.pose_conf[19], 0.45, atol=1e-6)
+    assert out.long_gaps == [(10, 17)]
     assert out.interpolated.sum() == 10 and list(out.detected) == list(obs.detected)
 
 

@@ -309,10 +309,11 @@ def _interp_frames(values: np.ndarray, known: np.ndarray) -> np.ndarray:
 def fill_gaps(obs: HumanObservations, max_gap: int = 5, conf_scale: float = 0.5) -> HumanObservations:
     """Fill frames without a detection from the neighbouring detections.
 
-    Gaps of at most ``max_gap`` frames between two detections are linearly interpolated with
-    confidence ``conf_scale`` x the interpolated confidence; longer gaps and gaps at either end of
-    the sequence (nothing to interpolate from) get interpolated / held values with confidence 0
-    and are reported in ``long_gaps``. Person masks of filled frames stay empty. Hands are not filled.
+    Gaps of at most ``max_gap`` frames between two detections are linearly interpolated, and gaps of
+    at most ``max_gap`` frames at either end hold the nearest detection, with confidence
+    ``conf_scale`` x the filled confidence (an unconstrained end frame otherwise drifts anywhere
+    in the fit); longer gaps get interpolated / held values with confidence 0 and are reported in
+    ``long_gaps``. Person masks of filled frames stay empty. Hands are not filled.
     """
     det = obs.detected.astype(bool)
     T = len(det)
@@ -327,9 +328,8 @@ def fill_gaps(obs: HumanObservations, max_gap: int = 5, conf_scale: float = 0.5)
     if "pose3d_cam" in obs.extras:
         out.extras = {**obs.extras, "pose3d_cam": _interp_frames(obs.extras["pose3d_cam"], det)}
     for a, b in _runs(~det):
-        inner = a > 0 and b < T
         out.interpolated[a:b] = True
-        if inner and b - a <= max_gap:
+        if b - a <= max_gap:
             out.pose_conf[a:b] *= conf_scale
         else:
             out.pose_conf[a:b] = 0.0
