@@ -285,3 +285,21 @@ def test_interleave_merges_by_rank():
     b = PoseHypotheses(np.tile(np.eye(4), (3, 1, 1)), [5.0, 4.0, 3.0], ["rgb"] * 3)
     m = interleave([a, b])
     assert m.mode.tolist() == ["rgbd", "rgb", "rgbd", "rgb", "rgb"]
+
+
+def test_depth_gate_rejects_candidates_at_the_wrong_depth(sequence):
+    from cari4d.pipeline.hypothesis_selection import _Selector
+
+    cam, mesh, gt, frames, humans, frame_of = sequence
+    depth = render_object_poses(cam, mesh.vertices, mesh.faces, gt[:1]).depth[0]
+    hyps = PoseHypotheses(gt[:1], np.ones(1))
+
+    def iou_with(depth_scale, cfg):
+        f = frames[0]
+        frame = Frame(0, f.rgb, depth * depth_scale, f.object_mask, f.human_mask)
+        sel = _Selector([frame], cam, mesh, SyntheticGenerator(gt, frame_of), cfg, None, None)
+        return sel.evaluate(0, hyps)[0][0]
+
+    assert iou_with(1.1, SelectionConfig()) > 0.9  # within the depth estimate's ~10 % error: kept
+    assert iou_with(2.4, SelectionConfig()) == 0.0  # same silhouette, 2.4x the observed depth: rejected
+    assert iou_with(2.4, SelectionConfig(depth_gate_rel=0.0)) > 0.9  # gate off: mask IoU only

@@ -63,6 +63,11 @@ class SelectionConfig:
     # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
     register_every_frame: bool = False
     track_iou_threshold: float = 0.6
+    # Depth gate (ours): with depth, a candidate whose median rendered depth differs from the
+    # observed object depth by more than this fraction gets IoU 0. Mask IoU alone accepted a box
+    # 2.4x too far away (same silhouette at the 160 px comparison scale) on a 300-frame sequence;
+    # the depth estimate's own global error is ~10 %. 0 disables.
+    depth_gate_rel: float = 0.25
     register_interval: int = 30
 
 
@@ -161,10 +166,28 @@ class _Selector:
             return np.zeros(0), np.zeros(0)
         from cari4d.geometry.render import render_object_poses
 
-        _, om, hs = self._frame(t)
-        out = render_object_poses(self.small_cam, self.mesh.vertices, self.mesh.faces, hyps.poses, maps=("instance",))
+        obs, om, hs = self._frame(t)
+        gate = self.cfg.depth_gate_rel > 0 and obs.depth is not None
+        maps = ("instance", "depth") if gate else ("instance",)
+        out = render_object_poses(self.small_cam, self.mesh.vertices, self.mesh.faces, hyps.poses, maps=maps)
         rend = out.instance >= 0
-        return occlusion_aware_iou(rend, om, hs), visibility_of(rend, hs)
+        iou = occlusion_aware_iou(rend, om, hs)
+        if gate:
+            iou = np.where(self._depth_consistent(obs, om, hs, out.depth, rend), iou, 0.0)
+        return iou, visibility_of(rend, hs)
+
+    def _depth_consistent(self, obs, om, hs, depth, rend) -> np.ndarray:
+        """(K,) bool: the candidate's median rendered depth is near the observed object depth."""
+        f = self.f
+        d_obs = obs.depth[: self.h * f : f, : self.w * f : f][: self.h, : self.w]
+        visible = om & (d_obs > 0) if hs is None else om & ~hs & (d_obs > 0)
+        if visible.sum() < 5:
+            return np.ones(len(depth), bool)
+        ref = float(np.median(d_obs[visible]))
+        d = np.where(rend, depth, np.nan).reshape(len(depth), -1)
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(d, axis=1)
+        return ~(np.abs(med - ref) > self.cfg.depth_gate_rel * ref)  # NaN (nothing rendered) passes; IoU is 0 then
 
     def candidates(self, t: int) -> PoseHypotheses:
         obs, _, _ = self._frame(t)
