@@ -26,18 +26,12 @@ import sys
 import time
 from pathlib import Path
 
-# The light settings of tests/distributed/test_batch.py: the batch machinery, not the method, is measured.
-OV = {
-    "joint_opt": {"n_steps": 10, "n_pen_points": 1000, "n_contact_points": 200},
-    "human_fit": {"steps": 10, "init_iters": 10},
-    "refine": {"enabled": False},
-    "pose": {"n_views": 6, "n_inplane": 2, "roi_size": 32, "icp_refine_top": 2, "num_output": 2,
-             "rgb_refine_top": 1, "icp_iters": 3, "icp_coarse_iters": 1, "model_points": 500,
-             "icp_points": 150, "icp_coarse_points": 60},
-    "selection": {"reregister_attempts": 1},
-    "scale": {"coarse_n": 5, "top_k": 1, "fine_n": 2, "extra_passes": 0, "mesh_samples": 1000,
-              "max_obs_points": 1000},
-}
+def _overrides() -> dict:
+    """The batch machinery, not the method, is measured: the light settings tests/distributed uses.
+    Imported lazily so that every mode runs the frozen copy of the package."""
+    from cari4d.config import smoke_overrides
+
+    return smoke_overrides()
 
 
 def make_sequences(work: Path, n: int, frames: int, width: int, height: int) -> list[Path]:
@@ -60,7 +54,7 @@ def run_mode(mode: str, seqs: list[str], out: str) -> dict:
 
     engine = "local" if mode == "local" else "ray"
     workers = 1 if mode != "ray2" else 2
-    cfg = BatchConfig(engine=engine, workers=workers, retries=0, fast=True, overrides=OV, outputs=False,
+    cfg = BatchConfig(engine=engine, workers=workers, retries=0, fast=True, overrides=_overrides(), outputs=False,
                       progress=False)
     init_s = 0.0
     if engine == "ray":
@@ -139,7 +133,7 @@ def main() -> None:
         summary["ray_overhead_in_sequence_rows_s"] = round(
             results["ray1"]["mean_sequence_seconds"] - results["local"]["mean_sequence_seconds"], 2)
     report = {
-        "sequences": n, "frames": args.frames, "size": [args.width, args.height], "config_overrides": OV,
+        "sequences": n, "frames": args.frames, "size": [args.width, args.height], "config_overrides": _overrides(),
         "threads_per_sequence": 1, "generation_seconds": round(gen_s, 1), "modes": results, **summary,
         "cpus": os.cpu_count(), "platform": platform.platform(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),

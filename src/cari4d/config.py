@@ -98,6 +98,21 @@ def fast_overrides() -> dict:
     }
 
 
+def smoke_overrides() -> dict:
+    """Minimal work per stage: for checking the machinery (batch tests, batch benchmark), not the method."""
+    return {
+        "joint_opt": {"n_steps": 10, "n_pen_points": 1000, "n_contact_points": 200},
+        "human_fit": {"steps": 10, "init_iters": 10},
+        "refine": {"enabled": False},
+        "pose": {"n_views": 6, "n_inplane": 2, "roi_size": 32, "icp_refine_top": 2, "num_output": 2,
+                 "rgb_refine_top": 1, "icp_iters": 3, "icp_coarse_iters": 1, "model_points": 500,
+                 "icp_points": 150, "icp_coarse_points": 60},
+        "selection": {"reregister_attempts": 1},
+        "scale": {"coarse_n": 5, "top_k": 1, "fine_n": 2, "extra_passes": 0, "mesh_samples": 1000,
+                  "max_obs_points": 1000},
+    }
+
+
 def load_config(path: str | Path | None = None, device: str = "cpu", fast: bool = False,
                 overrides: dict | None = None) -> RunConfig:
     cfg = RunConfig(device=device)

@@ -22,21 +22,12 @@ import pytest
 
 from cari4d.distributed.batch import (BatchConfig, BatchItem, is_finished, parse_inputs, run_batch, run_batch_cli,
                                       run_key)
+from cari4d.config import smoke_overrides
 from cari4d.errors import InputError
 
 # Light settings (about 25 s of stages for the 8-frame sequence on one thread): the reference and
 # every batch run share them.
-OV = {
-    "joint_opt": {"n_steps": 10, "n_pen_points": 1000, "n_contact_points": 200},
-    "human_fit": {"steps": 10, "init_iters": 10},
-    "refine": {"enabled": False},
-    "pose": {"n_views": 6, "n_inplane": 2, "roi_size": 32, "icp_refine_top": 2, "num_output": 2,
-             "rgb_refine_top": 1, "icp_iters": 3, "icp_coarse_iters": 1, "model_points": 500,
-             "icp_points": 150, "icp_coarse_points": 60},
-    "selection": {"reregister_attempts": 1},
-    "scale": {"coarse_n": 5, "top_k": 1, "fine_n": 2, "extra_passes": 0, "mesh_samples": 1000,
-              "max_obs_points": 1000},
-}
+OV = smoke_overrides()
 
 
 def _cfg(**kw) -> BatchConfig:

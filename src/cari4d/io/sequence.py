@@ -141,6 +141,13 @@ class SequenceReader:
         self._check_size(arr, files[t])
         return arr
 
+    def object_mask(self, t: int) -> np.ndarray | None:
+        """(H, W) bool object mask of frame t (None where absent), without decoding the frame."""
+        return self._read(self._object_masks, t, read_mask)
+
+    def human_mask(self, t: int) -> np.ndarray | None:
+        return self._read(self._human_masks, t, read_mask)
+
     def __getitem__(self, t: int) -> Frame:
         if not -self._len <= t < self._len:
             raise IndexError(f"frame {t} out of range for {self._len} frames")
@@ -152,8 +159,8 @@ class SequenceReader:
         return Frame(
             index=t, rgb=rgb,
             depth=self._read(self._depth, t, read_depth),
-            object_mask=self._read(self._object_masks, t, read_mask),
-            human_mask=self._read(self._human_masks, t, read_mask),
+            object_mask=self.object_mask(t),
+            human_mask=self.human_mask(t),
         )
 
     def __iter__(self):

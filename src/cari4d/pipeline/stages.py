@@ -55,9 +55,10 @@ def _frames(ctx, with_person_masks: bool = True):
 
 def human_masks(ctx) -> list:
     """Per-frame (H, W) bool human masks (the sequence's own, else the estimator's), None if unknown."""
-    obs = ctx.outputs["human_observe"]
-    return [ctx.reader[t].human_mask if ctx.reader.has_human_masks else
-            (None if obs.person_mask is None else obs.person_mask[t]) for t in range(len(ctx.reader))]
+    if ctx.reader.has_human_masks:
+        return [ctx.reader.human_mask(t) for t in range(len(ctx.reader))]
+    masks = ctx.outputs["human_observe"].person_mask
+    return [None if masks is None else masks[t] for t in range(len(ctx.reader))]
 
 
 def check_inputs(reader, cfg) -> None:
@@ -237,8 +238,7 @@ def joint_opt(ctx) -> JointOutput:
     ref = ctx.outputs["refine"]
     if ctx.cfg.joint_opt.n_steps <= 0:
         return JointOutput(ref.params, ref.object_pose, {}, {}, 0)
-    frames = ctx.reader
-    obj_masks = [frames[t].object_mask for t in range(len(frames))]
+    obj_masks = [ctx.reader.object_mask(t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
                          object_masks=obj_masks, human_masks=human_masks(ctx), cfg=ctx.cfg.joint_opt,
