@@ -141,3 +141,59 @@ def test_a_few_steps_overfit_one_batch():
         loss.backward()
         opt.step()
     assert float(loss) < first / 5
+
+
+def test_fused_input_carries_the_signed_offset_between_branches():
+    from cari4d.coconet.model import DIFF_XYZ_GAIN, fuse_inputs
+
+    obs = torch.zeros(1, 1, 8, 8, 8)
+    ren = torch.zeros(1, 1, 8, 8, 8)
+    obs[..., 7, 2:5, 3:6] = 1.0  # observed object 3 x 3 pixels, one pixel right of the render
+    ren[..., 7, 2:5, 2:5] = 1.0
+    obs[..., 5, :, :] = 0.03  # observed surface 0.03 units behind the rendered one
+    fused = fuse_inputs(obs, ren)
+    assert fused.shape == (1, 1, 21, 8, 8)
+    dmask = fused[0, 0, 20]
+    assert dmask[2:5, 5].eq(1).all() and dmask[2:5, 2].eq(-1).all() and dmask.abs().sum() == 6
+    dz = fused[0, 0, 18]
+    overlap = (obs[0, 0, 7] > 0) & (ren[0, 0, 7] > 0)
+    assert torch.allclose(dz[overlap], torch.tensor(0.03 * DIFF_XYZ_GAIN))
+    assert dz[~overlap].eq(0).all()  # no xyz difference where only one branch sees a surface
+
+
+def test_late_fusion_variant_and_old_checkpoints_still_load(tmp_path):
+    from dataclasses import asdict
+
+    from cari4d.coconet.refine import load_coconet
+
+    cfg = CoCoNetConfig(**{**asdict(SMALL), "fusion": "late"})
+    net = CoCoNet(cfg).eval()
+    obs, ren = _inputs(1, 3)
+    assert net(obs, ren)["body_rot6d"].shape == (1, 3, 3, 6)
+    old_config = {k: v for k, v in cfg.to_dict().items() if k != "fusion"}  # written before "fusion" existed
+    torch.save({"model": net.state_dict(), "config": old_config}, tmp_path / "old.pt")
+    loaded, _ = load_coconet(tmp_path / "old.pt")
+    assert loaded.cfg.fusion == "late"
+    assert torch.allclose(loaded(obs, ren)["contact_logits"], net(obs, ren)["contact_logits"])
+    with pytest.raises(ValueError, match="fusion"):
+        CoCoNet(CoCoNetConfig(**{**asdict(SMALL), "fusion": "middle"}))
+
+
+def test_target_scales_make_every_pose_term_one_at_no_correction():
+    from cari4d.coconet.train import target_scales
+
+    g = torch.Generator().manual_seed(3)
+    eye6 = torch.tensor([1.0, 0, 0, 0, 1, 0])
+    data = {"obj_rot6d": eye6 + 0.05 * torch.randn(3, 4, 6, generator=g),
+            "obj_transl": 0.04 * torch.randn(3, 4, 3, generator=g),
+            "body_rot6d": eye6 + 0.1 * torch.randn(3, 4, 2, 6, generator=g),
+            "body_transl": 0.07 * torch.randn(3, 4, 3, generator=g)}
+    scales = target_scales({k: v.numpy() for k, v in data.items()})
+    assert scales["obj_transl"] == pytest.approx(0.04 * np.sqrt(2 / np.pi), rel=0.25)
+    zero = {"obj_rot6d": eye6.expand(3, 4, 6), "obj_transl": torch.zeros(3, 4, 3),
+            "body_rot6d": eye6.expand(3, 4, 2, 6), "body_transl": torch.zeros(3, 4, 3),
+            "contact_logits": torch.zeros(3, 4, 2)}
+    w = LossWeights(obj_rot6d=1, obj_transl=1, body_rot6d=1, body_transl=1, contacts=1)
+    terms = losses(zero, {**data, "contacts": torch.zeros(3, 4, 2)}, w, scales)
+    for k in ("obj_rot6d", "obj_transl", "body_rot6d", "body_transl"):
+        assert float(terms[k]) == pytest.approx(1.0, rel=1e-5)

@@ -5,8 +5,13 @@ Per frame the network sees two branches, cropped around human + object (METHOD.m
 - observed: RGB with the background masked out (3), xyz from depth (3), human and object masks (2);
 - rendered at the current poses: part-coloured RGB (3), xyz (3), human and object masks (2).
 
-xyz maps are centred on the human translation and scaled by 2 / body diameter. Both branches go
-through one shared encoder; their token maps are merged by a conv block, then spatio-temporal
+xyz maps are centred on the human translation and scaled by 2 / body diameter. With the default
+``fusion="early"`` the two branches and their explicit difference (observed minus rendered xyz where
+both see the human or object, signed mask differences) are stacked into one 21-channel image that a
+single conv encoder reads; a pose error shows up there as a thin band of +-1 mask pixels and an xyz
+offset, which the late-fusion variant (``fusion="late"``: one shared encoder per branch, token maps
+merged at 1/8 resolution) had to reconstruct from two separately pooled feature maps and did not
+learn in our CPU budget (docs/coconet.md). The token map then goes through spatio-temporal
 blocks mix information over space (within a frame) and time (across a window), blended by a
 learnable factor a in [0, 1]. Mean-pooled MLP heads predict per frame: object delta rotation (6D),
 object delta translation, per-bone body pose delta (6D), shape delta, body translation delta and
@@ -24,6 +29,10 @@ import torch
 from torch import nn
 
 IN_CHANNELS = 8  # rgb 3 + xyz 3 + human mask + object mask
+DIFF_CHANNELS = 5  # observed - rendered: xyz (3), human mask, object mask
+# A 4 cm offset is ~0.05 in the xyz unit (2 / body diameter); the gain brings it to the scale of
+# the other channels and the clamp stops depth-edge outliers (metres off) from dominating.
+DIFF_XYZ_GAIN = 10.0
 
 
 @dataclass
@@ -34,6 +43,7 @@ class CoCoNetConfig:
     ffn: int = 256  # reference: 512
     blocks: int = 2
     encoder: str = "cnn"  # "cnn" | "dinov2"
+    fusion: str = "early"  # "early" (branches + difference, one encoder; cnn only) | "late"
     num_body_joints: int = 24  # P bones of the body model's body_pose
     num_shape: int = 10
     dropout: float = 0.0
@@ -45,10 +55,20 @@ class CoCoNetConfig:
         return asdict(self)
 
 
-class ConvEncoder(nn.Module):
-    """(N, 8, S, S) -> (N, C, S/8, S/8) token map."""
+def fuse_inputs(observed: torch.Tensor, rendered: torch.Tensor) -> torch.Tensor:
+    """(..., 8, S, S) branches -> (..., 21, S, S): both branches and their explicit difference."""
+    fg_o = observed[..., 6:8, :, :].amax(-3, keepdim=True) > 0.5
+    fg_r = rendered[..., 6:8, :, :].amax(-3, keepdim=True) > 0.5
+    dxyz = (observed[..., 3:6, :, :] - rendered[..., 3:6, :, :]) * (fg_o & fg_r)
+    dxyz = (DIFF_XYZ_GAIN * dxyz).clamp(-1.0, 1.0)
+    dmask = observed[..., 6:8, :, :] - rendered[..., 6:8, :, :]
+    return torch.cat([observed, rendered, dxyz, dmask], -3)
 
-    def __init__(self, out_dim: int):
+
+class ConvEncoder(nn.Module):
+    """(N, C_in, S, S) -> (N, C, S/8, S/8) token map."""
+
+    def __init__(self, out_dim: int, in_channels: int = IN_CHANNELS):
         super().__init__()
 
         def block(cin, cout):
@@ -57,7 +77,7 @@ class ConvEncoder(nn.Module):
                 nn.Conv2d(cout, cout, 3, padding=1), nn.GroupNorm(8, cout), nn.GELU(),
             )
 
-        self.net = nn.Sequential(block(IN_CHANNELS, 32), block(32, 64), block(64, out_dim))
+        self.net = nn.Sequential(block(in_channels, 32), block(32, 64), block(64, out_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
@@ -96,9 +116,13 @@ class DinoV2Encoder(nn.Module):
 
 
 def build_encoder(cfg: CoCoNetConfig) -> nn.Module:
+    if cfg.fusion not in ("early", "late"):
+        raise ValueError(f"unknown CoCoNet fusion {cfg.fusion!r}; choose 'early' or 'late'")
     if cfg.encoder == "cnn":
-        return ConvEncoder(cfg.dim)
+        return ConvEncoder(cfg.dim, 2 * IN_CHANNELS + DIFF_CHANNELS if cfg.fusion == "early" else IN_CHANNELS)
     if cfg.encoder == "dinov2":
+        if cfg.fusion != "late":
+            raise ValueError("the 'dinov2' CoCoNet encoder reads the branches separately; use fusion='late'")
         return DinoV2Encoder(cfg.dim)
     raise ValueError(f"unknown CoCoNet encoder {cfg.encoder!r}; choose 'cnn' or 'dinov2'")
 
@@ -149,7 +173,8 @@ class CoCoNet(nn.Module):
         self.encoder = build_encoder(cfg)
         tokens = (cfg.crop // 8) ** 2 if cfg.encoder == "cnn" else (cfg.crop // 14) ** 2
         self.pos = nn.Parameter(torch.zeros(1, 1, tokens, cfg.dim))
-        self.merge = nn.Sequential(nn.Conv2d(2 * cfg.dim, cfg.dim, 1), nn.GELU(), nn.Conv2d(cfg.dim, cfg.dim, 3, padding=1))
+        merge_in = cfg.dim if cfg.fusion == "early" else 2 * cfg.dim
+        self.merge = nn.Sequential(nn.Conv2d(merge_in, cfg.dim, 1), nn.GELU(), nn.Conv2d(cfg.dim, cfg.dim, 3, padding=1))
         self.blocks = nn.ModuleList(SpatioTemporalBlock(cfg.dim, cfg.heads, cfg.ffn, cfg.dropout) for _ in range(cfg.blocks))
         self.norm = nn.LayerNorm(cfg.dim)
         self.heads = nn.ModuleDict({
@@ -170,10 +195,7 @@ class CoCoNet(nn.Module):
         as obj_transl), contact_logits (B,T,2).
         """
         b, t = observed.shape[:2]
-        both = torch.cat([observed, rendered], 0).flatten(0, 1)  # shared encoder, one pass
-        feats = self.encoder(both)
-        fo, fr = feats.split(b * t, 0)
-        x = self.merge(torch.cat([fo, fr], 1))  # (B*T, D, h, w)
+        x = self.merge(self._features(observed, rendered))  # (B*T, D, h, w)
         x = x.flatten(2).transpose(1, 2).reshape(b, t, -1, self.cfg.dim) + self.pos
         for blk in self.blocks:
             x = blk(x, frame_mask)
@@ -183,6 +205,13 @@ class CoCoNet(nn.Module):
         out["obj_rot6d"] = identity6d + self.cfg.obj_rot_scale * out["obj_rot6d"]
         out["body_rot6d"] = identity6d + self.cfg.body_rot_scale * out["body_rot6d"].reshape(b, t, -1, 6)
         return out
+
+    def _features(self, observed: torch.Tensor, rendered: torch.Tensor) -> torch.Tensor:
+        if self.cfg.fusion == "early":
+            return self.encoder(fuse_inputs(observed, rendered).flatten(0, 1))
+        n = observed.shape[0] * observed.shape[1]
+        feats = self.encoder(torch.cat([observed, rendered], 0).flatten(0, 1))  # shared encoder, one pass
+        return torch.cat(feats.split(n, 0), 1)
 
 
 def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:

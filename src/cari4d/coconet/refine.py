@@ -63,7 +63,8 @@ def load_coconet(path: Path, device: str = "cpu"):
     from cari4d.coconet.model import CoCoNet, CoCoNetConfig
 
     ckpt = torch.load(path, map_location=device, weights_only=False)
-    model = CoCoNet(CoCoNetConfig(**ckpt["config"]))
+    # checkpoints written before the early-fusion encoder have no "fusion" entry and are late-fusion
+    model = CoCoNet(CoCoNetConfig(**{"fusion": "late", **ckpt["config"]}))
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval(), ckpt
 

@@ -43,6 +43,7 @@ class TrainConfig:
     lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
+    normalise_targets: bool = True  # divide each L1 term by the target's mean size (`target_scales`)
     save_every: int = 100
     seed: int = 0
     val_fraction: float = 0.1
@@ -52,13 +53,30 @@ class TrainConfig:
 
 
 TARGETS = ("obj_rot6d", "obj_transl", "body_rot6d", "body_transl", "contacts")
+POSE_TARGETS = TARGETS[:-1]
+_IDENTITY6D = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
 
 
-def losses(pred: dict, batch: dict, w: LossWeights) -> dict:
-    """Weighted loss terms: L1 on the pose deltas (targets already symmetry-resolved), BCE on contacts."""
+def target_scales(data: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean absolute size of each pose target (6D deltas measured from the identity).
+
+    Dividing the L1 terms by these puts every term near 1 at "no correction": raw, a 4 cm
+    translation error is ~0.05 in its unit and the trunk's gradient came almost only from the
+    contact BCE (~0.6), which is one reason the pose heads of the first models learnt nothing."""
+    out = {}
+    for k in POSE_TARGETS:
+        v = data[k].astype(np.float64)
+        out[k] = float(np.abs(v - _IDENTITY6D if k.endswith("rot6d") else v).mean()) or 1.0
+    return out
+
+
+def losses(pred: dict, batch: dict, w: LossWeights, scales: dict[str, float] | None = None) -> dict:
+    """Weighted loss terms: L1 on the pose deltas (targets already symmetry-resolved; divided by
+    ``scales`` when given, see `target_scales`), BCE on contacts."""
     import torch.nn.functional as F
 
-    terms = {k: getattr(w, k) * (pred[k] - batch[k]).abs().mean() for k in TARGETS if k != "contacts"}
+    scales = scales or {}
+    terms = {k: getattr(w, k) * (pred[k] - batch[k]).abs().mean() / scales.get(k, 1.0) for k in POSE_TARGETS}
     terms["contacts"] = w.contacts * F.binary_cross_entropy_with_logits(pred["contact_logits"], batch["contacts"])
     return terms
 
@@ -100,11 +118,12 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
     rng = np.random.default_rng(cfg.seed)
     N = len(data["observed"])
     order = rng.permutation(N)
-    n_val = max(1, int(round(N * cfg.val_fraction))) if N > 1 else 0
+    n_val = max(1, int(round(N * cfg.val_fraction))) if N > 1 and cfg.val_fraction > 0 else 0
     val_idx, train_idx = order[:n_val], order[n_val:]
     mcfg = CoCoNetConfig(**{**asdict(cfg.model), "num_body_joints": int(data["body_rot6d"].shape[2]),
                             "crop": int(data["observed"].shape[-1])})
     model = CoCoNet(mcfg)
+    scales = target_scales({k: data[k][train_idx] for k in POSE_TARGETS}) if cfg.normalise_targets else None
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ckpt_path = out / "checkpoint.pt"
     curve = {"step": [], "train": [], "val": [], "val_step": [], "terms": {}}
@@ -125,7 +144,7 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
     def save():
         buf = io.BytesIO()
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "curve": curve,
-                    "config": mcfg.to_dict(), "train_config": asdict(cfg)}, buf)
+                    "config": mcfg.to_dict(), "train_config": asdict(cfg), "target_scales": scales}, buf)
         atomic_write_bytes(ckpt_path, buf.getvalue())
 
     def validate() -> float:
@@ -134,7 +153,7 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
             tot = 0.0
             for i in range(0, len(val_idx), cfg.batch):
                 b = _batch(data, val_idx[i:i + cfg.batch], torch)
-                tot += float(sum(losses(model(b["observed"], b["rendered"]), b, cfg.weights).values())) * len(b["observed"])
+                tot += float(sum(losses(model(b["observed"], b["rendered"]), b, cfg.weights, scales).values())) * len(b["observed"])
         model.train()
         return tot / max(1, len(val_idx))
 
@@ -147,7 +166,7 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
             b = _batch(data, rng.choice(train_idx, size=min(cfg.batch, len(train_idx)), replace=False), torch)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
-            terms = losses(model(b["observed"], b["rendered"]), b, cfg.weights)
+            terms = losses(model(b["observed"], b["rendered"]), b, cfg.weights, scales)
             loss = sum(terms.values())
             opt.zero_grad()
             loss.backward()
