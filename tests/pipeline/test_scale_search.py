@@ -64,9 +64,10 @@ def test_recovers_known_scale_within_5_percent(scene):
 
     res = search_scale(f0, cam, mesh, Counting())
     assert abs(res.scale - true_scale) / true_scale < 0.05
-    # Registration only on the coarse grid (inside the size gate); fine / extra passes track.
+    # Registration on the coarse grid (inside the size gate) and the 8 fine scales; the extra pass's
+    # new scales (at most 6) track.
     n_coarse = sum(s <= 0.15 * 3 * 1.2 for s in np.linspace(0.03, 3.0, 30))  # generous bound of the gate
-    assert 0 < calls["register"] <= n_coarse and calls["track"] >= 8
+    assert 0 < calls["register"] <= n_coarse + 8 and 1 <= calls["track"] <= 6
     assert np.linalg.norm(res.pose[:3, 3] - pose[:3, 3]) < 0.02
     scores = dict(res.curve)
     assert min(scores, key=scores.get) == res.scale

@@ -23,6 +23,8 @@ at least every ``register_interval`` frames. ``register_every_frame=True`` is th
 
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -185,7 +187,8 @@ class _Selector:
             return np.ones(len(depth), bool)
         ref = float(np.median(d_obs[visible]))
         d = np.where(rend, depth, np.nan).reshape(len(depth), -1)
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # a hypothesis that renders nothing is an all-NaN row
+            warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(d, axis=1)
         return ~(np.abs(med - ref) > self.cfg.depth_gate_rel * ref)  # NaN (nothing rendered) passes; IoU is 0 then
 

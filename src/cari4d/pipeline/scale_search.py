@@ -12,9 +12,7 @@ scales plus ``linspace(0.8 min, 1.2 max, 8)`` (11 candidates). Lower is better.
 
 ``extra_passes`` (default 1, not in the paper) repeats the fine pass around the best scale at half the
 width: the paper's fine grid has ~10 % spacing, and one more pass gets the scale to a few percent.
-``fine_track`` (default, not in the paper): the fine and extra passes refine the best pose so far
-with the generator's ``track`` instead of registering from scratch at each scale (a track costs
-~1/10 of a registration; a whole search ~2.5x less).
+Its scales refine the best pose so far with the generator's cheap ``track`` (``extra_track``).
 """
 
 from __future__ import annotations
@@ -43,10 +41,12 @@ class ScaleSearchConfig:
     visible_only: bool = True
     min_iou: float = 1e-3
     size_gate: float = 3.0  # skip scales whose projected diagonal is off the mask's by more than this factor (0: never)
-    # Not in the paper (which registers from scratch at every scale): the fine and extra passes refine
-    # the best pose found so far with the generator's cheap ``track`` instead (rotation does not depend
-    # on the scale; track re-aligns the translation to the mask and depth). False: register everywhere.
-    fine_track: bool = True
+    # The fine pass registers from scratch at every scale, as the paper does: tracking the best coarse
+    # pose there kept a wrong orientation found at a wrong coarse scale (+18 % and +100 % scale errors
+    # on two of seven sequences, docs/object_track.md). The extra passes (ours) only refine around a
+    # fine-pass winner, so they refine its pose with the cheap ``track``.
+    fine_track: bool = False
+    extra_track: bool = True
     depth_radius: int = 2
     depth_sigma: float = 0.02
     erode_px_at_1m: float = 2.0
@@ -139,9 +139,9 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
         px = camera.fx * s * unit_diag / z_med
         return mask_diag / cfg.size_gate <= px <= mask_diag * cfg.size_gate
 
-    def run(scales, refine: bool = False):
+    def run(scales, track: bool = False):
         start = None
-        if refine and cfg.fine_track and np.isfinite(evaluated[best(1)[0]][0]):
+        if track and np.isfinite(evaluated[best(1)[0]][0]):
             start = evaluated[best(1)[0]][1]
         for s in scales:
             s = float(round(s, 6))
@@ -156,11 +156,11 @@ def search_scale(frame0: Frame, camera: Camera, mesh, generator, cfg: ScaleSearc
 
     run(np.linspace(cfg.coarse_min, cfg.coarse_max, cfg.coarse_n))
     top = best(cfg.top_k)
-    run(np.linspace(cfg.fine_low * min(top), cfg.fine_high * max(top), cfg.fine_n), refine=True)
+    run(np.linspace(cfg.fine_low * min(top), cfg.fine_high * max(top), cfg.fine_n), track=cfg.fine_track)
     width = (cfg.fine_high * max(top) - cfg.fine_low * min(top)) / max(cfg.fine_n - 1, 1)
     for _ in range(cfg.extra_passes):
         c = best(1)[0]
-        run(np.linspace(c - width, c + width, cfg.extra_n), refine=True)
+        run(np.linspace(c - width, c + width, cfg.extra_n), track=cfg.extra_track)
         width /= 2.0
     s_best = best(1)[0]
     curve = sorted((s, sc) for s, (sc, _) in evaluated.items() if np.isfinite(sc))
