@@ -45,6 +45,12 @@ class HumanAlignmentConfig:
     voxel: float = 0.01  # METHOD.md: voxel 1 cm
     icp_iterations: tuple[int, ...] = (25, 10, 5)  # METHOD.md
     icp_max_dist: tuple[float, ...] = (0.30, 0.10, 0.04)  # correspondence distance per level, metres
+    # Speed (measured in docs/human_track.md): ICP on a random subset of the voxelised observed
+    # points, stopped when a step moves less than icp_tol; visibility from a render at
+    # 1/visibility_downscale of the image size.
+    icp_points: int = 500
+    icp_tol: float = 1e-4  # metres
+    visibility_downscale: int = 2
     min_mean_depth: float = 1.0  # METHOD.md: below this the alignment is implausible
     scale_range: tuple[float, float] = (0.5, 2.0)
     min_points: int = 200  # depth points needed to align a frame
@@ -70,6 +76,7 @@ class HumanAlignmentConfig:
     refit_w_acc: float = 0.0
     refit_w_limit: float = 10.0  # knee/elbow limits (as the fit)
     refit_global_lr_scale: float = 4.0  # learning rate of global_orient and transl relative to refit_lr
+    refit_nn_every: int = 2  # steps between nearest-vertex searches of the depth term
     seed: int = 0
 
 
@@ -91,18 +98,27 @@ class AlignmentResult:
 
 
 def _voxel_down(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(N, 3) -> one point (the centroid) per occupied voxel."""
+    """(N, 3) -> one point (the centroid) per occupied voxel, in lexicographic voxel order."""
     if len(points) == 0 or voxel <= 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv, points)
+    inv, n = _voxel_ids(points, voxel)
+    counts = np.bincount(inv, minlength=n)
+    out = np.stack([np.bincount(inv, weights=points[:, i], minlength=n) for i in range(3)], -1)
     return out / counts[:, None]
 
 
-def icp_translation(src: np.ndarray, dst_tree, iterations, max_dists, t0=None) -> np.ndarray:
+def _voxel_ids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, int]:
+    """(N,) voxel id of each point (ids sorted like the voxels' integer coordinates) and the
+    number of voxels. One int64 key per point: a 1-D unique is ~10x faster than unique(axis=0)."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(0)
+    dims = keys.max(0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    uniq, inv = np.unique(flat, return_inverse=True)
+    return inv.reshape(-1), len(uniq)
+
+
+def icp_translation(src: np.ndarray, dst_tree, iterations, max_dists, t0=None, tol: float = 1e-5) -> np.ndarray:
     """Translation t minimising |src + t - nn(dst)| by point-to-point ICP (trimmed by distance).
 
     src (N, 3) are the observed depth points, dst_tree a cKDTree of body points; returns the
@@ -117,32 +133,67 @@ def icp_translation(src: np.ndarray, dst_tree, iterations, max_dists, t0=None) -
                 break
             step = np.mean(src[ok] - t - dst_tree.data[j[ok]], axis=0)
             t = t + step
-            if np.linalg.norm(step) < 1e-5:
+            if np.linalg.norm(step) < tol:
                 break
     return t
 
 
-def _depth_points(frame: Frame, camera: Camera, erode: int) -> np.ndarray | None:
+def _mask_crop(frame: Frame, pad: int):
+    """(mask, depth, row offset, column offset) of the human mask's bounding box grown by ``pad``
+    pixels (mask = human mask with valid depth); None without depth, mask or mask pixels."""
     if frame.depth is None or frame.human_mask is None:
         return None
     m = frame.human_mask.astype(bool) & (frame.depth > 0)
+    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if len(rows) == 0:
+        return None
+    H, W = m.shape
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, H)
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, W)
+    return m[r0:r1, c0:c1], np.asarray(frame.depth[r0:r1, c0:c1], np.float64), r0, c0
+
+
+def _backproject_crop(camera: Camera, depth: np.ndarray, r0: int, c0: int) -> np.ndarray:
+    """(h, w) depth of the crop starting at pixel (r0, c0) -> (h, w, 3) camera-frame points."""
+    v, u = np.mgrid[r0:r0 + depth.shape[0], c0:c0 + depth.shape[1]].astype(np.float64)
+    return np.stack([(u - camera.cx) / camera.fx * depth, (v - camera.cy) / camera.fy * depth, depth], -1)
+
+
+def _depth_points(frame: Frame, camera: Camera, erode: int) -> np.ndarray | None:
+    crop = _mask_crop(frame, erode + 1)
+    if crop is None:
+        return None if frame.depth is None or frame.human_mask is None else np.zeros((0, 3))
+    m, depth, r0, c0 = crop
     if erode > 0:
         from scipy.ndimage import binary_erosion
 
         m = binary_erosion(m, iterations=erode)
-    return camera.backproject(np.where(m, frame.depth, 0.0))[m].astype(np.float64)
+    return _backproject_crop(camera, depth, r0, c0)[m]
 
 
-def _visible(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera, tol: float) -> np.ndarray:
-    """(N,) bool: body points not hidden by the body itself (z-buffer of the rendered body)."""
+def _visible(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera, tol: float,
+             downscale: int = 1) -> np.ndarray:
+    """(N,) bool: body points not hidden by the body itself (z-buffer of the body rendered at
+    1/downscale of the image size)."""
     from cari4d.geometry.render import MeshInstance, render
 
-    depth = render(camera, [MeshInstance(vertices, faces)], maps=("depth",)).depth[0]
-    uv = np.rint(camera.project(points)).astype(int)
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
-    u, v = uv[:, 0].clip(0, camera.width - 1), uv[:, 1].clip(0, camera.height - 1)
+    cam = camera
+    if downscale > 1:
+        cam = camera.crop((0, 0, camera.width, camera.height),
+                          (max(camera.height // downscale, 1), max(camera.width // downscale, 1)))
+    depth = render(cam, [MeshInstance(vertices, faces)], maps=("depth",)).depth[0]
+    uv = np.rint(cam.project(points)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    u, v = uv[:, 0].clip(0, cam.width - 1), uv[:, 1].clip(0, cam.height - 1)
     zbuf = depth[v, u]
     return inside & (zbuf > 0) & (points[:, 2] <= zbuf + tol)
+
+
+def _icp_subset(obs: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """At most ``n`` of the (voxelised) observed points, a fixed random subset."""
+    if n <= 0 or len(obs) <= n:
+        return obs
+    return obs[np.random.default_rng(seed).choice(len(obs), n, replace=False)]
 
 
 def align_frame(body_pts: np.ndarray, obs_pts: np.ndarray, cfg: HumanAlignmentConfig):
@@ -150,16 +201,16 @@ def align_frame(body_pts: np.ndarray, obs_pts: np.ndarray, cfg: HumanAlignmentCo
     aligned body = s * body + d."""
     from scipy.spatial import cKDTree
 
-    obs = _voxel_down(obs_pts, cfg.voxel)
+    obs = _icp_subset(_voxel_down(obs_pts, cfg.voxel), cfg.icp_points, cfg.seed)
     body = _voxel_down(body_pts, cfg.voxel)
     dz = np.array([0.0, 0.0, np.median(obs[:, 2]) - np.median(body[:, 2])])
     tree = cKDTree(body)
-    t = icp_translation(obs, tree, cfg.icp_iterations, cfg.icp_max_dist, t0=dz)
+    t = icp_translation(obs, tree, cfg.icp_iterations, cfg.icp_max_dist, t0=dz, tol=cfg.icp_tol)
     z_old = body[:, 2].mean()
     z_new = z_old + t[2]
     s = z_new / max(z_old, 1e-6)
     tree_s = cKDTree(s * body)
-    d = icp_translation(obs, tree_s, cfg.icp_iterations[1:], cfg.icp_max_dist[1:])
+    d = icp_translation(obs, tree_s, cfg.icp_iterations[1:], cfg.icp_max_dist[1:], tol=cfg.icp_tol)
     return float(s), d
 
 
@@ -188,7 +239,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         use = np.unique(np.linspace(0, T - 1, cfg.max_frames).round().astype(int))
     scales = np.full(T, np.nan)
     offsets = np.full((T, 3), np.nan)
-    clouds = {}  # t -> (voxelised observed points, visible body points): reused for the global scale
+    clouds = {}  # t -> (observed ICP points, visible body points): reused for the global scale
     want_refit = cfg.refit_iters > 0 and cfg.refit_w_depth > 0
     refit_pn = {}  # t -> (points, normals) for the depth refit: each frame is read once
     for t in use:
@@ -201,10 +252,10 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         verts = track.vertices[t].astype(np.float64)
         pts = points_from_barycentric(verts, faces, face_idx, bary)
         if cfg.visible_only:
-            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol)]
+            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol, cfg.visibility_downscale)]
         if len(pts) < cfg.min_points:
             continue
-        clouds[t] = (_voxel_down(obs, cfg.voxel), pts)
+        clouds[t] = (_icp_subset(_voxel_down(obs, cfg.voxel), cfg.icp_points, cfg.seed), pts)
         scales[t], offsets[t] = align_frame(pts, obs, cfg)
     timings = {"align": time.perf_counter() - t0}
     ok = np.isfinite(scales)
@@ -220,7 +271,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         return fallback(f"scale {s:.3f} outside {cfg.scale_range}")
     # Residual translations for the global scale: re-run the second ICP only where the frame's own
     # scale differs (cheap enough to redo for all aligned frames).
-    d = _offsets_for_scale(clouds, T, cfg, s)
+    d = _offsets_for_scale(clouds, T, cfg, s, scales, offsets)
     d = _interp_offsets(d, np.isfinite(d[:, 0]))
     new_joints = s * track.joints + d[:, None]
     mean_depth = float(new_joints[..., 2].mean())
@@ -248,17 +299,20 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     return AlignmentResult(new_params, new_track, d, s, False, "", scales, err, timings)
 
 
-def _offsets_for_scale(clouds: dict, T: int, cfg: HumanAlignmentConfig, s: float) -> np.ndarray:
+def _offsets_for_scale(clouds: dict, T: int, cfg: HumanAlignmentConfig, s: float, frame_scales: np.ndarray,
+                       frame_offsets: np.ndarray) -> np.ndarray:
     """(T, 3) translation of each aligned frame for the sequence scale ``s`` (NaN elsewhere);
-    clouds[t] = (voxelised observed points, visible body points)."""
+    clouds[t] = (observed ICP points, visible body points). Each frame starts from its own
+    alignment (scale s_t, offset d_t), moved so that the body centre c stays put
+    (d = d_t + (s_t - s) c), and runs the fine ICP levels only."""
     from scipy.spatial import cKDTree
 
     d = np.full((T, 3), np.nan)
     for t, (obs, pts) in clouds.items():
         body = _voxel_down(s * pts, cfg.voxel)
-        # Start from the z-median shift, as in the per-frame alignment.
-        dz = np.array([0.0, 0.0, np.median(obs[:, 2]) - np.median(body[:, 2])])
-        d[t] = icp_translation(obs, cKDTree(body), cfg.icp_iterations, cfg.icp_max_dist, t0=dz)
+        d0 = frame_offsets[t] + (frame_scales[t] - s) * pts.mean(0)
+        d[t] = icp_translation(obs, cKDTree(body), cfg.icp_iterations[1:], cfg.icp_max_dist[1:], t0=d0,
+                               tol=cfg.icp_tol)
     return d
 
 
@@ -285,17 +339,19 @@ def surface_vertex_subset(body_model, n: int, seed: int = 0) -> np.ndarray:
 def _points_and_normals(frame: Frame, camera: Camera, erode: int, step: int):
     """Human-mask depth points (N, 3) with unit normals (N, 3) facing the camera, from central
     differences ``step`` pixels wide on the back-projected depth map (pixels whose neighbours
-    are all on the person); None without depth or mask."""
-    if frame.depth is None or frame.human_mask is None:
+    are all on the person); None without depth or mask pixels."""
+    crop = _mask_crop(frame, max(erode, step) + 1)
+    if crop is None:
         return None
     from scipy.ndimage import binary_erosion
 
-    m = frame.human_mask.astype(bool) & (frame.depth > 0)
-    xyz = camera.backproject(np.where(m, frame.depth, 0.0)).astype(np.float64)
+    m, depth, r0, c0 = crop
+    xyz = _backproject_crop(camera, np.where(m, depth, 0.0), r0, c0)
     m = binary_erosion(m, iterations=max(erode, step))
+    # The eroded pixels' neighbours +-step away lie inside the crop: no wrap-around of roll.
     du = np.roll(xyz, -step, 1) - np.roll(xyz, step, 1)
     dv = np.roll(xyz, -step, 0) - np.roll(xyz, step, 0)
-    n = np.cross(du, dv)[m]
+    n = np.cross(du[m], dv[m])
     p = xyz[m]
     n /= np.linalg.norm(n, axis=-1, keepdims=True).clip(min=1e-12)
     n *= -np.sign((n * p).sum(-1, keepdims=True) + 1e-12)  # towards the camera
@@ -314,13 +370,27 @@ def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int, kno
             continue
         pts, nrm = pn
         # One point per voxel (the first), so that near body parts do not dominate.
-        keys = np.floor(pts / cfg.voxel).astype(np.int64)
-        _, first = np.unique(keys, axis=0, return_index=True)
+        inv, _ = _voxel_ids(pts, cfg.voxel)
+        _, first = np.unique(inv, return_index=True)
         if len(first) > cfg.refit_points:
             first = rng.choice(first, cfg.refit_points, replace=False)
         k = len(first)
         out[t, :k, :3], out[t, :k, 3:6], out[t, :k, 6] = pts[first], nrm[first], 1.0
     return out
+
+
+def _nearest_vertices(q: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """(T, N) index of the nearest of the vertices V[t] (T, M, 3) to each point q[t] (T, N, 3)
+    with weight w > 0 (0 for padding). A k-d tree per frame: ~5x cheaper than a dense
+    (T, N, M) distance matrix and its argmin here."""
+    from scipy.spatial import cKDTree
+
+    nn = np.zeros(q.shape[:2], np.int64)
+    for t in range(len(q)):
+        k = w[t] > 0
+        if k.any():
+            nn[t, k] = cKDTree(V[t]).query(q[t, k])[1]
+    return nn
 
 
 def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np.ndarray, camera: Camera,
@@ -351,6 +421,7 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     q = torch.as_tensor(obs_points[..., :3], dtype=dt, device=dev)
     qn = torch.as_tensor(obs_points[..., 3:6], dtype=dt, device=dev)
     qw = torch.as_tensor(obs_points[..., 6], dtype=dt, device=dev)
+    q_np, w_np = obs_points[..., :3], obs_points[..., 6]
     vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed)
     shape0, pose0 = p.shape.detach().clone(), p.body_pose.detach().clone()
     with torch.no_grad():
@@ -368,8 +439,8 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
         opt.zero_grad(set_to_none=True)
         out = body_model.forward(p, vertices=vidx)
         J, V = out.joints, out.vertices
-        with torch.no_grad():  # correspondences only; cdist's own backward is slow
-            nn = torch.cdist(q, V).argmin(-1)  # (T, N)
+        if step % max(cfg.refit_nn_every, 1) == 0:
+            nn = torch.as_tensor(_nearest_vertices(q_np, w_np, V.detach().cpu().numpy()), device=dev)
         r = q - torch.gather(V, 1, nn[..., None].expand(-1, -1, 3))
         # Point-to-plane (the observed surface's normal): a sparse vertex subset must not pull
         # the body smaller to bring more vertices near the points; a little point-to-point

@@ -355,8 +355,9 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     pose_leaves = [getattr(params, n) for n in pose_names]
     shape_leaves = [params.shape] if cfg.fit_shape else []
 
-    def closure(acc_scale=1.0):
-        terms = _loss_terms(params, body_model, camera, tg, mp_idx, hinges, shape0, hand_idx, cfg, acc_scale)
+    def closure(acc_scale=1.0, joints_fn=None):
+        terms = _loss_terms(params, body_model, camera, tg, mp_idx, hinges, shape0, hand_idx, cfg, acc_scale,
+                            joints_fn)
         sum(terms.values()).backward()
         return {k: v.detach() for k, v in terms.items()}
 
@@ -367,7 +368,9 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     if shape_leaves and cfg.shape_in_stage1:
         params.shape.requires_grad_(True)
         groups.append({"params": shape_leaves, "lr": cfg.init_lr * cfg.shape_lr_scale})
-    _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale), cfg, "init", body_model, params, bounds)
+    fast = None if cfg.shape_in_stage1 else fixed_shape_joints(body_model, params)
+    _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale, fast), cfg, "init", body_model, params,
+              bounds)
     cfg.timings["init_opt"] = time.perf_counter() - t1
     # Stage 2 (METHOD.md): everything, small learning rate, cosine schedule.
     params.shape.requires_grad_(bool(shape_leaves))
@@ -380,6 +383,36 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     cfg.timings["skin"] = time.perf_counter() - t2
     cfg.timings["total"] = time.perf_counter() - t0
     return params, track
+
+
+def fixed_shape_joints(body_model, params):
+    """A function BodyParams -> joints (T, J, 3) for ``params``' (constant) shape: anny's exact
+    compressed kinematic chain (``AnnyJointsFast``, ~3x cheaper with backward) when it applies and
+    agrees with the model's forward to 0.1 mm on a perturbed probe, else None (use the forward)."""
+    import torch
+
+    if getattr(body_model, "name", "") != "anny":
+        return None
+    from cari4d.pipeline.joint_optimization import AnnyJointsFast
+
+    try:
+        fast = AnnyJointsFast(body_model, params.shape.detach())
+    except (AttributeError, KeyError, AssertionError, IndexError, RuntimeError) as exc:
+        log.info("fast anny joints unavailable (%s); using the model's forward", exc)
+        return None
+
+    def fn(p):
+        return fast(p.global_orient, p.body_pose, p.hand_pose, p.transl)
+
+    with torch.no_grad():
+        probe = params.frames(slice(0, min(4, params.num_frames))).detach().clone()
+        g = torch.Generator().manual_seed(0)
+        probe.body_pose = probe.body_pose + 0.3 * torch.randn(probe.body_pose.shape, generator=g).to(probe.body_pose)
+        err = (fn(probe) - body_model.forward(probe, vertices=False).joints).abs().max().item()
+    if err > 1e-4:
+        log.warning("fast anny joints disagree with the model by %.2e m; using the model's forward", err)
+        return None
+    return fn
 
 
 def _limb_scale(scale: float) -> np.ndarray:
@@ -470,11 +503,10 @@ def _wmean(err, w):
 
 
 def _loss_terms(params, body_model, camera: Camera, tg: _Targets, mp_idx, hinges, shape0, hand_idx, cfg,
-                acc_scale: float = 1.0):
+                acc_scale: float = 1.0, joints_fn=None):
     import torch
 
-    out = body_model.forward(params, vertices=False)
-    J = out.joints  # (T, J, 3)
+    J = joints_fn(params) if joints_fn is not None else body_model.forward(params, vertices=False).joints
     lm = landmark_joints(J, mp_idx)  # (T, 33, 3)
     terms = {}
     uv = camera.project(lm)
