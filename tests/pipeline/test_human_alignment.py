@@ -147,3 +147,45 @@ def test_depth_refit_fixes_orientation_in_depth(body, scene):
     assert angle_deg(res.params).max() < 12.0, angle_deg(res.params)  # measured 9-10 deg (from 25)
     assert angle_deg(off.params).min() > 20.0, angle_deg(off.params)
     assert err(res) < 0.85 * err(off), (err(res), err(off))  # measured 9.1 vs 12.0 cm
+
+
+def test_voxel_down_is_the_centroid_per_voxel():
+    from cari4d.pipeline.human_alignment import _voxel_down
+
+    pts = np.array([[0.001, 0.002, 3.001], [0.009, 0.008, 3.009],  # one voxel
+                    [-0.005, 0.0, 3.0], [0.5, -0.2, 2.0]])
+    out = _voxel_down(pts, 0.01)
+    # Lexicographic voxel order: x = -0.005 first, then the two-point voxel, then x = 0.5.
+    np.testing.assert_allclose(out, [[-0.005, 0.0, 3.0], [0.005, 0.005, 3.005], [0.5, -0.2, 2.0]], atol=1e-12)
+
+
+def test_points_and_normals_of_a_tilted_plane():
+    """A plane z = 3 + 0.5 x seen by the camera: normals from the crop's finite differences
+    equal the plane's normal, (0.5, 0, -1) / |.| towards the camera, on every pixel kept."""
+    from cari4d.pipeline.human_alignment import _depth_points, _points_and_normals
+
+    rays = CAM.pixel_rays()
+    z = 3.0 / (1.0 - 0.5 * rays[..., 0])  # ray r * z hits z = 3 + 0.5 x
+    mask = np.zeros((120, 160), bool)
+    mask[30:90, 50:120] = True
+    frame = Frame(0, np.zeros((120, 160, 3), np.uint8), depth=np.where(mask, z, 0.0), human_mask=mask)
+    p, n = _points_and_normals(frame, CAM, 1, 2)
+    assert len(p) == (60 - 4) * (70 - 4)  # eroded by the 2 px step
+    np.testing.assert_allclose(p[:, 2], 3.0 + 0.5 * p[:, 0], atol=1e-9)
+    np.testing.assert_allclose(n, np.tile(np.array([0.5, 0.0, -1.0]) / np.sqrt(1.25), (len(n), 1)), atol=1e-6)
+    q = _depth_points(frame, CAM, 1)
+    assert len(q) == 58 * 68
+    np.testing.assert_allclose(q[:, 2], 3.0 + 0.5 * q[:, 0], atol=1e-9)
+
+
+def test_nearest_vertices_match_brute_force():
+    from cari4d.pipeline.human_alignment import _nearest_vertices
+
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(3, 50, 3))
+    q = rng.normal(size=(3, 40, 3))
+    w = np.ones((3, 40))
+    w[1, 10:] = 0.0  # padding
+    nn = _nearest_vertices(q, w, V)
+    brute = np.linalg.norm(q[:, :, None] - V[:, None], axis=-1).argmin(-1)
+    assert (nn[w > 0] == brute[w > 0]).all() and (nn[w == 0] == 0).all()

@@ -160,3 +160,14 @@ def test_shape_prior_starts_adult_within_bounds(body):
     with torch.no_grad():
         h = float(np.ptp(body.forward(p).vertices[0, :, 1].numpy()))
     assert 1.75 < h < 1.95, h
+
+
+def test_fixed_shape_joints_match_the_forward(body):
+    """The fit's stage-1 joints (anny's compressed chain for a constant shape) are the model's."""
+    from cari4d.pipeline.human_fit import fixed_shape_joints
+
+    p, joints = known_motion(body, 3)
+    fn = fixed_shape_joints(body, p)
+    assert fn is not None
+    with torch.no_grad():
+        np.testing.assert_allclose(fn(p).numpy(), joints, atol=1e-5)
