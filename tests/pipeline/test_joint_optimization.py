@@ -229,6 +229,50 @@ def test_hand_5cm_from_box_ends_in_contact(body):
     assert len(res.loss_log["contact"]) == res.steps_run and res.loss_log["contact"][-1] < res.loss_log["contact"][0]
 
 
+def test_contact_far_from_object_at_start_is_ignored(body):
+    T = 2
+    p = _standing(body, T)
+    with torch.no_grad():
+        J = body.forward(p, vertices=False).joints.numpy()
+    idx = body.hand_point_indices("right")
+    palm = J[0, body.palm_index("right")]
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = [J[0, idx, 0].min() - 0.30 - 0.05, palm[1], palm[2]]  # 30 cm beside the hand
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    contacts = np.tile([0.0, 1.0], (T, 1))
+    cfg = JointOptConfig(n_steps=60, w_pen=0.0)
+    res = optimize_joint(p, body, obj, contacts, CAM, cfg=cfg)
+    assert not res.contacts_used.any()  # beyond the 10 cm gate: not pulled
+    assert np.abs(res.object.pose[:, :3, 3] - pose[:, :3, 3]).max() < 1e-4
+    res = optimize_joint(p, body, obj, contacts, CAM, cfg=replace(cfg, contact_gate=None))
+    assert res.contacts_used[:, 1].all()
+    assert (res.object.pose[:, 0, 3] - pose[:, 0, 3]).min() > 0.005  # without the gate both are pulled
+
+
+def test_tracked_nearest_follows_moving_samples():
+    g = torch.Generator().manual_seed(0)
+    P3 = torch.rand(300, 3, generator=g)
+    y0 = P3[None, :, :2] * 100.0  # "projected" samples, px
+    x = torch.rand(4, 50, 2, generator=g).mul(100.0)[None].reshape(1, 200, 2)
+    cur = L.nearest_index(x, y0)
+    graph = L.knn_graph(P3[:, :2], 16)
+    assert (graph[:, 0] == torch.arange(300)).all()
+    y = y0 + torch.tensor([1.5, -1.0])  # all samples shift by ~1/3 of their spacing
+    moved = L.track_nearest(x, y, cur, graph)
+    exact = L.nearest_index(x, y)
+    assert (moved == exact).float().mean() > 0.99
+    d = lambda i: (x - torch.gather(y, 1, i[..., None].expand(-1, -1, 2))).norm(dim=-1)  # noqa: E731
+    assert (d(moved) - d(exact)).max() < 1.0  # px: a miss costs less than the spacing
+    # The chamfer with the given nearest samples equals the exact search when they are exact.
+    uv = y.expand(1, -1, -1)
+    mt = L.build_mask_targets([_square_mask()], None, (48, 64), roi_size=32, n_pixels=16)
+    a = L.mask_chamfer_loss(uv, mt.dt, mt.roi, mt.pixels, mt.pix_valid, mt.has_mask)
+    b = L.mask_chamfer_loss(uv, mt.dt, mt.roi, mt.pixels, mt.pix_valid, mt.has_mask,
+                            nearest=L.nearest_index(mt.pixels, uv))
+    assert a.item() == pytest.approx(b.item(), rel=1e-6)
+
+
 def test_object_3cm_inside_body_ends_outside(body):
     from cari4d.geometry.mesh_query import signed_distance
     from cari4d.geometry.sampling import sample_surface

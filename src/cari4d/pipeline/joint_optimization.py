@@ -66,6 +66,10 @@ class JointOptConfig:
     rotation_param: str = "rotvec"  # "rotvec": axis-angle delta left-multiplied; "6d": absolute 6D
     # terms
     contact_threshold: float = 0.5  # contacts (T, 2) probabilities above this are active
+    # metres: a contact whose hand is farther than this from the object at the initialisation is
+    # ignored (None: all kept). Predicted contacts 40-60 cm away were pulled shut and dragged
+    # body and object off (docs: synth-bench ablation).
+    contact_gate: float | None = 0.10
     contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3  # in-the-wild video: use w_j2d = 0.006
@@ -89,6 +93,12 @@ class JointOptConfig:
     mask_tolerance: float = 0.5  # x the projected points' mean spacing: mask pixels that near are covered
     mask_roi_pixels: float = 256.0  # the mask loss is in pixels of a ROI this wide (reference: 256)
     n_acc_points: int = 64
+    # Mask term's nearest neighbours: an exact search over all frames every this many steps, in
+    # between greedy hops on a k-NN graph of the object samples (docs: speed); 0 = an exact
+    # search of the window in every step (and the contact search in the camera frame).
+    nn_refresh_steps: int = 10
+    nn_graph_k: int = 16
+    nn_hops: int = 1  # at most this many graph hops per step (stops when nothing moves)
     # execution
     device: str | None = None  # None: the device of the body parameters
     fast_kinematics: bool = True
@@ -119,6 +129,7 @@ class JointOptResult:
     stopped_early: bool = False
     capsules: object = None  # the CapsuleProxy used for penetration
     pen_pairs: object = None  # the PenetrationPairs (candidates of the last refresh)
+    contacts_used: np.ndarray | None = None  # (T, 2) bool: the contacts the contact term pulled
 
 
 # ----------------------------------------------------------------------------------------------
@@ -497,6 +508,78 @@ def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, rad
 # The optimisation
 
 
+class _NearestState:
+    """Nearest-neighbour searches of the contact and mask terms, the largest forward cost of a
+    step before (docs: speed).
+
+    Contact: each hand point's nearest object sample, searched exactly in every step but in the
+    object frame, where the samples are fixed (the hand points are moved instead of posing all
+    samples of every frame). Mask: each mask pixel's nearest projected sample, exact over all
+    frames every few steps (`refresh`) and one greedy hop per step on a k-NN graph of the samples
+    in between (`track_mask`): the projections move by a fraction of their spacing per step.
+    """
+
+    def __init__(self, cfg, T, P_contact, P_mask, mask_targets):
+        import torch
+
+        from cari4d.pipeline import losses as L
+
+        self.P_contact, self.P_mask, self.mt = P_contact, P_mask, mask_targets
+        self.P_contact_sq = P_contact.pow(2).sum(-1)
+        self.tree = None
+        if P_contact.device.type == "cpu":  # a K = 3 matmul over every (point, sample) is slow on CPUs
+            from scipy.spatial import cKDTree
+
+            self.tree = cKDTree(P_contact.detach().double().numpy())
+        self.hops = cfg.nn_hops
+        self.g_mask = L.knn_graph(P_mask, cfg.nn_graph_k) if mask_targets is not None else None
+        n_pix = mask_targets.pixels.shape[1] if mask_targets is not None else 0
+        self.mask = torch.zeros(T, n_pix, dtype=torch.long, device=P_contact.device)
+
+    def contact_nearest(self, hand, R, tr, active):
+        """(B, 2, P) nearest contact sample of each hand point (0 where the hand is inactive)."""
+        import torch
+
+        with torch.no_grad():
+            near = torch.zeros(hand.shape[:3], dtype=torch.long, device=hand.device)
+            t, h = (active > 0).nonzero(as_tuple=True)
+            if len(t):
+                x = torch.einsum("nji,npj->npi", R[t], hand[t, h] - tr[t, None])  # R^T (x - t)
+                if self.tree is not None:
+                    _, idx = self.tree.query(x.reshape(-1, 3).double().numpy())
+                    near[t, h] = torch.as_tensor(idx, dtype=torch.long).reshape(x.shape[:2])
+                else:
+                    d = torch.matmul(x, -2.0 * self.P_contact.T).add_(self.P_contact_sq)
+                    near[t, h] = d.min(-1).indices
+            return near
+
+    def refresh(self, R, tr, camera, chunk: int = 64):
+        """Exact mask search over all frames with object poses R (T, 3, 3), tr (T, 3)."""
+        from cari4d.pipeline import losses as L
+
+        if self.mt is None:
+            return
+        for a in range(0, R.shape[0], chunk):  # bounds the (frames, pixels, samples) memory
+            b = min(a + chunk, R.shape[0])
+            uv = camera.project((R[a:b] @ self.P_mask.T).transpose(1, 2) + tr[a:b, None])
+            self.mask[a:b] = L.nearest_index(self.mt.pixels[a:b], uv)
+
+    def track_mask(self, uv, s, e):
+        from cari4d.pipeline import losses as L
+
+        self.mask[s:e] = L.track_nearest(self.mt.pixels[s:e], uv.detach(), self.mask[s:e], self.g_mask, self.hops)
+
+
+def _hand_object_distance(hand, R, tr, P):
+    """(B, 2) distance (m) from each hand's nearest point (hand (B, 2, P, 3) camera frame) to the
+    nearest object sample P (N, 3), object frame, with poses R (B, 3, 3), tr (B, 3)."""
+    import torch
+
+    x = torch.einsum("bji,bhpj->bhpi", R, hand - tr[:, None, None])
+    d = torch.cdist(x.reshape(len(x), -1, 3), P[None].expand(len(x), -1, -1)).amin(-1)
+    return d.reshape(hand.shape[:3]).amin(-1)
+
+
 def _as_mask_list(masks, T):
     if masks is None:
         return None
@@ -606,6 +689,12 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     hand_idx = [list(body_model.hand_point_indices(s)) for s in ("left", "right")]
     n_h = min(len(h) for h in hand_idx)
     hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)
+    P_contact = P[: cfg.n_contact_points]
+    if cfg.contact_gate is not None and bool(active.any()):
+        with torch.no_grad():
+            d0 = torch.cat([_hand_object_distance(joints_fn(bp.frames(slice(a, min(a + 64, T))))[:, hand_idx],
+                                                  R0[a : a + 64], t0[a : a + 64], P_contact) for a in range(0, T, 64)])
+        active = active * (d0 < cfg.contact_gate).to(dt)
     kp = None
     if obs2d is not None and cfg.w_j2d > 0:
         k = keypoints_from_observations(obs2d, body_model)
@@ -630,8 +719,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     # Object samples: the terms use nested prefixes of one sample set; the dense ones only
     # need the largest of the mask / acceleration / contact prefixes in each step.
     n_dense = max(cfg.n_mask_points if mt is not None else 0, cfg.n_acc_points)
-    P_contact = P[: cfg.n_contact_points]
     P_pen = P[: cfg.n_pen_points]
+    nn = _NearestState(cfg, T, P_contact, P[: cfg.n_mask_points], mt) if cfg.nn_refresh_steps > 0 else None
     timings["setup"] = time.perf_counter() - t_setup
 
     opt = torch.optim.Adam(variables, lr=cfg.lr)
@@ -670,6 +759,12 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             timed("pen_refresh", refresh)
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(cfg, step)
+        nn_exact = nn is not None and steps_run % cfg.nn_refresh_steps == 0
+        if nn_exact:
+            def nn_refresh():
+                with torch.no_grad():
+                    nn.refresh(*object_pose(0, T), camera)
+            timed("nn_refresh", nn_refresh)
 
         J, attached = timed("body_joints", lambda: window_state(s, e))  # (B, J, 3)
         R, tr = timed("object_pose", lambda: object_pose(s, e))
@@ -677,10 +772,14 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         zero = Q.sum() * 0.0
         terms = {}
         def contact_term():
+            pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
+            if nn is not None:
+                near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
+                return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
+                                      nearest=near)
             with torch.no_grad():  # the search points; the chosen ones are posed with gradients
                 Qc = torch.einsum("bij,nj->bni", R, P_contact) + tr[:, None]
-            return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce,
-                                  object_fn=lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t])
+            return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce, object_fn=pose_fn)
         terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
         if kp is not None:
             uv, valid, jidx = kp
@@ -691,9 +790,14 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         if mt is not None:
             def mask_term():
                 uvp = camera.project(Q[:, : cfg.n_mask_points])
+                near = None
+                if nn is not None:
+                    if not nn_exact:
+                        nn.track_mask(uvp, s, e)
+                    near = nn.mask[s:e]
                 return L.mask_chamfer_loss(uvp, mt.dt[s:e], mt.roi[s:e], mt.pixels[s:e], mt.pix_valid[s:e],
                                            mt.has_mask[s:e], mt.scale[s:e], mt.area[s:e],
-                                           mask_tol[s:e])
+                                           mask_tol[s:e], nearest=near)
             terms["mask"] = timed("mask", mask_term)
         else:
             terms["mask"] = zero
@@ -762,4 +866,5 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                        None if detected is None else np.asarray(detected, bool))
     obj_out = replace(obj, pose=pose)
     timings["outputs"] = time.perf_counter() - t_out
-    return JointOptResult(final, human, obj_out, loss_log, timings, steps_run, stopped_early, proxy, pairs)
+    return JointOptResult(final, human, obj_out, loss_log, timings, steps_run, stopped_early, proxy, pairs,
+                          active.bool().cpu().numpy())

@@ -22,8 +22,8 @@ import torch
 # Contact, 2D joints, acceleration, translation prior
 
 
-def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor, active: torch.Tensor,
-                 reduce: str = "min", object_fn=None) -> torch.Tensor:
+def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, active: torch.Tensor,
+                 reduce: str = "min", object_fn=None, nearest: torch.Tensor | None = None) -> torch.Tensor:
     """Squared distance (m^2) from each hand to the nearest posed object surface sample.
 
     hand_points (B, H, P, 3) camera frame (H hands, P contact points per hand); object_points
@@ -32,6 +32,8 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor, active:
     closest; pulling all of them onto the surface would crush the hand) or the ``mean``.
     ``object_fn`` (frame (M,), sample (M,)) -> (M, 3), if given, poses the chosen samples with
     gradients, so ``object_points`` may be a detached tensor (only the search uses it).
+    ``nearest`` (B, H, P) long, if given, is each hand point's nearest sample, found by the
+    caller (`track_nearest`); the search is skipped and ``object_points`` may be None.
     Returns sum over hands of active * d^2, averaged over the B frames.
     """
     B = hand_points.shape[0]
@@ -39,6 +41,14 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor, active:
     if len(t) == 0:
         return hand_points.sum() * 0.0
     x = hand_points[t, h]  # (n, P, 3)
+    if nearest is not None:
+        q = nearest[t, h]  # (n, P)
+        tq = t[:, None].expand_as(q)
+        ys = object_fn(tq.reshape(-1), q.reshape(-1)).reshape(*q.shape, 3) if object_fn is not None \
+            else object_points[tq, q]
+        d = (x - ys).pow(2).sum(-1)
+        per_hand = d.amin(-1) if reduce == "min" else d.mean(-1)
+        return (active[t, h] * per_hand).sum() / B
     # Only the nearest sample of each hand point gets a gradient (as through cdist + amin): the
     # search runs without autograd and only the chosen pairs are differentiated.
     with torch.no_grad():
@@ -77,6 +87,47 @@ def nearest_sq_dist(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         idx = sq_dist_rows(x, y).min(-1).indices  # (n, P); faster than argmin on CPU
     near = torch.gather(y, 1, idx[..., None].expand(*idx.shape, y.shape[-1]))
     return (x - near).pow(2).sum(-1)
+
+
+def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
+    """(N, k) indices of each point's k nearest points (itself first) among points (N, D)."""
+    k = min(k, points.shape[0])
+    return torch.cdist(points, points).topk(k, -1, largest=False).indices
+
+
+def nearest_index(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Index (n, P) of the nearest y (n, N, D) of each x (n, P, D), no autograd."""
+    with torch.no_grad():
+        return sq_dist_rows(x, y).min(-1).indices
+
+
+def track_nearest(x: torch.Tensor, y: torch.Tensor, current: torch.Tensor, graph: torch.Tensor,
+                  hops: int = 1) -> torch.Tensor:
+    """Up to ``hops`` hops of a greedy nearest-neighbour search on a k-NN graph of the y samples,
+    no autograd.
+
+    x (n, P, D) query points; y (n, N, D) or (N, D) (shared by all rows) the samples now;
+    current (n, P) each query's nearest sample from an earlier step; graph (N, k) sample
+    neighbours (`knn_graph`, itself first). Returns (n, P): per hop, the nearest of the current
+    sample's neighbours (stops early when no query moves).
+    The samples move by a fraction of their spacing per step, so the true nearest neighbour is
+    almost always among the old one's neighbours; the caller runs an exact search
+    (`nearest_index`) every few steps to bound what a miss can cost.
+    """
+    with torch.no_grad():
+        n = current.shape[0]
+        for _ in range(hops):
+            cand = graph[current]  # (n, P, k)
+            if y.dim() == 2:
+                yc = y[cand]
+            else:
+                yc = torch.gather(y, 1, cand.reshape(n, -1, 1).expand(-1, -1, y.shape[-1])).reshape(*cand.shape, -1)
+            best = (x[:, :, None] - yc).pow(2).sum(-1).argmin(-1, keepdim=True)
+            nxt = cand.gather(-1, best)[..., 0]
+            if torch.equal(nxt, current):
+                break
+            current = nxt
+        return current
 
 
 def joints2d_loss(joints: torch.Tensor, fx: float, fy: float, cx: float, cy: float,
@@ -225,7 +276,7 @@ def sample_roi_map(maps: torch.Tensor, roi: torch.Tensor, uv: torch.Tensor) -> t
 def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: torch.Tensor,
                       pixels: torch.Tensor, pix_valid: torch.Tensor, has_mask: torch.Tensor,
                       scale: torch.Tensor | None = None, area: torch.Tensor | None = None,
-                      tolerance: torch.Tensor | float = 0.0) -> torch.Tensor:
+                      tolerance: torch.Tensor | float = 0.0, nearest: torch.Tensor | None = None) -> torch.Tensor:
     """Occlusion-aware 2D chamfer (px^2) between projected object surface points and the mask.
 
     uv (B, N, 2) projected object surface samples. Two directions, each a mean of squared pixel
@@ -237,12 +288,18 @@ def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: t
     pixels (px^4), on the scale of the reference's summed silhouette error (M - I S)^2.
     ``tolerance`` (B,) or float, image pixels: a mask pixel this close to a projected point counts
     as covered; it removes the floor (and its bias) that the finite point spacing leaves.
+    ``nearest`` (B, M) long, if given, is each mask pixel's nearest projected point, found by the
+    caller (`track_nearest`); the search is skipped.
     """
     w = has_mask.to(uv.dtype)
     # A mask pixel is inside when its centre is: the silhouette edge lies half a pixel further out.
     a = torch.relu(sample_roi_map(targets_dt, targets_roi, uv) - 0.5).pow(2).mean(-1)
     tol = torch.as_tensor(tolerance, dtype=uv.dtype, device=uv.device).reshape(-1, 1)
-    d2 = torch.relu(nearest_sq_dist(pixels, uv).clamp(min=1e-12).sqrt() - tol).pow(2)  # (B, M)
+    if nearest is None:
+        sq = nearest_sq_dist(pixels, uv)
+    else:
+        sq = (pixels - torch.gather(uv, 1, nearest[..., None].expand(-1, -1, uv.shape[-1]))).pow(2).sum(-1)
+    d2 = torch.relu(sq.clamp(min=1e-12).sqrt() - tol).pow(2)  # (B, M)
     b = (pix_valid * d2).sum(-1) / pix_valid.sum(-1).clamp(min=1.0)
     per_frame = a + b if scale is None else (a + b) * scale.pow(2)
     if area is not None:
