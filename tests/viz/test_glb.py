@@ -33,6 +33,9 @@ def test_glb_round_trip(tmp_path):
     track = make_track(T=5)
     cam = make_reader().camera
     path = write_animated_glb(track, tmp_path / "scene.glb", fps=10.0, stride=1, camera=cam)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # as a normal file (mkstemp alone gives 0600)
     gltf, binary = read_glb(path)
     names = [n["name"] for n in gltf["nodes"]]
     assert names == ["cari4d", "object"] + [f"body_{t:06d}" for t in range(5)] + ["camera"]

@@ -74,6 +74,17 @@ def test_report_marks_missing_sections(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["report.html"]
 
 
+def test_report_is_readable_like_a_normal_file(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        path = write_report(tmp_path, make_track(T=2), {}, None, {})
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600: the page is shared and served
+
+
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium not installed (apt-get install chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     track, extra = _full_inputs(tmp_path)

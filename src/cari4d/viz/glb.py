@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from cari4d.pipeline.cache import atomic_write_bytes
 from cari4d.types import HOITrack
 from cari4d.viz._common import HUMAN_COLOR, frame_times, object_colors
 
@@ -213,12 +212,5 @@ def write_animated_glb(track: HOITrack, path: str | Path, fps: float = 30.0, str
     gltf, binary = build_gltf(track, fps, stride, yfov, aspect)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(glb_bytes(gltf, binary))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write_bytes(path, glb_bytes(gltf, binary))
     return path

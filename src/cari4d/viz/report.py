@@ -12,11 +12,11 @@ import html
 import io
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from cari4d.pipeline.cache import atomic_write_bytes
 from cari4d.types import HOITrack
 
 SECTIONS = ("Run", "Overlay", "Per-stage timings", "Scale search", "Hypothesis selection",
@@ -327,12 +327,5 @@ def write_report(out_dir: str | Path, track: HOITrack, run_info: dict | None = N
     out_dir.mkdir(parents=True, exist_ok=True)
     page = render_report(out_dir, track, run_info, metrics, extra_plots)
     path = out_dir / "report.html"
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix="report.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(page)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write_bytes(path, page.encode("utf-8"))
     return path
