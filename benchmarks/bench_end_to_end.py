@@ -1,5 +1,5 @@
-"""End-to-end benchmark: one synthetic sequence through `cari4d run`, per-stage wall time and peak
-memory, plus the metrics against its ground truth.
+"""End-to-end benchmark: one synthetic sequence through `cari4d run`, per-stage wall and CPU time and
+peak memory, plus the metrics against its ground truth.
 
     python benchmarks/bench_end_to_end.py --frames 300 --out benchmarks/results/end_to_end.json
 
@@ -38,12 +38,15 @@ def main() -> None:
     run_sequence(seq, out, load_config(None, fast=args.fast), from_stage="human_observe")
     total = time.perf_counter() - t0
     info = json.loads((out / "run.json").read_text())
-    stages = {k: {"seconds": v.get("seconds"), "peak_rss_mb": v.get("peak_rss_mb")} for k, v in info["stages"].items()}
+    stages = {k: {"seconds": v.get("seconds"), "cpu_seconds": v.get("cpu_seconds"), "peak_rss_mb": v.get("peak_rss_mb")}
+              for k, v in info["stages"].items()}
     result = {
         "machine": f"{platform.node()} {platform.machine()}, {__import__('os').cpu_count()} cores",
         "frames": args.frames, "width": 640, "height": 480, "fast": args.fast,
         "generation_seconds": round(gen_s, 1), "run_seconds": round(total, 1),
         "seconds_per_frame": round(total / args.frames, 2),
+        "cpu_seconds": round(sum(s["cpu_seconds"] or 0 for s in stages.values()), 1),
+        "load_average_1_5_15min_at_end": [round(x, 2) for x in __import__("os").getloadavg()],
         "peak_rss_mb": max((s["peak_rss_mb"] or 0) for s in stages.values()),
         "stages": stages, "metrics": (info.get("metrics") or {}).get("summary"),
     }

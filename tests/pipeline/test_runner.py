@@ -46,7 +46,11 @@ def test_run_writes_a_valid_result_and_run_json(first_run, seq):
     info = json.loads((first_run / "run.json").read_text())
     assert set(STAGES) <= set(info["stages"])
     assert all(info["stages"][s]["seconds"] >= 0 and not info["stages"][s]["cached"] for s in STAGES)
+    assert all(info["stages"][s]["cpu_seconds"] >= 0 for s in STAGES)
+    assert sum(info["stages"][s]["cpu_seconds"] for s in STAGES) > 0
     assert info["metrics"]["summary"]["cd_c"] > 0  # ground truth exists, so metrics are computed
+    camera = info["metrics"]["camera_frame"]  # the same metrics without the first-frame alignment
+    assert camera["cd_c"] > 0 and camera["cd_h"] != info["metrics"]["summary"]["cd_h"]
     assert info["config"]["joint_opt"]["n_steps"] == 10
     # the object is where the ground truth is, to within the tiny run's accuracy
     gt = load_result(seq / "gt" / "gt.npz")

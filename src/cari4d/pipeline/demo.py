@@ -36,14 +36,17 @@ def run_demo(out: Path, frames: int = 60, seed: int = 0, fast: bool = True) -> d
 def _print_summary(console, result_dir: Path, metrics: dict, info: dict) -> None:
     from rich.table import Table
 
-    table = Table(title="demo: result vs ground truth (first-frame alignment)")
+    table = Table(title="demo: result vs ground truth")
     table.add_column("metric")
-    table.add_column("value", justify="right")
+    table.add_column("first-frame alignment (paper)", justify="right")
+    table.add_column("camera frame (no alignment)", justify="right")
     table.add_column("unit")
     units = metrics.get("units") or {}
+    camera = metrics.get("camera_frame") or {}
     for key, value in (metrics.get("summary") or {}).items():
         if isinstance(value, (int, float)):
-            table.add_row(key, f"{value:.3f}", str(units.get(key, "")))
+            raw = camera.get(key)
+            table.add_row(key, f"{value:.3f}", "" if raw is None else f"{raw:.3f}", str(units.get(key, "")))
     console.print(table)
     console.print(f"total time {info['total_seconds']:.1f} s; outputs in {result_dir}:")
     for name in ("result.npz", "object.obj", "scene.glb", "overlay.mp4", "recording.rrd", "report.html", "run.json"):

@@ -31,11 +31,14 @@ def reset_peak() -> None:
 
 @contextmanager
 def measure(record: dict):
-    """Fill record['seconds'] and record['peak_rss_mb'] for the enclosed block."""
+    """Fill record['seconds'] (wall), record['cpu_seconds'] (this process, all threads) and
+    record['peak_rss_mb'] for the enclosed block. CPU time is what a busy shared machine does not
+    inflate: compare it with the wall time to see how much of a run was waiting for a core."""
     reset_peak()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         yield record
     finally:
         record["seconds"] = round(time.perf_counter() - t0, 3)
+        record["cpu_seconds"] = round(time.process_time() - c0, 3)
         record["peak_rss_mb"] = peak_rss_mb()

@@ -3,7 +3,7 @@ the pure stage function. Outputs must be picklable (they are cached)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -95,8 +95,6 @@ def template_path(ctx) -> Path | None:
 
 
 def object_shape(ctx):
-    from dataclasses import replace
-
     from cari4d.perception.object_shape import build_object_mesh
 
     template = template_path(ctx)
@@ -211,8 +209,6 @@ def _human_track(ctx, params_np: dict):
 
 
 def contacts(ctx) -> np.ndarray:
-    from dataclasses import replace
-
     from cari4d.pipeline.contacts import estimate_contacts
 
     ref = ctx.outputs["refine"]
@@ -269,9 +265,14 @@ def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
     from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
 
-    res = evaluate(track, load_result(gt_path), ctx.cfg.eval)
-    d = res.to_dict(per_frame=False)
-    return {"summary": d.get("means", d), **{k: v for k, v in d.items() if k != "means"}}
+    gt = load_result(gt_path)
+    d = evaluate(track, gt, ctx.cfg.eval).to_dict(per_frame=False)
+    out = {"summary": d.get("means", d), **{k: v for k, v in d.items() if k != "means"}}
+    if ctx.cfg.eval.alignment != "none":
+        # The paper's first-frame alignment moves the whole scene by the frame-0 human's error, so an
+        # object placed well in the camera can score badly; the unaligned figures show where it is.
+        out["camera_frame"] = evaluate(track, gt, replace(ctx.cfg.eval, alignment="none")).means
+    return out
 
 
 def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
