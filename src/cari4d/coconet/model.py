@@ -44,6 +44,10 @@ class CoCoNetConfig:
     blocks: int = 2
     encoder: str = "cnn"  # "cnn" | "dinov2"
     fusion: str = "early"  # "early" (branches + difference, one encoder; cnn only) | "late"
+    # LayerNorm on the pooled tokens: with it the pose heads did not learn even a per-frame
+    # translation probe (held-out correlation -0.4 / 0.2 vs 0.6 / 0.7 without, docs/coconet.md);
+    # kept only so that the first (late-fusion) checkpoints load.
+    pool_norm: bool = False
     num_body_joints: int = 24  # P bones of the body model's body_pose
     num_shape: int = 10
     dropout: float = 0.0
@@ -176,7 +180,7 @@ class CoCoNet(nn.Module):
         merge_in = cfg.dim if cfg.fusion == "early" else 2 * cfg.dim
         self.merge = nn.Sequential(nn.Conv2d(merge_in, cfg.dim, 1), nn.GELU(), nn.Conv2d(cfg.dim, cfg.dim, 3, padding=1))
         self.blocks = nn.ModuleList(SpatioTemporalBlock(cfg.dim, cfg.heads, cfg.ffn, cfg.dropout) for _ in range(cfg.blocks))
-        self.norm = nn.LayerNorm(cfg.dim)
+        self.norm = nn.LayerNorm(cfg.dim) if cfg.pool_norm else nn.Identity()
         self.heads = nn.ModuleDict({
             "obj_rot6d": _head(cfg.dim, 6),
             "obj_transl": _head(cfg.dim, 3),

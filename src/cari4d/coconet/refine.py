@@ -63,8 +63,8 @@ def load_coconet(path: Path, device: str = "cpu"):
     from cari4d.coconet.model import CoCoNet, CoCoNetConfig
 
     ckpt = torch.load(path, map_location=device, weights_only=False)
-    # checkpoints written before the early-fusion encoder have no "fusion" entry and are late-fusion
-    model = CoCoNet(CoCoNetConfig(**{"fusion": "late", **ckpt["config"]}))
+    # checkpoints written before the early-fusion encoder lack these entries: late fusion, pooled LayerNorm
+    model = CoCoNet(CoCoNetConfig(**{"fusion": "late", "pool_norm": True, **ckpt["config"]}))
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval(), ckpt
 

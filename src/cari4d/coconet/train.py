@@ -25,15 +25,16 @@ from cari4d.pipeline.cache import atomic_write_bytes
 class LossWeights:
     """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1.
 
-    Contact is 1.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
-    (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md)."""
+    Contact is 2.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
+    (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md), and since the pose terms are normalised
+    (`target_scales`, each ~its weight at the start) they outweigh a BCE of ~0.7 several times over."""
 
     obj_rot6d: float = 0.8
     obj_transl: float = 1.0
     body_rot6d: float = 2.0
     body_transl: float = 1.0
     shape: float = 0.1
-    contacts: float = 1.0
+    contacts: float = 2.0
 
 
 @dataclass
@@ -216,7 +217,8 @@ def default_training_sequences(root: Path, count: int = 8, frames: int = 64, fir
     return seqs
 
 
-def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True) -> None:
+def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True,
+              align_depth: bool = True) -> None:
     from rich.console import Console
 
     from cari4d.body import load_body_model
@@ -224,7 +226,7 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bo
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = TrainConfig(steps=steps, data=DataConfig(window=16, stride=8, draws=3))
+    cfg = TrainConfig(steps=steps, data=DataConfig(window=16, stride=8, draws=3, align_depth=align_depth))
     if data is None:
         seqs = default_training_sequences(out / "sequences", console=console)
     else:
