@@ -171,3 +171,8 @@ def test_fixed_shape_joints_match_the_forward(body):
     assert fn is not None
     with torch.no_grad():
         np.testing.assert_allclose(fn(p).numpy(), joints, atol=1e-5)
+        # Curled fingers and another body shape.
+        p.hand_pose = 0.3 * torch.randn(3, 2, len(body.hand_joint_names), 3, generator=torch.Generator().manual_seed(0))
+        p.shape = torch.tensor([[0.3, 0.7, 0.4, 0.6, 0.2, 0.55]])
+        fn = fixed_shape_joints(body, p)
+        np.testing.assert_allclose(fn(p).numpy(), body.forward(p, vertices=False).joints.numpy(), atol=1e-5)
