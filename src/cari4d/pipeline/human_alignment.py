@@ -256,7 +256,8 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
         if len(pts) < cfg.min_points:
             continue
         clouds[t] = (_icp_subset(_voxel_down(obs, cfg.voxel), cfg.icp_points, cfg.seed), pts)
-        scales[t], offsets[t] = align_frame(pts, obs, cfg)
+        # Voxel centroids voxelise to themselves: align_frame gets the same ICP points.
+        scales[t], offsets[t] = align_frame(pts, clouds[t][0], cfg)
     timings = {"align": time.perf_counter() - t0}
     ok = np.isfinite(scales)
 
@@ -269,8 +270,7 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     s = float(np.median(scales[ok]))
     if not cfg.scale_range[0] <= s <= cfg.scale_range[1]:
         return fallback(f"scale {s:.3f} outside {cfg.scale_range}")
-    # Residual translations for the global scale: re-run the second ICP only where the frame's own
-    # scale differs (cheap enough to redo for all aligned frames).
+    # Residual translations for the sequence scale (one body size), from each frame's own result.
     d = _offsets_for_scale(clouds, T, cfg, s, scales, offsets)
     d = _interp_offsets(d, np.isfinite(d[:, 0]))
     new_joints = s * track.joints + d[:, None]
