@@ -300,6 +300,8 @@ def test_depth_gate_rejects_candidates_at_the_wrong_depth(sequence):
         sel = _Selector([frame], cam, mesh, SyntheticGenerator(gt, frame_of), cfg, None, None)
         return sel.evaluate(0, hyps)[0][0]
 
-    assert iou_with(1.1, SelectionConfig()) > 0.9  # within the depth estimate's ~10 % error: kept
+    assert iou_with(1.03, SelectionConfig()) > 0.9  # within the estimate's local warp (3 %): kept
+    assert iou_with(1.07, SelectionConfig()) == 0.0  # an RGB-only candidate 7 % off the depth: rejected
     assert iou_with(2.4, SelectionConfig()) == 0.0  # same silhouette, 2.4x the observed depth: rejected
+    assert iou_with(1.07, SelectionConfig(depth_gate_rel=0.1)) > 0.9
     assert iou_with(2.4, SelectionConfig(depth_gate_rel=0.0)) > 0.9  # gate off: mask IoU only

@@ -65,11 +65,14 @@ class SelectionConfig:
     # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
     register_every_frame: bool = False
     track_iou_threshold: float = 0.6
-    # Depth gate (ours): with depth, a candidate whose median rendered depth differs from the
-    # observed object depth by more than this fraction gets IoU 0. Mask IoU alone accepted a box
-    # 2.4x too far away (same silhouette at the 160 px comparison scale) on a 300-frame sequence;
-    # the depth estimate's own global error is ~10 %. 0 disables.
-    depth_gate_rel: float = 0.25
+    # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
+    # by more than this fraction (median over the pixels where both see the object, the human's
+    # excluded) gets IoU 0. Mask IoU alone accepted a box 2.4x too far away on a 300-frame sequence,
+    # and RGB-only candidates, placed by their silhouette, sit off the depth by the scale search's
+    # error (-7 % on the demo: 21 cm at 2.8 m). The mesh scale and the RGB-D candidates are fitted to
+    # this same depth map, so its global error cancels; what is left is its local warp (<= 3 % in
+    # the synthetic estimate) and edge blur, which the median ignores. 0 disables.
+    depth_gate_rel: float = 0.05
     register_interval: int = 30
 
 
@@ -179,18 +182,18 @@ class _Selector:
         return iou, visibility_of(rend, hs)
 
     def _depth_consistent(self, obs, om, hs, depth, rend) -> np.ndarray:
-        """(K,) bool: the candidate's median rendered depth is near the observed object depth."""
+        """(K,) bool: the candidate's rendered depth matches the observed depth where both see the object."""
         f = self.f
         d_obs = obs.depth[: self.h * f : f, : self.w * f : f][: self.h, : self.w]
         visible = om & (d_obs > 0) if hs is None else om & ~hs & (d_obs > 0)
         if visible.sum() < 5:
             return np.ones(len(depth), bool)
-        ref = float(np.median(d_obs[visible]))
-        d = np.where(rend, depth, np.nan).reshape(len(depth), -1)
-        with warnings.catch_warnings():  # a hypothesis that renders nothing is an all-NaN row
+        both = rend & visible[None] & (depth > 0)
+        rel = np.where(both, np.abs(depth - d_obs[None]) / np.where(d_obs > 0, d_obs, 1.0)[None], np.nan)
+        with warnings.catch_warnings():  # a candidate that overlaps nothing is an all-NaN row
             warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(d, axis=1)
-        return ~(np.abs(med - ref) > self.cfg.depth_gate_rel * ref)  # NaN (nothing rendered) passes; IoU is 0 then
+            med = np.nanmedian(rel.reshape(len(depth), -1), axis=1)
+        return ~(med > self.cfg.depth_gate_rel)  # NaN (no overlap) passes; its IoU is 0 then
 
     def candidates(self, t: int) -> PoseHypotheses:
         obs, _, _ = self._frame(t)
