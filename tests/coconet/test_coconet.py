@@ -193,7 +193,14 @@ def test_target_scales_make_every_pose_term_one_at_no_correction():
     zero = {"obj_rot6d": eye6.expand(3, 4, 6), "obj_transl": torch.zeros(3, 4, 3),
             "body_rot6d": eye6.expand(3, 4, 2, 6), "body_transl": torch.zeros(3, 4, 3),
             "contact_logits": torch.zeros(3, 4, 2)}
-    w = LossWeights(obj_rot6d=1, obj_transl=1, body_rot6d=1, body_transl=1, contacts=1)
-    terms = losses(zero, {**data, "contacts": torch.zeros(3, 4, 2)}, w, scales)
+    w = LossWeights(obj_rot6d=1, obj_transl=1, body_rot6d=1, body_transl=1, contacts=1, huber=0.0)
+    batch = {**data, "contacts": torch.zeros(3, 4, 2)}
+    terms = losses(zero, batch, w, scales)
     for k in ("obj_rot6d", "obj_transl", "body_rot6d", "body_transl"):
         assert float(terms[k]) == pytest.approx(1.0, rel=1e-5)
+    # smooth L1: quadratic below one target scale, L1 - 0.5 above
+    big = {**zero, "obj_transl": -data["obj_transl"] * 100}
+    near = {**zero, "obj_transl": data["obj_transl"] - 0.1 * scales["obj_transl"]}
+    w.huber = 1.0
+    assert float(losses(near, batch, w, scales)["obj_transl"]) == pytest.approx(0.5 * 0.01, rel=1e-4)
+    assert float(losses(big, batch, w, scales)["obj_transl"]) == pytest.approx(101 - 0.5, rel=1e-3)  # a few tiny targets stay quadratic

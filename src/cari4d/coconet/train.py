@@ -35,12 +35,21 @@ class LossWeights:
     body_transl: float = 1.0
     shape: float = 0.1
     contacts: float = 2.0
+    # Smooth-L1 transition, in units of each target's scale (`target_scales`); 0 = plain L1.
+    # Plain L1 learnt a per-frame translation probe far slower than a quadratic loss at equal
+    # steps (held-out correlation 0.49 / 0.29 vs 0.61 / 0.71, docs/coconet.md); beyond one target
+    # scale the loss is still L1, i.e. as robust to outliers as the reference's.
+    huber: float = 1.0
 
 
 @dataclass
 class TrainConfig:
     steps: int = 600
-    batch: int = 4  # windows per step
+    batch: int = 16  # windows (clips) per step
+    # Frames per training clip (None: whole windows). The pose error is mostly one offset per
+    # window, so a batch of 4 whole windows holds 4 independent errors; 16 clips of 4 frames cost
+    # the same and hold 16 (docs/coconet.md).
+    clip: int | None = 4
     lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
@@ -77,7 +86,11 @@ def losses(pred: dict, batch: dict, w: LossWeights, scales: dict[str, float] | N
     import torch.nn.functional as F
 
     scales = scales or {}
-    terms = {k: getattr(w, k) * (pred[k] - batch[k]).abs().mean() / scales.get(k, 1.0) for k in POSE_TARGETS}
+    terms = {}
+    for k in POSE_TARGETS:
+        r = (pred[k] - batch[k]) / scales.get(k, 1.0)
+        terms[k] = getattr(w, k) * (F.smooth_l1_loss(r, r.new_zeros(()).expand_as(r), beta=w.huber) if w.huber > 0
+                                    else r.abs().mean())
     terms["contacts"] = w.contacts * F.binary_cross_entropy_with_logits(pred["contact_logits"], batch["contacts"])
     return terms
 
@@ -105,8 +118,14 @@ def build_dataset(seq_dirs: list[Path], out: Path, cfg: DataConfig, body_model, 
     return load_samples(files)
 
 
-def _batch(data, idx, torch):
-    return {k: torch.from_numpy(data[k][idx].astype(np.float32)) for k in ("observed", "rendered", *TARGETS)}
+def _batch(data, idx, torch, clip: int | None = None, rng=None):
+    """Windows ``idx``; with ``clip``, a random run of ``clip`` frames from each."""
+    keys = ("observed", "rendered", *TARGETS)
+    if not clip or clip >= data["observed"].shape[1]:
+        return {k: torch.from_numpy(data[k][idx].astype(np.float32)) for k in keys}
+    starts = rng.integers(0, data["observed"].shape[1] - clip + 1, len(idx))
+    return {k: torch.from_numpy(np.stack([data[k][i, s:s + clip] for i, s in zip(idx, starts)]).astype(np.float32))
+            for k in keys}
 
 
 def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None, resume: bool = True) -> dict:
@@ -164,7 +183,8 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
     with Progress(transient=True) as prog:
         task = prog.add_task("training", total=cfg.steps, completed=step)
         while step < cfg.steps:
-            b = _batch(data, rng.choice(train_idx, size=min(cfg.batch, len(train_idx)), replace=False), torch)
+            b = _batch(data, rng.choice(train_idx, size=min(cfg.batch, len(train_idx)), replace=False), torch,
+                       cfg.clip, rng)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
             terms = losses(model(b["observed"], b["rendered"]), b, cfg.weights, scales)
