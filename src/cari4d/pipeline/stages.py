@@ -271,7 +271,8 @@ def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
     if ctx.cfg.eval.alignment != "none":
         # The paper's first-frame alignment moves the whole scene by the frame-0 human's error, so an
         # object placed well in the camera can score badly; the unaligned figures show where it is.
-        out["camera_frame"] = evaluate(track, gt, replace(ctx.cfg.eval, alignment="none")).means
+        # (Penetration does not depend on the alignment: skipping it halves this second pass.)
+        out["camera_frame"] = evaluate(track, gt, replace(ctx.cfg.eval, alignment="none", penetration=False)).means
     return out
 
 
