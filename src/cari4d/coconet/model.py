@@ -43,11 +43,11 @@ class CoCoNetConfig:
     ffn: int = 256  # reference: 512
     blocks: int = 2
     encoder: str = "cnn"  # "cnn" | "dinov2"
-    fusion: str = "early"  # "early" (branches + difference, one encoder; cnn only) | "late"
-    # LayerNorm on the pooled tokens: with it the pose heads did not learn even a per-frame
-    # translation probe (held-out correlation -0.4 / 0.2 vs 0.6 / 0.7 without, docs/coconet.md);
-    # kept only so that the first (late-fusion) checkpoints load.
-    pool_norm: bool = False
+    # Defaults = the shipped model's recipe. "early" (branches + difference, one encoder; cnn only)
+    # and pool_norm=False made a per-frame translation probe learn, but the full multi-task
+    # training with them did not beat this recipe on held-out data in our budget (docs/coconet.md).
+    fusion: str = "late"  # "late" | "early"
+    pool_norm: bool = True  # LayerNorm on the pooled tokens
     num_body_joints: int = 24  # P bones of the body model's body_pose
     num_shape: int = 10
     dropout: float = 0.0

@@ -25,35 +25,35 @@ from cari4d.pipeline.cache import atomic_write_bytes
 class LossWeights:
     """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1.
 
-    Contact is 2.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
-    (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md), and since the pose terms are normalised
-    (`target_scales`, each ~its weight at the start) they outweigh a BCE of ~0.7 several times over."""
+    Contact is 1.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
+    (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md). With normalised pose terms
+    (`target_scales`) 2.0 was tried (held-out contact F1 0.74, docs/coconet.md)."""
 
     obj_rot6d: float = 0.8
     obj_transl: float = 1.0
     body_rot6d: float = 2.0
     body_transl: float = 1.0
     shape: float = 0.1
-    contacts: float = 2.0
-    # Smooth-L1 transition, in units of each target's scale (`target_scales`); 0 = plain L1.
-    # Plain L1 learnt a per-frame translation probe far slower than a quadratic loss at equal
-    # steps (held-out correlation 0.49 / 0.29 vs 0.61 / 0.71, docs/coconet.md); beyond one target
-    # scale the loss is still L1, i.e. as robust to outliers as the reference's.
-    huber: float = 1.0
+    contacts: float = 1.0
+    # Smooth-L1 transition, in units of each target's scale (`target_scales`); 0 = plain L1 (the
+    # reference's and the shipped model's). Plain L1 learnt a per-frame translation probe slower
+    # than a quadratic loss at equal steps (held-out correlation 0.49 / 0.29 vs 0.61 / 0.71,
+    # docs/coconet.md); beyond one target scale smooth L1 is L1 again.
+    huber: float = 0.0
 
 
 @dataclass
 class TrainConfig:
     steps: int = 600
-    batch: int = 16  # windows (clips) per step
+    batch: int = 4  # windows (clips) per step
     # Frames per training clip (None: whole windows). The pose error is mostly one offset per
-    # window, so a batch of 4 whole windows holds 4 independent errors; 16 clips of 4 frames cost
-    # the same and hold 16 (docs/coconet.md).
-    clip: int | None = 4
+    # window, so a batch of 4 whole windows holds only 4 independent errors; 16 clips of 4 frames
+    # cost the same and hold 16 (tried, docs/coconet.md; the shipped model uses whole windows).
+    clip: int | None = None
     lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
-    normalise_targets: bool = True  # divide each L1 term by the target's mean size (`target_scales`)
+    normalise_targets: bool = False  # divide each L1 term by the target's mean size (`target_scales`)
     save_every: int = 100
     seed: int = 0
     val_fraction: float = 0.1
