@@ -9,7 +9,7 @@ run, the extrapolation to 3 000 steps per phase (steps before / in the penetrati
 extra cost of the pair refreshes, so a short run extrapolates with the full run's phase mix).
 `run` takes the optimiser as arguments, so two implementations can be timed in one process.
 
-    PYTHONPATH=src python benchmarks/bench_joint_opt.py --steps 3000 --device cpu --out bench.json
+    PYTHONPATH=src python benchmarks/bench_joint_opt.py --steps 3000 --device cpu   # -> benchmarks/results/joint_opt.json
     PYTHONPATH=src python benchmarks/bench_joint_opt.py --device cuda   # no code change needed
 """
 
@@ -135,7 +135,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads during the loop (0 = torch's)")
-    ap.add_argument("--out", default="benchmarks/bench_joint_opt.json")
+    ap.add_argument("--out", default="benchmarks/results/joint_opt.json")
     args = ap.parse_args()
 
     import torch

@@ -42,6 +42,12 @@ VARIANTS: dict[str, dict] = {
     "no_pen": {"n_steps": 300, "w_pen": 0.0},
     "no_acc": {"n_steps": 300, "w_acc_body": 0.0, "w_acc_object": 0.0},
     "no_prior": {"n_steps": 300, "w_transl_prior": 0.0},
+    # the paper's mask weight in our chamfer units (the default converts it, see JointOptConfig)
+    "paper_mask": {"n_steps": 300, "w_mask": 0.002},
+    "paper_mask3000": {"n_steps": 3000, "w_mask": 0.002},
+    "no_gate": {"n_steps": 300, "contact_gate": None},
+    "paper_j2d3000": {"n_steps": 3000, "w_j2d": 0.03},
+    "paper_weights3000": {"n_steps": 3000, "w_j2d": 0.03, "w_mask": 0.002},
 }
 METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "mpjpe",
            "trans_err", "rot_err")
@@ -87,7 +93,8 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     torch.set_num_threads(threads)
     track = stages.assemble_result(ctx)
-    metrics = stages.evaluate_if_gt(ctx, track)["summary"]
+    ev = stages.evaluate_if_gt(ctx, track)
+    metrics, cam = ev["summary"], ev.get("camera_frame") or {}
     gt = load_result(ctx.reader.ground_truth_path())
     gt_c = np.asarray(gt.contacts) > 0.5
     made = hand_object_distance(track.human, track.object, ctx.body) < GT_CONTACT_DISTANCE
@@ -96,6 +103,7 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     log = jo.loss_log or {}
     return {
         "metrics": {k: float(metrics[k]) for k in METRICS if k in metrics},
+        "metrics_camera_frame": {k: float(cam[k]) for k in METRICS if k in cam},
         "input_contact_f1": f1(given, gt_c), "geom_contact_f1": f1(made, gt_c),
         "gt_contact_frames": int(gt_c.any(-1).sum()), "frames": int(len(gt_c)),
         "steps_run": int(jo.steps_run), "seconds_wall": wall, "seconds_cpu": cpu,

@@ -3,6 +3,10 @@
     L = 200 L_contact + 0.03 L_j2d + 0.002 L_mask + 2.0 L_pen (last 40 % of steps)
         + 1000 L_acc(body joints) + 1000 L_acc(object points) + 100 L_transl_prior
 
+(the paper's weights; the defaults differ in two, on measured evidence: the mask weight converted
+to this implementation's chamfer units, 2.5e-5, and the paper's in-the-wild 2D weight, 0.006; see
+`JointOptConfig` and docs/joint_optimization.md).
+
 Adam (lr 1e-3, linear or cosine decay), 3 000 steps, each on a random contiguous window of 192
 frames. Optimised: per-frame object rotation (axis-angle delta or 6D) and translation, body and
 finger pose; global orientation, body translation and shape fixed by default (switchable).
@@ -34,8 +38,13 @@ class JointOptConfig:
 
     # weights
     w_contact: float = 200.0
-    w_j2d: float = 0.03
-    w_mask: float = 0.002
+    # The paper's in-the-wild value: our keypoints are detector landmarks mapped onto anny joints;
+    # at the paper's 0.03, 3 000 steps fitted them at the cost of the 3D pose (docs: ablation).
+    w_j2d: float = 0.006
+    # The paper's 0.002 multiplies a silhouette error of at most 1 per ROI pixel; our chamfer sums
+    # squared pixel distances, 84-89x the reference's loss at the synth-bench initialisations, so
+    # 0.002 / 80 (measured: at 0.002 the term made Acc-o worse and moved the object off; docs).
+    w_mask: float = 2.5e-5
     w_pen: float = 2.0
     w_acc_body: float = 1000.0  # paper 600, reference code 1000
     w_acc_object: float = 1000.0
@@ -72,7 +81,7 @@ class JointOptConfig:
     contact_gate: float | None = 0.10
     contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
     n_contact_points: int = 1000
-    j2d_min_conf: float = 0.3  # in-the-wild video: use w_j2d = 0.006
+    j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
     # the penetration sum is scaled to a sum over this many points (the paper's ~6 000), so that
     # fewer samples estimate the same surface integral and w_pen keeps its meaning
