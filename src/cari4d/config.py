@@ -7,13 +7,15 @@ A JSON file (``cari4d run --config cfg.json``) or a manifest line overrides any 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cari4d.coconet.refine import RefineConfig
-from cari4d.errors import InputError
+from cari4d.coconet.refine import RefineConfig, resolve_checkpoint
+from cari4d.errors import BackendUnavailable, InputError
 from cari4d.eval.metrics import EvalConfig
 from cari4d.perception.depth import DepthConfig
 from cari4d.perception.human_pose import MediapipeConfig
@@ -25,6 +27,26 @@ from cari4d.pipeline.human_fit import HumanFitConfig
 from cari4d.pipeline.hypothesis_selection import SelectionConfig
 from cari4d.pipeline.joint_optimization import JointOptConfig
 from cari4d.pipeline.scale_search import ScaleSearchConfig
+
+
+def _checkpoint_digest(cfg: RefineConfig) -> str | None:
+    """Content hash of the CoCoNet weights the refine stage would load: replacing the packaged
+    checkpoint (a new release, a `cari4d train` copied over it) must invalidate cached refine stages."""
+    if not cfg.enabled:
+        return None
+    try:
+        path = resolve_checkpoint(cfg)
+    except BackendUnavailable:  # a missing checkpoint is reported by the stage itself, with its fix
+        return None
+    if path is None:
+        return None
+    st = path.stat()
+    return _file_sha256(str(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 @dataclass
@@ -59,7 +81,7 @@ class RunConfig:
                              "depth": self.depth},
             "human_fit": {"cfg": self.human_fit},
             "human_align": {"cfg": self.alignment, "depth": self.depth},
-            "refine": {"cfg": self.refine},
+            "refine": {"cfg": self.refine, "weights": _checkpoint_digest(self.refine)},
             "contacts": {"cfg": self.contacts},
             "joint_opt": {"cfg": self.joint_opt},
         }

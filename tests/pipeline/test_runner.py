@@ -128,3 +128,19 @@ def test_no_person_is_one_clear_sentence(seq, tmp_path):
     shutil.rmtree(s / "masks" / "human")
     with pytest.raises(InputError, match="No person was found"):
         run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
+
+
+def test_refine_cache_key_follows_the_checkpoint_contents(tmp_path):
+    from cari4d.pipeline.cache import stage_key
+
+    ckpt = tmp_path / "coconet.pt"
+    ckpt.write_bytes(b"weights v1")
+    cfg = load_config(None, overrides={"refine": {"checkpoint": str(ckpt)}})
+    first = stage_key("refine", cfg.stage_config("refine"), [], "fp")
+    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") == first
+    ckpt.write_bytes(b"weights v2, retrained")  # same path, new contents
+    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") != first
+    off = load_config(None, overrides={"refine": {"enabled": False}})
+    assert off.stage_config("refine")["weights"] is None
+    packaged = load_config(None).stage_config("refine")["weights"]
+    assert packaged is not None and len(packaged) == 16  # the shipped model is hashed too
