@@ -386,33 +386,11 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
 
 
 def fixed_shape_joints(body_model, params):
-    """A function BodyParams -> joints (T, J, 3) for ``params``' (constant) shape: anny's exact
-    compressed kinematic chain (``AnnyJointsFast``, ~3x cheaper with backward) when it applies and
-    agrees with the model's forward to 0.1 mm on a perturbed probe, else None (use the forward)."""
-    import torch
+    """BodyParams -> joints (T, J, 3) for ``params``' constant shape through the exact fast anny
+    chain (`cari4d.body.anny_fast`, ~3x cheaper with backward) when it applies, else None."""
+    from cari4d.body.anny_fast import checked_fast_joints
 
-    if getattr(body_model, "name", "") != "anny":
-        return None
-    from cari4d.pipeline.joint_optimization import AnnyJointsFast
-
-    try:
-        fast = AnnyJointsFast(body_model, params.shape.detach())
-    except (AttributeError, KeyError, AssertionError, IndexError, RuntimeError) as exc:
-        log.info("fast anny joints unavailable (%s); using the model's forward", exc)
-        return None
-
-    def fn(p):
-        return fast(p.global_orient, p.body_pose, p.hand_pose, p.transl)
-
-    with torch.no_grad():
-        probe = params.frames(slice(0, min(4, params.num_frames))).detach().clone()
-        g = torch.Generator().manual_seed(0)
-        probe.body_pose = probe.body_pose + 0.3 * torch.randn(probe.body_pose.shape, generator=g).to(probe.body_pose)
-        err = (fn(probe) - body_model.forward(probe, vertices=False).joints).abs().max().item()
-    if err > 1e-4:
-        log.warning("fast anny joints disagree with the model by %.2e m; using the model's forward", err)
-        return None
-    return fn
+    return checked_fast_joints(body_model, params)[0]
 
 
 def _limb_scale(scale: float) -> np.ndarray:
