@@ -122,12 +122,14 @@ def eval_cmd(
 def benchmark(
     split: str = typer.Argument("synth-bench", help="a named split or a folder of sequences"),
     out: Path = typer.Option(Path("out/benchmark"), "--out", "-o"),
-    stages: str = typer.Option("full", help="ablation: init | refine | full"),
+    stages: str = typer.Option("full", help="ablation: init | refine | full | all"),
     limit: Optional[int] = typer.Option(None, help="only the first N sequences"),
+    only: Optional[str] = typer.Option(None, help="comma-separated sequence names or numbers, e.g. 00,02,09"),
+    fast: bool = typer.Option(False, "--fast", help="the demo's reduced optimisation steps"),
 ) -> None:
     """Run the pipeline on every sequence of a split and tabulate every metric."""
     run_benchmark_cli = _entry("cari4d.eval.run_benchmark", "run_benchmark_cli", "benchmark")
-    run_benchmark_cli(split, out, stages=stages, limit=limit)
+    run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only)
 
 
 @app.command()

@@ -19,20 +19,31 @@ ABLATIONS = {
 }
 
 
-def split_sequences(split: str, data_root: Path, limit: int | None = None) -> list[Path]:
-    """Folders of a named split (generated when missing) or the sequence folders inside ``split``."""
+def _picked(name: str, only: list[str] | None) -> bool:
+    return only is None or any(name == o or name.startswith(f"{o}_") for o in only)
+
+
+def split_sequences(split: str, data_root: Path, limit: int | None = None,
+                    only: list[str] | None = None) -> list[Path]:
+    """Folders of a named split (generated when missing) or the sequence folders inside ``split``;
+    ``only``: sequence names or their leading numbers (``["00", "09_bucket_lift_carry"]``)."""
     p = Path(split)
     if p.is_dir():
-        seqs = sorted(q for q in p.iterdir() if (q / "camera.json").is_file())
+        seqs = sorted(q for q in p.iterdir() if (q / "camera.json").is_file() and _picked(q.name, only))
         if not seqs:
-            raise InputError(f"{p} contains no sequence folders (each needs camera.json and frames).")
+            raise InputError(f"{p} contains no sequence folders (each needs camera.json and frames)"
+                             + ("" if only is None else f" named {', '.join(only)}") + ".")
         return seqs[:limit]
     from cari4d.synth.generate import SPLITS, generate_sequence
 
     if split not in SPLITS:
         raise InputError(f"{split!r} is neither a folder of sequences nor a named split ({', '.join(SPLITS)}).")
+    specs = [spec for spec in SPLITS[split] if _picked(spec["name"], only)]
+    if not specs:
+        raise InputError(f"--only {','.join(only)} matches no sequence of {split} "
+                         f"({', '.join(spec['name'] for spec in SPLITS[split])}).")
     out = []
-    for spec in SPLITS[split][:limit]:
+    for spec in specs[:limit]:
         seq = data_root / split / spec["name"]
         if not (seq / "gt" / "gt.npz").is_file():
             generate_sequence(seq, frames=spec["frames"], seed=spec["seed"], family=spec["family"],
@@ -42,7 +53,7 @@ def split_sequences(split: str, data_root: Path, limit: int | None = None) -> li
 
 
 def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
-                  fast: bool = False, console=None) -> dict[str, dict]:
+                  fast: bool = False, console=None, only: list[str] | None = None) -> dict[str, dict]:
     """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}."""
     from cari4d.config import load_config
     from cari4d.eval.benchmark import aggregate
@@ -53,7 +64,7 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
     if unknown:
         raise InputError(f"--stages {stages!r} is not one of {', '.join(ABLATIONS)} or 'all'.")
     out = Path(out)
-    seqs = split_sequences(split, out / "data", limit)
+    seqs = split_sequences(split, out / "data", limit, only)
     rows: dict[str, list] = {n: [] for n in names}
     for seq in seqs:
         for name in names:
@@ -78,11 +89,13 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
     return results
 
 
-def run_benchmark_cli(split: str, out: Path, stages: str = "full", limit: int | None = None) -> None:
+def run_benchmark_cli(split: str, out: Path, stages: str = "full", limit: int | None = None,
+                      fast: bool = False, only: str | None = None) -> None:
     from rich.console import Console
 
     console = Console()
-    run_benchmark(split, out, stages=stages, limit=limit, console=console)
+    picked = [o.strip() for o in only.split(",") if o.strip()] if only else None
+    run_benchmark(split, out, stages=stages, limit=limit, fast=fast, console=console, only=picked)
     for f in sorted(Path(out).glob("benchmark_*.md")):
         console.print(f"[bold]{f.name}[/]")
         console.print(f.read_text())
