@@ -57,6 +57,10 @@ class RunConfig:
     pose_backend: str = "builtin"  # "builtin" | "foundationpose"
     object_template: str | None = None  # path; default: SEQ/object_mesh.* when present, else rgbd
     overlay_stride: int = 1  # every n-th frame in overlay.mp4 and recording.rrd
+    # torch threads for a CPU run (None: torch's default, one per core). The stages' tensors are
+    # small: on the 2-core machine one thread made the demo's human fit 3.4x and the depth
+    # alignment 2.5x faster than two (docs/decisions.md).
+    cpu_threads: int | None = 1
     depth: DepthConfig = field(default_factory=DepthConfig)
     human: MediapipeConfig = field(default_factory=MediapipeConfig)
     object_shape: ObjectShapeConfig = field(default_factory=ObjectShapeConfig)

@@ -144,3 +144,16 @@ def test_refine_cache_key_follows_the_checkpoint_contents(tmp_path):
     assert off.stage_config("refine")["weights"] is None
     packaged = load_config(None).stage_config("refine")["weights"]
     assert packaged is not None and len(packaged) == 16  # the shipped model is hashed too
+
+
+def test_cpu_runs_use_the_configured_torch_threads_and_restore_them():
+    import torch
+
+    from cari4d.pipeline.runner import _torch_threads
+
+    before = torch.get_num_threads()
+    with _torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with _torch_threads(None):
+        assert torch.get_num_threads() == before

@@ -36,10 +36,11 @@ def run_demo(out: Path, frames: int = 60, seed: int = 0, fast: bool = True) -> d
 def _print_summary(console, result_dir: Path, metrics: dict, info: dict) -> None:
     from rich.table import Table
 
-    table = Table(title="demo: result vs ground truth")
+    table = Table(title="demo: result vs ground truth",
+                  caption="aligned: the paper's first-frame alignment; camera: no alignment (metric camera frame)")
     table.add_column("metric")
-    table.add_column("first-frame alignment (paper)", justify="right")
-    table.add_column("camera frame (no alignment)", justify="right")
+    table.add_column("aligned", justify="right")
+    table.add_column("camera", justify="right")
     table.add_column("unit")
     units = metrics.get("units") or {}
     camera = metrics.get("camera_frame") or {}

@@ -13,6 +13,7 @@ import functools
 import json
 import platform
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -141,7 +142,7 @@ def run_sequence(
     records: dict[str, dict] = {}
     forced = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
     t_start = time.perf_counter()
-    with ProgressDisplay(show_progress) as display:
+    with ProgressDisplay(show_progress) as display, _torch_threads(cfg.cpu_threads if cfg.device == "cpu" else None):
         ctx = RunContext(reader, cfg, out, progress=lambda d, t: None)
         for name in STAGES:
             keys[name] = stage_key(name, cfg.stage_config(name), [keys[d] for d in DEPENDS[name]], fingerprint)
@@ -172,6 +173,22 @@ def run_sequence(
             run_info["stages"]["outputs"] = records["outputs"]
             atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
     return track
+
+
+@contextmanager
+def _torch_threads(n: int | None):
+    """Run the block with ``n`` torch threads (None: unchanged), restoring the caller's setting."""
+    if n is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _json_default(o):
