@@ -202,19 +202,23 @@ def _hand_box_distance(joints, idx, pose, half):
     return np.linalg.norm(np.maximum(np.abs(q) - half, 0.0), axis=-1).min(-1)
 
 
-def test_hand_5cm_from_box_ends_in_contact(body):
-    T = 4
+def _box_beside_right_hand(body, T, gap):
+    """A standing body and a 10 cm box beside its right hand (the body's right is -x), the box's +x
+    face ``gap`` metres from the hand: (params, joints, hand point indices, box poses, track)."""
     p = _standing(body, T)
     with torch.no_grad():
         J = body.forward(p, vertices=False).joints.numpy()
     idx = body.hand_point_indices("right")
     palm = J[0, body.palm_index("right")]
-    # 10 cm box beside the right hand (the body's right is -x), its +x face 5 cm from the hand.
-    centre = np.array([J[0, idx, 0].min() - 0.05 - 0.05, palm[1], palm[2]])
     pose = np.tile(np.eye(4), (T, 1, 1))
-    pose[:, :3, 3] = centre
+    pose[:, :3, 3] = [J[0, idx, 0].min() - gap - 0.05, palm[1], palm[2]]
     box = trimesh.creation.box((0.1, 0.1, 0.1))
-    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    return p, J, idx, pose, ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+
+
+def test_hand_5cm_from_box_ends_in_contact(body):
+    T = 4
+    p, J, idx, pose, obj = _box_beside_right_hand(body, T, 0.05)
     d0 = _hand_box_distance(J, idx, pose, 0.05)
     assert np.allclose(d0, 0.05, atol=0.01)
     contacts = np.tile([0.0, 1.0], (T, 1))
@@ -231,15 +235,7 @@ def test_hand_5cm_from_box_ends_in_contact(body):
 
 def test_contact_far_from_object_at_start_is_ignored(body):
     T = 2
-    p = _standing(body, T)
-    with torch.no_grad():
-        J = body.forward(p, vertices=False).joints.numpy()
-    idx = body.hand_point_indices("right")
-    palm = J[0, body.palm_index("right")]
-    pose = np.tile(np.eye(4), (T, 1, 1))
-    pose[:, :3, 3] = [J[0, idx, 0].min() - 0.30 - 0.05, palm[1], palm[2]]  # 30 cm beside the hand
-    box = trimesh.creation.box((0.1, 0.1, 0.1))
-    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    p, _, _, pose, obj = _box_beside_right_hand(body, T, 0.30)  # 30 cm beside the hand
     contacts = np.tile([0.0, 1.0], (T, 1))
     cfg = JointOptConfig(n_steps=60, w_pen=0.0)
     res = optimize_joint(p, body, obj, contacts, CAM, cfg=cfg)
