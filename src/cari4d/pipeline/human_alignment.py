@@ -154,9 +154,9 @@ def _mask_crop(frame: Frame, pad: int):
 
 
 def _backproject_crop(camera: Camera, depth: np.ndarray, r0: int, c0: int) -> np.ndarray:
-    """(h, w) depth of the crop starting at pixel (r0, c0) -> (h, w, 3) camera-frame points."""
-    v, u = np.mgrid[r0:r0 + depth.shape[0], c0:c0 + depth.shape[1]].astype(np.float64)
-    return np.stack([(u - camera.cx) / camera.fx * depth, (v - camera.cy) / camera.fy * depth, depth], -1)
+    """(h, w) depth of the crop starting at pixel (r0, c0) -> (h, w, 3) camera-frame points (float64)."""
+    h, w = depth.shape
+    return camera.crop((c0, r0, c0 + w, r0 + h), (h, w)).pixel_rays() * depth[..., None]
 
 
 def _depth_points(frame: Frame, camera: Camera, erode: int) -> np.ndarray | None:
