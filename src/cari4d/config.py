@@ -85,10 +85,12 @@ class RunConfig:
                              "depth": self.depth},
             "human_fit": {"cfg": self.human_fit},
             "human_align": {"cfg": self.alignment, "depth": self.depth},
-            "refine": {"cfg": self.refine, "weights": _checkpoint_digest(self.refine)},
+            "refine": {"cfg": self.refine},
             "contacts": {"cfg": self.contacts},
             "joint_opt": {"cfg": self.joint_opt},
         }
+        if stage == "refine":  # the weights' hash only where it matters (it stats the checkpoint)
+            parts["refine"]["weights"] = _checkpoint_digest(self.refine)
         return {**common, **parts[stage]}
 
     def backends(self) -> dict[str, str]:
