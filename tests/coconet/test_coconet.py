@@ -204,3 +204,38 @@ def test_target_scales_make_every_pose_term_one_at_no_correction():
     w.huber = 1.0
     assert float(losses(near, batch, w, scales)["obj_transl"]) == pytest.approx(0.5 * 0.01, rel=1e-4)
     assert float(losses(big, batch, w, scales)["obj_transl"]) == pytest.approx(101 - 0.5, rel=1e-3)  # a few tiny targets stay quadratic
+
+
+def test_samples_from_a_real_initialisation_target_its_known_error(tmp_path):
+    """An initialisation off the truth by a known shift gives that shift back as the target (draw 0),
+    and extra draws are jittered around it."""
+    from cari4d.body import load_body_model
+    from cari4d.coconet.data import DataConfig, InitTrack, build_samples_from_init
+    from cari4d.coconet.refine import body_diameter
+    from cari4d.io.results import load_result
+    from cari4d.synth import generate_sequence
+
+    seq = generate_sequence(tmp_path / "s", frames=6, seed=4, width=128, height=96)
+    gt = load_result(seq / "gt" / "gt.npz")
+    shift = np.array([0.03, -0.02, 0.05])
+    poses = gt.object.pose.copy()
+    poses[:, :3, 3] += shift
+    body = {k: np.asarray(v).copy() for k, v in gt.human.params.items()}
+    body["transl"] = body["transl"] - shift
+    init = InitTrack(poses, body, gt.object.vertices, gt.object.faces, [None] * 6)
+    s = build_samples_from_init(seq, init, load_body_model("anny"), DataConfig(window=4, stride=4, draws=2, crop=16))
+    half = body_diameter(gt.human.vertices[0]) / 2
+    assert s["observed"].shape == (2, 4, 8, 16, 16)  # one window, two draws
+    np.testing.assert_allclose(s["obj_transl"][0], np.tile(-shift / half, (4, 1)), atol=1e-5)
+    np.testing.assert_allclose(s["body_transl"][0], np.tile(shift / half, (4, 1)), atol=1e-5)
+    np.testing.assert_allclose(s["obj_rot6d"][0], np.tile([1.0, 0, 0, 0, 1, 0], (4, 1)), atol=1e-5)
+    np.testing.assert_array_equal(s["contacts"][0], gt.contacts[:4] > 0.5)
+    assert np.abs(s["obj_transl"][1] - s["obj_transl"][0]).max() > 1e-3
+
+
+def test_missing_initialisation_cache_is_one_clear_error(tmp_path):
+    from cari4d.coconet.data import load_init_from_cache
+    from cari4d.errors import InputError
+
+    with pytest.raises(InputError, match="stages before `refine`"):
+        load_init_from_cache(tmp_path, reader=None)

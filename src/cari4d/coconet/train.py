@@ -95,8 +95,9 @@ def losses(pred: dict, batch: dict, w: LossWeights, scales: dict[str, float] | N
     return terms
 
 
-def load_samples(paths: list[Path]) -> dict[str, np.ndarray]:
-    parts = [dict(np.load(p)) for p in paths]
+def load_samples(paths: list[Path | None], first: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Concatenated sample files; ``first`` (already loaded samples) stands for each None entry."""
+    parts = [first if p is None else dict(np.load(p)) for p in paths]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -238,7 +239,10 @@ def default_training_sequences(root: Path, count: int = 8, frames: int = 64, fir
 
 
 def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True,
-              align_depth: bool = True) -> None:
+              align_depth: bool = True, real_init: bool = False) -> None:
+    """``real_init``: add samples whose initial poses come from the pipeline's initialisation stages
+    run on extra synthetic sequences (`cari4d.coconet.real_init`; generated, aligned and initialised
+    under OUT/real_init, cached) to the perturbed-ground-truth samples."""
     from rich.console import Console
 
     from cari4d.body import load_body_model
@@ -251,7 +255,14 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bo
         seqs = default_training_sequences(out / "sequences", console=console)
     else:
         seqs = sorted(p for p in Path(data).iterdir() if (p / "gt" / "gt.npz").is_file())
-    samples = build_dataset(seqs, out, cfg.data, load_body_model("anny"), console)
+    body = load_body_model("anny")
+    samples = build_dataset(seqs, out, cfg.data, body, console)
+    if real_init:
+        from cari4d.coconet.real_init import real_init_samples
+
+        files = real_init_samples(out / "real_init", cfg.data, body, console)
+        samples = load_samples([None, *files], first=samples)
+        console.print(f"{len(files)} real-initialisation sequences added")
     console.print(f"{len(samples['observed'])} windows of {cfg.data.window} frames; training {steps} steps")
     curve = train(samples, out, cfg, console, resume=resume)
     export_checkpoint(out / "checkpoint.pt", out / "coconet.pt")
