@@ -13,8 +13,8 @@ import trimesh
 
 from cari4d.pipeline import losses as L
 from cari4d.pipeline.joint_optimization import (
-    JointOptConfig, Keypoints2D, _lr_factor, _window, keypoints_from_observations, make_joint_function,
-    optimize_joint,
+    JointOptConfig, Keypoints2D, _lr_factor, _window, hand_skin_depth, keypoints_from_observations,
+    make_joint_function, optimize_joint,
 )
 from cari4d.types import Camera, ObjectTrack
 
@@ -30,6 +30,21 @@ def test_contact_loss_min_over_hand_points_and_gating():
     assert L.contact_loss(hand, obj, torch.tensor([[1.0, 0.0]]), "mean").item() == pytest.approx(
         (0.0025 + 0.04) / 2, rel=1e-5)
     assert L.contact_loss(hand, obj, torch.tensor([[0.0, 1.0]])).item() == pytest.approx(0.09, rel=1e-5)
+
+
+def test_contact_loss_skin_offset_pulls_to_the_skin_depth():
+    hand = torch.tensor([[[[0.05, 0, 0], [0.2, 0, 0]], [[0.0, 0.3, 0], [0.0, 0.3, 0]]]])  # (1, 2, 2, 3)
+    obj = torch.zeros(1, 1, 3)
+    active = torch.tensor([[1.0, 0.0]])
+    off = torch.tensor([[0.02, 0.0], [0.0, 0.0]])
+    # Left hand: the 5 cm point 2 cm deep -> (0.05 - 0.02)^2; the search and a given nearest agree.
+    assert L.contact_loss(hand, obj, active, offset=off).item() == pytest.approx(0.0009, rel=1e-4)
+    near = torch.zeros(1, 2, 2, dtype=torch.long)
+    assert L.contact_loss(hand, obj, active, nearest=near, offset=off).item() == pytest.approx(0.0009, rel=1e-4)
+    # The point whose distance best matches its depth wins: 20 cm away but 20 cm deep -> 0.
+    off2 = torch.tensor([[0.0, 0.2], [0.0, 0.0]])
+    assert L.contact_loss(hand, obj, active, offset=off2).item() == pytest.approx(0.0, abs=1e-8)
+    assert L.contact_loss(hand, obj, active, nearest=near, offset=off2).item() == pytest.approx(0.0, abs=1e-8)
 
 
 def test_joints2d_loss_known_projection_and_gate():
@@ -231,6 +246,39 @@ def test_hand_5cm_from_box_ends_in_contact(body):
     assert (dx > 0.0).all() and (dx < 0.05).all()
     assert (res.human.joints[:, idx, 0].min(1) < J[:, idx, 0].min(1) - 0.005).all()
     assert len(res.loss_log["contact"]) == res.steps_run and res.loss_log["contact"][-1] < res.loss_log["contact"][0]
+
+
+def test_hand_skin_depth_zero_at_surface_keypoints_and_a_finger_radius_inside(body):
+    idx = np.array([body.hand_point_indices(s) for s in ("left", "right")])
+    d = hand_skin_depth(body, body.zero_params(1).shape, idx)
+    names = [body.joint_names[i] for i in idx[0]]
+    tips = [i for i, n in enumerate(names) if n.startswith("kp_")]  # palm and fingertip keypoints lie on the skin
+    inner = [i for i, n in enumerate(names) if n.startswith("finger")]
+    assert d.shape == idx.shape and d[:, tips].max() < 1e-3
+    assert 0.002 < d[:, inner].min() and d[:, inner].max() < 0.02
+    assert np.allclose(d[0], d[1], atol=2e-3)  # the two hands are mirror images
+
+
+def test_body_prior_holds_the_body_against_conflicting_keypoints(body):
+    T = 3
+    p = _standing(body, T)
+    with torch.no_grad():
+        J0 = body.forward(p, vertices=False).joints.numpy()
+    kp_idx = np.arange(len(body.joint_names))
+    uv = CAM.project(J0[:, kp_idx]) + np.array([6.0, 0.0])  # every keypoint 6 px to the right
+    obs = Keypoints2D(uv.astype(np.float32), np.ones(uv.shape[:2], np.float32), kp_idx)
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = [1.0, 0.0, 3.0]
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    moved = {}
+    for w in (0.0, 100.0):
+        cfg = JointOptConfig(n_steps=100, w_pen=0.0, w_j2d=0.03, w_body_prior=w, early_stop=False)
+        res = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, obs2d=obs, cfg=cfg)
+        moved[w] = np.linalg.norm(res.human.joints - J0, axis=-1).mean()
+        assert len(res.loss_log["body_prior"]) == res.steps_run
+    assert moved[0.0] > 0.005  # the keypoints pull the limbs
+    assert moved[100.0] < 0.6 * moved[0.0]
 
 
 def test_contact_far_from_object_at_start_is_ignored(body):

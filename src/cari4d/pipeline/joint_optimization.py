@@ -48,6 +48,10 @@ class JointOptConfig:
     w_acc_body: float = 1000.0  # paper 600, reference code 1000
     w_acc_object: float = 1000.0
     w_transl_prior: float = 100.0
+    # Body joints near their initial (depth-aligned) positions, m^2 averaged over joints; not in
+    # the paper, whose body starts from a better estimate. Without it 3 000 steps of the 2D term
+    # let the body drift (synth-bench chair: MPJPE 17.7 -> 21.1 cm in the camera frame; docs).
+    w_body_prior: float = 100.0
     pen_last_fraction: float = 0.4  # penetration only in the last 40 % of the steps
     # optimiser
     n_steps: int = 3000
@@ -79,6 +83,10 @@ class JointOptConfig:
     # body and object off (docs: synth-bench ablation).
     contact_gate: float | None = 0.10
     contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
+    # Pull each hand point to its depth under the skin from the surface instead of onto it
+    # (`hand_skin_depth`): a finger joint pulled onto the surface puts the finger inside the
+    # object (measured on synth-bench: docs).
+    contact_skin_offset: bool = True
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
@@ -249,6 +257,23 @@ def _hand_joints(body_model, parents: np.ndarray) -> set[int]:
                 out.add(j)
                 changed = True
     return out
+
+
+def hand_skin_depth(body_model, shape, hand_idx: np.ndarray) -> np.ndarray:
+    """(H, P) depth (m) of each hand contact point under the skin: its distance to the nearest
+    vertex of the rest mesh of the body with ``shape`` (1, S). Fingertip keypoints lie on the
+    skin (~0); finger joints sit about a finger radius deep."""
+    import torch
+    from scipy.spatial import cKDTree
+
+    with torch.no_grad():
+        p = body_model.zero_params(1)
+        p = replace(p, shape=shape[:1].detach().to(p.shape))
+        out = body_model.forward(p, vertices=True)
+    V = out.vertices[0].double().cpu().numpy()
+    J = out.joints[0].double().cpu().numpy()
+    depth, _ = cKDTree(V).query(J[np.asarray(hand_idx)].reshape(-1, 3))
+    return depth.reshape(np.shape(hand_idx))
 
 
 def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, radius_scale: float = 1.0,
@@ -498,6 +523,9 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     n_h = min(len(h) for h in hand_idx)
     hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)
     P_contact = P[: cfg.n_contact_points]
+    skin = None
+    if cfg.contact_skin_offset:
+        skin = torch.as_tensor(hand_skin_depth(body_model, bp.shape, hand_idx.cpu().numpy()), dtype=dt, device=dev)
     if cfg.contact_gate is not None and bool(active.any()):
         with torch.no_grad():
             d0 = torch.cat([_hand_object_distance(joints_fn(bp.frames(slice(a, min(a + 64, T))))[:, hand_idx],
@@ -533,7 +561,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     opt = torch.optim.Adam(variables, lr=cfg.lr)
     pen_start = int(round(cfg.n_steps * (1.0 - cfg.pen_last_fraction))) if pairs is not None else cfg.n_steps
-    names = ["contact", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior"]
+    names = ["contact", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior", "body_prior"]
     log_rows: list[torch.Tensor] = []
     log_meta: list[tuple[int, float]] = []
     ema = None
@@ -554,6 +582,11 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             return joints_fn(w)[:, :nJ], None
         st = fast.state(w.global_orient, w.body_pose, w.hand_pose, w.transl)
         return fast.joints(st, attached=False), lambda t, a: fast.attached_at(st, t, a)
+
+    J0 = None
+    if cfg.w_body_prior > 0:
+        with torch.no_grad():
+            J0 = torch.cat([window_state(a, min(a + 256, T))[0] for a in range(0, T, 256)])
 
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)
@@ -584,10 +617,11 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             if nn is not None:
                 near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
-                                      nearest=near)
+                                      nearest=near, offset=skin)
             with torch.no_grad():  # the search points; the chosen ones are posed with gradients
                 Qc = torch.einsum("bij,nj->bni", R, P_contact) + tr[:, None]
-            return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce, object_fn=pose_fn)
+            return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
+                                  offset=skin)
         terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
         if kp is not None:
             uv, valid, jidx = kp
@@ -617,8 +651,10 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         terms["acc_object"] = timed("acc_object", lambda: L.acceleration_loss(
             tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))
         terms["transl_prior"] = timed("transl_prior", lambda: L.translation_prior(tr, t0[s:e]))
+        terms["body_prior"] = L.translation_prior(J, J0[s:e]) if J0 is not None else zero
         w = {"contact": cfg.w_contact, "j2d": cfg.w_j2d, "mask": cfg.w_mask, "pen": cfg.w_pen,
-             "acc_body": cfg.w_acc_body, "acc_object": cfg.w_acc_object, "transl_prior": cfg.w_transl_prior}
+             "acc_body": cfg.w_acc_body, "acc_object": cfg.w_acc_object, "transl_prior": cfg.w_transl_prior,
+             "body_prior": cfg.w_body_prior}
         weighted = torch.stack([w[n] * terms[n] for n in names])
         total = weighted.sum()
 

@@ -24,7 +24,8 @@ import torch
 
 
 def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, active: torch.Tensor,
-                 reduce: str = "min", object_fn=None, nearest: torch.Tensor | None = None) -> torch.Tensor:
+                 reduce: str = "min", object_fn=None, nearest: torch.Tensor | None = None,
+                 offset: torch.Tensor | None = None) -> torch.Tensor:
     """Squared distance (m^2) from each hand to the nearest posed object surface sample.
 
     hand_points (B, H, P, 3) camera frame (H hands, P contact points per hand); object_points
@@ -35,6 +36,9 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     gradients, so ``object_points`` may be a detached tensor (only the search uses it).
     ``nearest`` (B, H, P) long, if given, is each hand point's nearest sample, found by the
     caller (`track_nearest`); the search is skipped and ``object_points`` may be None.
+    ``offset`` (H, P) metres, if given, is each hand point's depth under the skin: the point is
+    pulled to that distance from the surface, (d - offset)^2, so that the skin, not the joint
+    inside the finger, touches the object (with offset 0 the fingers end up inside it).
     Returns sum over hands of active * d^2, averaged over the B frames.
     """
     B = hand_points.shape[0]
@@ -47,7 +51,7 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
         tq = t[:, None].expand_as(q)
         ys = object_fn(tq.reshape(-1), q.reshape(-1)).reshape(*q.shape, 3) if object_fn is not None \
             else object_points[tq, q]
-        d = (x - ys).pow(2).sum(-1)
+        d = _offset_sq(x - ys, None if offset is None else offset[h])
         per_hand = d.amin(-1) if reduce == "min" else d.mean(-1)
         return (active[t, h] * per_hand).sum() / B
     # Only the nearest sample of each hand point gets a gradient (as through cdist + amin): the
@@ -55,7 +59,10 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     with torch.no_grad():
         d2 = sq_dist_rows(x, object_points[t])  # (n, P, N), less |x|^2
         if reduce == "min":  # one (hand point, sample) pair per hand; amin first: argmin is slow
-            p = (d2.amin(-1) + x.pow(2).sum(-1)).argmin(-1, keepdim=True)  # (n, 1)
+            dmin = d2.amin(-1) + x.pow(2).sum(-1)  # (n, P) squared distance to the nearest sample
+            if offset is not None:
+                dmin = (dmin.clamp_min(0).sqrt() - offset[h]).pow(2)
+            p = dmin.argmin(-1, keepdim=True)  # (n, 1)
             q = d2.gather(1, p[..., None].expand(-1, -1, d2.shape[-1])).argmin(-1)  # (n, 1)
         else:
             p = torch.arange(x.shape[1], device=x.device).expand(len(t), -1)
@@ -64,9 +71,18 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     tq = t[:, None].expand_as(q)
     ys = object_fn(tq.reshape(-1), q.reshape(-1)).reshape(*q.shape, 3) if object_fn is not None \
         else object_points[tq, q]
-    d = (xs - ys).pow(2).sum(-1)
+    off = None if offset is None else offset[h].gather(1, p)
+    d = _offset_sq(xs - ys, off)
     per_hand = d[:, 0] if reduce == "min" else d.mean(-1)
     return (active[t, h] * per_hand).sum() / B
+
+
+def _offset_sq(diff: torch.Tensor, offset: torch.Tensor | None) -> torch.Tensor:
+    """(|diff| - offset)^2, or |diff|^2 without an offset; diff (..., 3), offset diff.shape[:-1]."""
+    sq = diff.pow(2).sum(-1)
+    if offset is None:
+        return sq
+    return (sq.add(1e-12).sqrt() - offset).pow(2)  # eps: the sqrt's gradient at 0
 
 
 def sq_dist_rows(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -158,7 +174,8 @@ def acceleration_loss(x: torch.Tensor) -> torch.Tensor:
 
 
 def translation_prior(t: torch.Tensor, t0: torch.Tensor) -> torch.Tensor:
-    """Mean over frames of the squared distance (m^2) of the object translation t (B, 3) to t0."""
+    """Mean over frames (and points) of the squared distance (m^2) of t (B, ..., 3) to t0: the
+    object translation, or body joints, held near their initial values."""
     return (t - t0).pow(2).sum(-1).mean()
 
 
