@@ -109,7 +109,11 @@ def test_refit_matches_the_scaled_body(body, scene):
     res = align_to_depth(params, body, frames, CAM, HumanAlignmentConfig(refit_iters=40), track=est)
     assert not res.fell_back
     assert res.scale == pytest.approx(1 / 1.05, rel=0.03)
-    assert res.refit_error < 0.015, res.refit_error
+    # The scaled body is 5 % too small (scaling keeps the image); the depth refit moves towards
+    # the true body, away from that target: measured 2.5 cm from the target, 2.0 cm from the truth.
+    assert res.refit_error < 0.035, res.refit_error
+    truth_err = np.linalg.norm(res.track.joints - track.joints, axis=-1).mean()
+    assert truth_err < 0.025, truth_err
     root_err = np.linalg.norm(res.track.joints[:, 0] - track.joints[:, 0], axis=-1).max()
     assert root_err < 0.04, root_err
 
@@ -141,12 +145,54 @@ def test_depth_refit_fixes_orientation_in_depth(body, scene):
         return np.degrees(roma.rotmat_geodesic_distance(R, roma.rotvec_to_rotmat(p.global_orient.double())).numpy())
 
     assert angle_deg(wrong) == pytest.approx([25.0, 25.0], abs=1e-3)
-    res = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=60), track=est)
-    off = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=60, refit_w_depth=0), track=est)
+    res = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(), track=est)
+    off = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=30, refit_w_depth=0), track=est)
     err = lambda r: np.linalg.norm(r.track.vertices - track.vertices, axis=-1).mean()  # noqa: E731
-    assert angle_deg(res.params).max() < 12.0, angle_deg(res.params)  # measured 9-10 deg (from 25)
+    assert angle_deg(res.params).max() < 12.0, angle_deg(res.params)  # measured 9.2-9.3 deg (from 25)
     assert angle_deg(off.params).min() > 20.0, angle_deg(off.params)
-    assert err(res) < 0.85 * err(off), (err(res), err(off))  # measured 9.1 vs 12.0 cm
+    assert err(res) < 0.6 * err(off), (err(res), err(off))  # measured 5.1 vs 12.0 cm
+
+
+def test_projective_depth_term_measures_the_depth_error(body, scene):
+    """On its own rendered depth the body's visible vertices have ~0 residual; pushed 10 cm
+    back, each residual is 10 cm: GM = 0.1^2 / (0.1^2 + sigma^2)."""
+    from cari4d.pipeline.human_alignment import (
+        _projective_loss, _projective_maps, _visible, surface_vertex_subset,
+    )
+
+    p, track, frames = scene
+    cfg = HumanAlignmentConfig(refit_map_downscale=1)
+    vidx = surface_vertex_subset(body, 500)
+    vis = np.stack([_visible(track.vertices[t][vidx].astype(np.float64), track.vertices[t], track.faces, CAM, 0.02)
+                    for t in range(2)])
+    maps = {k: torch.as_tensor(v) for k, v in _projective_maps(frames, CAM, cfg, 2).items() if k != "camera"}
+    maps["camera"] = CAM
+    V = torch.as_tensor(track.vertices[:, vidx], dtype=torch.float64)
+    maps["depth"] = maps["depth"].double()
+    at_truth = float(_projective_loss(V, maps, torch.as_tensor(vis), cfg))
+    back = float(_projective_loss(V + torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), maps,
+                                  torch.as_tensor(vis), cfg))
+    assert vis.sum() > 200
+    assert at_truth < 0.01, at_truth
+    assert back == pytest.approx(0.01 / (0.01 + cfg.refit_proj_sigma ** 2), abs=0.03), back
+
+
+def test_pelvis_turn_keeps_the_chest(body):
+    """The pelvis-only turn moves the hips and legs and leaves the shoulders and head in place."""
+    from cari4d.pipeline.human_alignment import _PelvisTurn
+
+    p = body.zero_params(1)
+    p.transl[:] = torch.tensor([0.0, 0.0, 3.0])
+    p.global_orient[:] = torch.tensor([0.1, 0.3, 0.0])
+    p.body_pose[:, 0] = torch.tensor([0.2, 0.1, 0.0])
+    turn = _PelvisTurn(p, body)
+    mp = body.mediapipe_pose_indices()
+    with torch.no_grad():
+        turn.delta[:] = torch.tensor([0.0, 0.5, 0.0])
+        a, b = body.forward(p, vertices=False).joints[0], body.forward(turn.apply(p), vertices=False).joints[0]
+    chest, hips = mp[[0, 11, 12]], mp[[23, 24]]
+    np.testing.assert_allclose(b[chest].numpy(), a[chest].numpy(), atol=1e-4)
+    assert (b[hips] - a[hips]).norm(dim=-1).min() > 0.03  # the hips turn by 0.5 rad about the root
 
 
 def test_voxel_down_is_the_centroid_per_voxel():

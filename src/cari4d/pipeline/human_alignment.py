@@ -57,26 +57,37 @@ class HumanAlignmentConfig:
     min_frames_frac: float = 0.2  # fraction of frames that must align, else fall back
     mask_erode: int = 1  # pixels of human mask erosion (depth edges mix foreground and background)
     max_frames: int = 0  # 0 = every frame with depth; else evenly spaced frames for the scale
-    refit_iters: int = 60  # Adam steps of the parameter refit (0: translation only, shape kept)
+    refit_iters: int = 90  # Adam steps of the parameter refit (0: translation only, shape kept)
     refit_lr: float = 0.003  # Adam moves every weakly constrained parameter by ~lr per step: keep it small
     refit_w_shape: float = 1e-3
     # Depth term of the refit (ours): the observed human-mask depth points pull on a subset of
     # the body surface, which fixes what the image cannot show (orientation in depth, limb depth,
     # size). 0 = the refit only matches the scaled joints (the reference's behaviour).
-    refit_w_depth: float = 4.0  # weight of the robust point-to-surface term (metres^2 / sigma^2 units)
+    refit_w_depth: float = 20.0  # weight of the robust point-to-surface term (metres^2 / sigma^2 units)
     refit_depth_sigma: float = 0.05  # Geman-McClure scale, metres: points much farther are outliers
     refit_vertices: int = 500  # body vertices in the depth term (area-uniform; <= 512 keeps anny's fast dense skinning)
     refit_points: int = 400  # observed depth points per frame (random subset of the voxelised cloud)
     refit_normal_step: int = 2  # pixels between the depth samples that give the observed normals
     refit_point_to_point: float = 0.1  # weight of the point-to-point part of the depth residual
-    refit_w_2d: float = 0.01  # keep the image of the fit (px^2 against the projected fitted joints)
+    # Keep the image of the fit (px^2 against the projected fitted joints). Weak: mediapipe's 2D
+    # is 10-40 px off in the frames where the fit is worst, and the depth then knows better.
+    refit_w_2d: float = 0.001
     refit_w_joints: float = 10.0  # weak pull to the scaled fitted joints (m^2)
     # Joint acceleration: 0 by default, the fit already smooths. With METHOD.md's 1e4 a refit
     # started at the true pose of a fast 30-frame synthetic motion drifted 14 cm away from it.
     refit_w_acc: float = 0.0
     refit_w_limit: float = 10.0  # knee/elbow limits (as the fit)
     refit_global_lr_scale: float = 4.0  # learning rate of global_orient and transl relative to refit_lr
-    refit_nn_every: int = 2  # steps between nearest-vertex searches of the depth term
+    refit_nn_every: int = 4  # steps between nearest-vertex searches of the depth term
+    refit_pelvis_lr_scale: float = 0.0  # learning rate of the pelvis-only turn (_PelvisTurn); 0 = off
+    # Projective depth term (ours): each body vertex of the refit subset that was visible (z-buffer
+    # of the aligned body) and projects onto the human mask is compared with the depth at its pixel
+    # (z residual, Geman-McClure with scale refit_proj_sigma). Unlike the nearest-neighbour term its
+    # correspondence does not depend on how far off the body is, so a limb 30 cm behind its depth
+    # is pulled forward (docs/human_track.md, measured). 0 = off.
+    refit_w_proj: float = 20.0
+    refit_proj_sigma: float = 0.15
+    refit_map_downscale: int = 2  # depth / mask maps of the projective term at 1/this of the image
     seed: int = 0
 
 
@@ -171,22 +182,36 @@ def _depth_points(frame: Frame, camera: Camera, erode: int) -> np.ndarray | None
     return _backproject_crop(camera, depth, r0, c0)[m]
 
 
-def _visible(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera, tol: float,
-             downscale: int = 1) -> np.ndarray:
-    """(N,) bool: body points not hidden by the body itself (z-buffer of the body rendered at
-    1/downscale of the image size)."""
+def _zbuffer(vertices: np.ndarray, faces: np.ndarray, camera: Camera, downscale: int = 1):
+    """(camera at 1/downscale of the image size, depth map of the body rendered with it)."""
     from cari4d.geometry.render import MeshInstance, render
 
-    cam = camera
-    if downscale > 1:
-        cam = camera.crop((0, 0, camera.width, camera.height),
-                          (max(camera.height // downscale, 1), max(camera.width // downscale, 1)))
-    depth = render(cam, [MeshInstance(vertices, faces)], maps=("depth",)).depth[0]
+    cam = _downscaled(camera, downscale)
+    return cam, render(cam, [MeshInstance(vertices, faces)], maps=("depth",)).depth[0]
+
+
+def _downscaled(camera: Camera, downscale: int) -> Camera:
+    if downscale <= 1:
+        return camera
+    return camera.crop((0, 0, camera.width, camera.height),
+                       (max(camera.height // downscale, 1), max(camera.width // downscale, 1)))
+
+
+def _visible_in(points: np.ndarray, cam: Camera, depth: np.ndarray, tol: float) -> np.ndarray:
+    """(N,) bool: points not behind the z-buffer ``depth`` of camera ``cam`` by more than tol."""
     uv = np.rint(cam.project(points)).astype(int)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
     u, v = uv[:, 0].clip(0, cam.width - 1), uv[:, 1].clip(0, cam.height - 1)
     zbuf = depth[v, u]
     return inside & (zbuf > 0) & (points[:, 2] <= zbuf + tol)
+
+
+def _visible(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera, tol: float,
+             downscale: int = 1) -> np.ndarray:
+    """(N,) bool: body points not hidden by the body itself (z-buffer of the body rendered at
+    1/downscale of the image size)."""
+    cam, depth = _zbuffer(vertices, faces, camera, downscale)
+    return _visible_in(points, cam, depth, tol)
 
 
 def _icp_subset(obs: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -241,7 +266,12 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     offsets = np.full((T, 3), np.nan)
     clouds = {}  # t -> (observed ICP points, visible body points): reused for the global scale
     want_refit = cfg.refit_iters > 0 and cfg.refit_w_depth > 0
+    want_proj = want_refit and cfg.refit_w_proj > 0
     refit_pn = {}  # t -> (points, normals) for the depth refit: each frame is read once
+    vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed) if want_refit else None
+    # Visibility of the refit's vertex subset, from the same z-buffer as the ICP samples: scaling
+    # about the camera centre keeps the depth order, so it holds for the aligned body too.
+    vis = np.zeros((T, len(vidx)), bool) if want_proj else None
     for t in use:
         frame = frames[t]
         if want_refit:
@@ -251,8 +281,12 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
             continue
         verts = track.vertices[t].astype(np.float64)
         pts = points_from_barycentric(verts, faces, face_idx, bary)
-        if cfg.visible_only:
-            pts = pts[_visible(pts, verts, faces, camera, cfg.visibility_tol, cfg.visibility_downscale)]
+        if cfg.visible_only or want_proj:
+            zcam, zbuf = _zbuffer(verts, faces, camera, cfg.visibility_downscale)
+            if want_proj:
+                vis[t] = _visible_in(verts[vidx], zcam, zbuf, cfg.visibility_tol)
+            if cfg.visible_only:
+                pts = pts[_visible_in(pts, zcam, zbuf, cfg.visibility_tol)]
         if len(pts) < cfg.min_points:
             continue
         clouds[t] = (_icp_subset(_voxel_down(obs, cfg.voxel), cfg.icp_points, cfg.seed), pts)
@@ -285,7 +319,9 @@ def align_to_depth(params, body_model, frames: Sequence[Frame], camera: Camera,
     err = 0.0
     if want_refit:
         obs_pts = _refit_points(frames, camera, cfg, T, refit_pn)
-        new_params, err = refit_to_depth(new_params, body_model, new_joints, obs_pts, camera, cfg)
+        maps = _projective_maps(frames, camera, cfg, T) if want_proj else None
+        new_params, err = refit_to_depth(new_params, body_model, new_joints, obs_pts, camera, cfg,
+                                         vidx=vidx, maps=maps, vis=vis)
         new_track = make_track(new_params, body_model, detected=track.detected)
     elif cfg.refit_iters > 0:
         new_params, err = refit_to_joints(new_params, body_model, new_joints, cfg)
@@ -379,6 +415,50 @@ def _refit_points(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int, kno
     return out
 
 
+def _projective_maps(frames, camera: Camera, cfg: HumanAlignmentConfig, T: int) -> dict:
+    """Depth and human mask of every frame at 1/refit_map_downscale of the image size, for the
+    projective term of the refit.
+
+    Returns {"camera": the downscaled camera, "depth" (T, h*w) (0: no depth), "mask" (T, h*w)
+    bool (human mask with depth), "has" (T,) bool}."""
+    k = max(cfg.refit_map_downscale, 1)
+    cam = _downscaled(camera, k)
+    h, w = cam.height, cam.width
+    depth, mask, has = np.zeros((T, h * w), np.float32), np.zeros((T, h * w), bool), np.zeros(T, bool)
+    for t in range(T):
+        f = frames[t]
+        if f.depth is None or f.human_mask is None:
+            continue
+        m = np.asarray(f.human_mask, bool)[: h * k: k, : w * k: k][:h, :w]
+        if not m.any():
+            continue
+        d = np.asarray(f.depth, np.float32)[: h * k: k, : w * k: k][:h, :w]
+        depth[t], mask[t], has[t] = d.reshape(-1), (m & (d > 0)).reshape(-1), True
+    return {"camera": cam, "depth": depth, "mask": mask, "has": has}
+
+
+def _projective_loss(V, maps: dict, vis, cfg: HumanAlignmentConfig):
+    """Mean Geman-McClure of z - depth(pixel of the vertex) over the body vertices V (T, M, 3)
+    that were visible (vis (T, M) bool) and project onto the human mask. The depth at the pixel
+    is a constant (its image gradient at depth edges would be meaningless): the term moves the
+    vertices in depth; their image is held by the 2D term and the nearest-neighbour depth term."""
+    import torch
+
+    cam = maps["camera"]
+    h, w = cam.height, cam.width
+    uv = cam.project(V)
+    z = V[..., 2]
+    with torch.no_grad():
+        ui, vi = uv[..., 0].round().long(), uv[..., 1].round().long()
+        inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h) & maps["has"][:, None]
+        idx = (vi.clamp(0, h - 1) * w + ui.clamp(0, w - 1))
+        D = torch.gather(maps["depth"], 1, idx)
+        on_mask = torch.gather(maps["mask"], 1, idx) & inside
+        obs = on_mask & vis & (D > 0)
+    r2 = (z - D) ** 2
+    return ((r2 / (r2 + cfg.refit_proj_sigma ** 2)) * obs).sum() / obs.sum().clamp(min=1)
+
+
 def _nearest_vertices(q: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
     """(T, N) index of the nearest of the vertices V[t] (T, M, 3) to each point q[t] (T, N, 3)
     with weight w > 0 (0 for padding). A k-d tree per frame: ~5x cheaper than a dense
@@ -394,7 +474,8 @@ def _nearest_vertices(q: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray
 
 
 def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np.ndarray, camera: Camera,
-                   cfg: HumanAlignmentConfig):
+                   cfg: HumanAlignmentConfig, vidx: np.ndarray | None = None, maps: dict | None = None,
+                   vis: np.ndarray | None = None):
     """Refit shape, pose and translation to the depth points, keeping the fit's image.
 
     L = w_depth * mean GM(|q - nn_body(q)|) over observed points q (obs_points (T, N, 4), weight
@@ -422,7 +503,12 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     qn = torch.as_tensor(obs_points[..., 3:6], dtype=dt, device=dev)
     qw = torch.as_tensor(obs_points[..., 6], dtype=dt, device=dev)
     q_np, w_np = obs_points[..., :3], obs_points[..., 6]
-    vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed)
+    if vidx is None:
+        vidx = surface_vertex_subset(body_model, cfg.refit_vertices, cfg.seed)
+    if maps is not None:
+        maps = {k: (torch.as_tensor(v, device=dev) if isinstance(v, np.ndarray) else v) for k, v in maps.items()}
+        maps["depth"] = maps["depth"].to(dt)
+        vis_t = torch.as_tensor(vis, device=dev)
     shape0, pose0 = p.shape.detach().clone(), p.body_pose.detach().clone()
     with torch.no_grad():
         zero = body_model.forward(body_model.zero_params(1).to(device=dev, dtype=dt), vertices=False).joints[0]
@@ -431,13 +517,19 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
     sig2 = cfg.refit_depth_sigma ** 2
     # The whole-body orientation and position are what the depth fixes most; they move faster.
     base = [cfg.refit_lr * cfg.refit_global_lr_scale, cfg.refit_lr]
-    opt = torch.optim.Adam([{"params": leaves[:1] + leaves[2:3], "lr": base[0]},
-                            {"params": leaves[1:2] + leaves[3:], "lr": base[1]}])
+    groups = [{"params": leaves[:1] + leaves[2:3], "lr": base[0]}, {"params": leaves[1:2] + leaves[3:], "lr": base[1]}]
+    turn = None
+    if cfg.refit_pelvis_lr_scale > 0 and any(n in body_model.pose_joint_names for n in _ROOT_SPINE):
+        turn = _PelvisTurn(p, body_model)
+    if turn is not None:
+        base.append(cfg.refit_lr * cfg.refit_pelvis_lr_scale)
+        groups.append({"params": [turn.delta], "lr": base[-1]})
+    opt = torch.optim.Adam(groups)
     for step in range(cfg.refit_iters):
         for g, lr in zip(opt.param_groups, base):
             g["lr"] = cosine_lr(step, cfg.refit_iters, lr)
         opt.zero_grad(set_to_none=True)
-        out = body_model.forward(p, vertices=vidx)
+        out = body_model.forward(p if turn is None else turn.apply(p), vertices=vidx)
         J, V = out.joints, out.vertices
         if step % max(cfg.refit_nn_every, 1) == 0:
             nn = torch.as_tensor(_nearest_vertices(q_np, w_np, V.detach().cpu().numpy()), device=dev)
@@ -447,6 +539,8 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
         # keeps the correspondence from sliding off.
         d2 = (r * qn).sum(-1) ** 2 + cfg.refit_point_to_point * (r ** 2).sum(-1)
         loss = cfg.refit_w_depth * ((d2 / (d2 + sig2)) * qw).sum() / qw.sum().clamp(min=1.0)
+        if maps is not None:
+            loss = loss + cfg.refit_w_proj * _projective_loss(V, maps, vis_t, cfg)
         loss = loss + cfg.refit_w_2d * ((camera.project(J) - tgt_uv) ** 2).sum(-1).mean()
         loss = loss + cfg.refit_w_joints * ((J - tgt) ** 2).sum(-1).mean()
         if J.shape[0] >= 3:
@@ -458,10 +552,37 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
         loss.backward()
         opt.step()
         _clamp_shape(p, body_model, bounds)
-    p = p.detach()
+    p = p.detach() if turn is None else turn.apply(p).detach()
     with torch.no_grad():
         err = float((body_model.forward(p, vertices=False).joints - tgt).norm(dim=-1).mean())
     return p, err
+
+
+_ROOT_SPINE = ("spine05", "spine1")  # the spine bone under the root: anny, SMPL(-H)
+
+
+class _PelvisTurn:
+    """A per-frame rotation ``delta`` of the pelvis alone: the root turns by R(delta) (in its own
+    frame) and the first spine bone by R(delta)^-1, so the chest keeps its orientation (its
+    position moves by the turn of the short root -> spine offset). Gradient descent on the root
+    orientation turns the whole body; this lets the depth turn the hips and legs under a
+    fixed upper body (a torso twist that the landmarks put in the pelvis)."""
+
+    def __init__(self, p, body_model):
+        import torch
+
+        self.delta = torch.zeros_like(p.global_orient, requires_grad=True)
+        names = body_model.pose_joint_names
+        self.spine = next(names.index(n) for n in _ROOT_SPINE if n in names)
+
+    def apply(self, p):
+        import roma
+        import torch
+
+        go = roma.rotvec_composition([p.global_orient, self.delta])
+        sp = roma.rotvec_composition([-self.delta, p.body_pose[:, self.spine]])
+        pose = torch.cat([p.body_pose[:, :self.spine], sp[:, None], p.body_pose[:, self.spine + 1:]], 1)
+        return replace(p, global_orient=go, body_pose=pose)
 
 
 def refit_to_joints(params, body_model, target_joints: np.ndarray, cfg: HumanAlignmentConfig):
