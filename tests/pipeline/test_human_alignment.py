@@ -110,7 +110,7 @@ def test_refit_matches_the_scaled_body(body, scene):
     assert not res.fell_back
     assert res.scale == pytest.approx(1 / 1.05, rel=0.03)
     # The scaled body is 5 % too small (scaling keeps the image); the depth refit moves towards
-    # the true body, away from that target: measured 2.5 cm from the target, 2.0 cm from the truth.
+    # the true body, away from that target: measured 2.3 cm from the target, 1.9 cm from the truth.
     assert res.refit_error < 0.035, res.refit_error
     truth_err = np.linalg.norm(res.track.joints - track.joints, axis=-1).mean()
     assert truth_err < 0.025, truth_err
@@ -145,12 +145,12 @@ def test_depth_refit_fixes_orientation_in_depth(body, scene):
         return np.degrees(roma.rotmat_geodesic_distance(R, roma.rotvec_to_rotmat(p.global_orient.double())).numpy())
 
     assert angle_deg(wrong) == pytest.approx([25.0, 25.0], abs=1e-3)
-    res = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(), track=est)
+    res = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=40), track=est)
     off = align_to_depth(wrong, body, frames, CAM, HumanAlignmentConfig(refit_iters=30, refit_w_depth=0), track=est)
     err = lambda r: np.linalg.norm(r.track.vertices - track.vertices, axis=-1).mean()  # noqa: E731
-    assert angle_deg(res.params).max() < 12.0, angle_deg(res.params)  # measured 9.2-9.3 deg (from 25)
+    assert angle_deg(res.params).max() < 10.0, angle_deg(res.params)  # measured 7.3-7.9 deg (from 25)
     assert angle_deg(off.params).min() > 20.0, angle_deg(off.params)
-    assert err(res) < 0.6 * err(off), (err(res), err(off))  # measured 5.1 vs 12.0 cm
+    assert err(res) < 0.6 * err(off), (err(res), err(off))  # measured 6.0 vs 12.0 cm
 
 
 def test_projective_depth_term_measures_the_depth_error(body, scene):

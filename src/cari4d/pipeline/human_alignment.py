@@ -58,7 +58,7 @@ class HumanAlignmentConfig:
     mask_erode: int = 1  # pixels of human mask erosion (depth edges mix foreground and background)
     max_frames: int = 0  # 0 = every frame with depth; else evenly spaced frames for the scale
     refit_iters: int = 90  # Adam steps of the parameter refit (0: translation only, shape kept)
-    refit_lr: float = 0.003  # Adam moves every weakly constrained parameter by ~lr per step: keep it small
+    refit_lr: float = 0.006  # Adam moves every weakly constrained parameter by ~lr per step: keep it small
     refit_w_shape: float = 1e-3
     # Depth term of the refit (ours): the observed human-mask depth points pull on a subset of
     # the body surface, which fixes what the image cannot show (orientation in depth, limb depth,
@@ -79,7 +79,7 @@ class HumanAlignmentConfig:
     refit_w_limit: float = 10.0  # knee/elbow limits (as the fit)
     refit_global_lr_scale: float = 4.0  # learning rate of global_orient and transl relative to refit_lr
     refit_nn_every: int = 4  # steps between nearest-vertex searches of the depth term
-    refit_pelvis_lr_scale: float = 0.0  # learning rate of the pelvis-only turn (_PelvisTurn); 0 = off
+    refit_pelvis_lr_scale: float = 2.0  # learning rate of the pelvis-only turn (_PelvisTurn); 0 = off
     # Projective depth term (ours): each body vertex of the refit subset that was visible (z-buffer
     # of the aligned body) and projects onto the human mask is compared with the depth at its pixel
     # (z residual, Geman-McClure with scale refit_proj_sigma). Unlike the nearest-neighbour term its
