@@ -20,8 +20,10 @@ the size change ``s X_c`` is a shape change (``refit_iters=0`` keeps the shape a
 exactly transformed track). anny has no uniform-scale parameter (its ``height``
 phenotype changes stature and some proportions), so the shape, pose and translation are refitted
 (``refit_to_depth``, the default: to the human-mask depth points, point-to-plane against a body
-vertex subset, keeping the fit's image; ``refit_w_depth=0``: only to the aligned joints) for ``refit_iters`` Adam steps (the reference's fitter uses 3 iterations of
-a closed-form solver; ours is gradient-based). The residual of that refit is reported.
+vertex subset, plus the depth at each visible vertex's own pixel, with a pelvis-only turn, keeping
+the fit's image weakly; ``refit_w_depth=0``: only to the aligned joints) for ``refit_iters`` Adam
+steps (the reference's fitter uses 3 iterations of a closed-form solver; ours is gradient-based).
+The residual of that refit is reported.
 """
 
 from __future__ import annotations
@@ -478,12 +480,16 @@ def refit_to_depth(params, body_model, target_joints: np.ndarray, obs_points: np
                    vis: np.ndarray | None = None):
     """Refit shape, pose and translation to the depth points, keeping the fit's image.
 
-    L = w_depth * mean GM(|q - nn_body(q)|) over observed points q (obs_points (T, N, 4), weight
-        in the last column) against ``refit_vertices`` body vertices (Geman-McClure, scale sigma)
+    L = w_depth * mean GM(|q - nn_body(q)|) over observed points q (obs_points (T, N, 7): point,
+        normal, weight) against the body vertices ``vidx`` (Geman-McClure, scale sigma)
+      + w_proj * mean GM(z_v - depth(pixel of v)) over those vertices visible in ``vis`` (T, M)
+        and on the human mask of ``maps`` (``_projective_maps``; None: no such term)
       + w_2d |proj(J) - proj(J_target)|^2 (px^2) + w_joints |J - J_target|^2 + w_acc |acc(J)|^2
       + pose prior (to the input pose) + knee/elbow limits + shape prior; target_joints (T, J, 3)
-    are the scaled fitted joints. The nearest neighbours are recomputed every step (the body
-    subset is small). Returns (params, mean joint distance to target_joints in metres).
+    are the scaled fitted joints. The nearest neighbours are recomputed every ``refit_nn_every``
+    steps. With ``refit_pelvis_lr_scale`` > 0 a pelvis-only turn (``_PelvisTurn``) is optimised
+    too and folded into the returned pose. Returns (params, mean joint distance to target_joints
+    in metres).
     """
     import torch
 
