@@ -183,11 +183,11 @@ def train(
     data: Optional[Path] = typer.Option(None, help="folder of synthetic sequences (default: generate)"),
     steps: int = typer.Option(600, help="training steps (the shipped model: 600)"),
     resume: bool = typer.Option(True),
-    real_init: bool = typer.Option(False, help="add samples initialised by the pipeline's own stages (docs/coconet.md)"),
+    init: str = typer.Option("real", help="initial poses: real (the pipeline's stages, shipped), perturbed (GT) or mix"),
 ) -> None:
     """Train the CoCoNet refinement and contact network on synthetic data."""
     train_cli = _entry("cari4d.coconet.train", "train_cli", "train")
-    train_cli(out, data=data, steps=steps, resume=resume, real_init=real_init)
+    train_cli(out, data=data, steps=steps, resume=resume, init=init)
 
 
 def main() -> None:

@@ -22,8 +22,9 @@ class RefineConfig:
     enabled: bool = True
     checkpoint: str | None = None  # None: the packaged default when present
     window: int = 32  # frames per temporal window (reference: 96; inference on non-overlapping windows)
-    # The shipped checkpoint (docs/coconet.md) predicts contacts well but its pose deltas did not
-    # reduce held-out errors, so they are off by default; a better-trained model can switch them on.
+    # The shipped checkpoint (docs/coconet.md) predicts contacts well on the pipeline's
+    # initialisations, but its pose deltas did not lower CD-c there (body-pose deltas: 4 of 6
+    # synth-bench sequences better, 2 worse, mean +0.7 cm), so they are off by default.
     apply_object: bool = False
     apply_body_pose: bool = False
     apply_body_transl: bool = False

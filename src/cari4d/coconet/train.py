@@ -239,30 +239,40 @@ def default_training_sequences(root: Path, count: int = 8, frames: int = 64, fir
 
 
 def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True,
-              align_depth: bool = True, real_init: bool = False) -> None:
-    """``real_init``: add samples whose initial poses come from the pipeline's initialisation stages
-    run on extra synthetic sequences (`cari4d.coconet.real_init`; generated, aligned and initialised
-    under OUT/real_init, cached) to the perturbed-ground-truth samples."""
+              align_depth: bool = True, init: str = "real") -> None:
+    """``init``: where the training inputs' initial poses come from -- ``"real"`` (the shipped model):
+    the pipeline's own initialisation stages run on synthetic sequences generated, depth-aligned and
+    initialised under OUT/real_init (`cari4d.coconet.real_init`, cached); ``"perturbed"``: ground
+    truth perturbed by `PerturbConfig` on the sequences in ``data`` (default: generated seeds 100-107);
+    ``"mix"``: both."""
     from rich.console import Console
 
     from cari4d.body import load_body_model
+    from cari4d.errors import InputError
 
+    if init not in ("real", "perturbed", "mix"):
+        raise InputError(f"--init must be real, perturbed or mix, not {init!r}.")
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = TrainConfig(steps=steps, data=DataConfig(window=16, stride=8, draws=3, align_depth=align_depth))
-    if data is None:
-        seqs = default_training_sequences(out / "sequences", console=console)
-    else:
-        seqs = sorted(p for p in Path(data).iterdir() if (p / "gt" / "gt.npz").is_file())
     body = load_body_model("anny")
-    samples = build_dataset(seqs, out, cfg.data, body, console)
-    if real_init:
+    parts: list = []  # None stands for the perturbed-ground-truth samples
+    perturbed = None
+    if init in ("perturbed", "mix"):
+        if data is None:
+            seqs = default_training_sequences(out / "sequences", console=console)
+        else:
+            seqs = sorted(p for p in Path(data).iterdir() if (p / "gt" / "gt.npz").is_file())
+        perturbed = build_dataset(seqs, out, cfg.data, body, console)
+        parts.append(None)
+    if init in ("real", "mix"):
         from cari4d.coconet.real_init import real_init_samples
 
         files = real_init_samples(out / "real_init", cfg.data, body, console)
-        samples = load_samples([None, *files], first=samples)
-        console.print(f"{len(files)} real-initialisation sequences added")
+        parts += files
+        console.print(f"{len(files)} real-initialisation sequences")
+    samples = load_samples(parts, first=perturbed)
     console.print(f"{len(samples['observed'])} windows of {cfg.data.window} frames; training {steps} steps")
     curve = train(samples, out, cfg, console, resume=resume)
     export_checkpoint(out / "checkpoint.pt", out / "coconet.pt")
