@@ -239,3 +239,21 @@ def test_missing_initialisation_cache_is_one_clear_error(tmp_path):
 
     with pytest.raises(InputError, match="stages before `refine`"):
         load_init_from_cache(tmp_path, reader=None)
+
+
+def test_pose_first_steps_train_without_the_contact_loss(tmp_path):
+    from cari4d.coconet.train import TrainConfig, train
+
+    rng = np.random.default_rng(0)
+    N, W, S, P = 3, 2, 16, 3
+    eye6 = np.array([1.0, 0, 0, 0, 1, 0], np.float32)
+    data = {"observed": rng.normal(size=(N, W, 8, S, S)).astype(np.float16),
+            "rendered": rng.normal(size=(N, W, 8, S, S)).astype(np.float16),
+            "obj_rot6d": np.tile(eye6, (N, W, 1)), "obj_transl": rng.normal(0, 0.1, (N, W, 3)).astype(np.float32),
+            "body_rot6d": np.tile(eye6, (N, W, P, 1)), "body_transl": rng.normal(0, 0.1, (N, W, 3)).astype(np.float32),
+            "contacts": (rng.random((N, W, 2)) > 0.5).astype(np.float32)}
+    cfg = TrainConfig(steps=4, batch=2, pose_first=2, warmup=1, save_every=10, val_fraction=0.0,
+                      model=CoCoNetConfig(dim=32, heads=2, ffn=64, num_shape=2))
+    curve = train(data, tmp_path, cfg)
+    assert curve["terms"]["contacts"][:2] == [0.0, 0.0]
+    assert min(curve["terms"]["contacts"][2:]) > 0.1  # BCE of an untrained head is ~0.69

@@ -11,7 +11,7 @@ import io
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,9 @@ class TrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
     normalise_targets: bool = False  # divide each L1 term by the target's mean size (`target_scales`)
+    # Steps trained on the pose terms alone before the contact loss joins: the contact BCE is easy
+    # to fit and otherwise dominates the trunk's gradient (docs/coconet.md).
+    pose_first: int = 0
     save_every: int = 100
     seed: int = 0
     val_fraction: float = 0.1
@@ -188,7 +191,8 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
                        cfg.clip, rng)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
-            terms = losses(model(b["observed"], b["rendered"]), b, cfg.weights, scales)
+            w = cfg.weights if step >= cfg.pose_first else replace(cfg.weights, contacts=0.0)
+            terms = losses(model(b["observed"], b["rendered"]), b, w, scales)
             loss = sum(terms.values())
             opt.zero_grad()
             loss.backward()
