@@ -76,3 +76,18 @@ def test_one_hand_grasp_uses_the_right_hand_only(body):
     obj = make_object("bottle", 4)
     m = animate(obj, body, "one_hand", 14, seed=4)
     assert not m.contacts[:, 0].any() and m.contacts[:, 1].sum() >= 4
+
+
+@pytest.mark.parametrize("interaction", ["lift_carry", "one_hand", "push", "rotate"])
+@pytest.mark.parametrize("frames", [3, 4])
+def test_very_short_sequences_are_scripted(body, interaction, frames):
+    obj = make_object("box", 1)
+    m = animate(obj, body, interaction, frames, seed=5)
+    assert m.object_pose.shape == (frames, 4, 4) and np.isfinite(m.joints).all()
+
+
+def test_too_few_frames_is_a_clear_error(body):
+    from cari4d.errors import InputError
+
+    with pytest.raises(InputError, match="at least 3 frames"):
+        animate(make_object("box", 1), body, "lift_carry", 2, seed=5)

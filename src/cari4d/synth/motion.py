@@ -18,9 +18,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cari4d.errors import InputError
 from cari4d.synth.objects import SynthObject
 
 INTERACTIONS = ("lift_carry", "one_hand", "push", "rotate")
+# The scripts cut a sequence into approach / grasp / move phases; fewer frames leave a phase empty.
+MIN_FRAMES = 3
 
 # Which interactions suit which family (two-handed carries need an object a person can span).
 FAMILY_INTERACTIONS = {
@@ -385,7 +388,8 @@ def _base_pose(rig: _Rig, tl: _Timeline, rng) -> np.ndarray:
     step = np.r_[0.0, np.linalg.norm(np.diff(tl.root_xy, axis=0), axis=1)]
     step += np.r_[0.0, np.abs(np.diff(tl.heading))] * 0.25
     phase = 2 * np.pi * np.cumsum(step) / 1.3
-    speed = np.convolve(step, np.ones(5) / 5, "same") * 30.0
+    # "full" then centre-crop: "same" returns the kernel's length when T < 5.
+    speed = np.convolve(step, np.ones(5) / 5, "full")[2:2 + T] * 30.0
     amp = np.clip(speed / 0.8, 0, 1) * 0.42
     sphi = np.sin(phase)
     pose[:, ix["upperleg01.L"], 0] = -amp * sphi
@@ -535,8 +539,11 @@ def animate(obj: SynthObject, body, interaction: str | None = None, frames: int 
     if shape is None:
         shape = np.array([[rng.uniform(0, 1), rng.uniform(0.45, 0.75), rng.uniform(0.3, 0.7),
                            rng.uniform(0.3, 0.7), rng.uniform(0.35, 0.75), rng.uniform(0.4, 0.6)]])
-    rig = _Rig(body, shape)
     T = int(frames)
+    if T < MIN_FRAMES:
+        raise InputError(f"a synthetic sequence needs at least {MIN_FRAMES} frames (got {T}); "
+                         f"pass --frames {MIN_FRAMES} or more.")
+    rig = _Rig(body, shape)
     tl = _script(obj, interaction, T, rng, cfg)
     R_wb = body_world_rotation(tl.heading)
     go = _mat_to_rotvec(R_wb)
