@@ -51,7 +51,7 @@ def test_blend_factor_is_in_unit_interval():
     blk = CoCoNet(SMALL).blocks[0]
     for v in (-50.0, 0.0, 50.0):
         blk.blend_logit.data.fill_(v)
-        assert 0.0 <= float(blk.blend) <= 1.0
+        assert 0.0 <= float(blk.blend.detach()) <= 1.0
     blk.blend_logit.data.fill_(0.0)
     assert float(blk.blend) == pytest.approx(0.5)
 
