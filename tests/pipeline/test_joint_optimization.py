@@ -14,7 +14,7 @@ import trimesh
 from cari4d.pipeline import losses as L
 from cari4d.pipeline.joint_optimization import (
     JointOptConfig, Keypoints2D, _lr_factor, _window, hand_skin_depth, keypoints_from_observations,
-    make_joint_function, optimize_joint,
+    make_joint_function, optimize_joint, outward_normals,
 )
 from cari4d.types import Camera, ObjectTrack
 
@@ -45,6 +45,39 @@ def test_contact_loss_skin_offset_pulls_to_the_skin_depth():
     off2 = torch.tensor([[0.0, 0.2], [0.0, 0.0]])
     assert L.contact_loss(hand, obj, active, offset=off2).item() == pytest.approx(0.0, abs=1e-8)
     assert L.contact_loss(hand, obj, active, nearest=near, offset=off2).item() == pytest.approx(0.0, abs=1e-8)
+
+
+def test_hand_penetration_loss_counts_only_points_inside_their_skin_depth():
+    # Plane z = 0, outward normal +z; the right hand is inactive.
+    hand = torch.tensor([[[[0.0, 0, 0.02], [0.0, 0, -0.01]], [[0.0, 0, -0.5], [0.0, 0, -0.5]]]])
+    near = torch.zeros(1, 2, 2, dtype=torch.long)
+    y = torch.zeros(1, 3)
+    n = torch.tensor([[0.0, 0.0, 1.0]])
+    obj_fn, nrm_fn = (lambda t, q: y[q]), (lambda t, q: n[q])
+    active = torch.tensor([[1.0, 0.0]])
+    off = torch.tensor([[0.005, 0.005], [0.0, 0.0]])
+    # 2 cm above: outside its 5 mm skin depth -> 0; 1 cm below: (0.005 + 0.01)^2.
+    got = L.hand_penetration_loss(hand, active, near, obj_fn, nrm_fn, off)
+    assert got.item() == pytest.approx(0.015 ** 2, rel=1e-5)
+    # A tangential offset does not count (point-to-plane distance) and without an offset the skin is the point.
+    hand2 = hand + torch.tensor([0.3, -0.2, 0.0])
+    assert L.hand_penetration_loss(hand2, active, near, obj_fn, nrm_fn).item() == pytest.approx(0.01 ** 2, rel=1e-5)
+    assert L.hand_penetration_loss(hand, torch.zeros(1, 2), near, obj_fn, nrm_fn, off).item() == 0.0
+
+
+def test_outward_normals_of_closed_meshes_only():
+    box = trimesh.creation.box((0.2, 0.1, 0.1))
+    idx = np.arange(len(box.faces))
+    centres = box.triangles_center
+    n = outward_normals(box.vertices, box.faces, idx)
+    assert ((n * centres).sum(-1) > 0).all()  # every face normal points away from the centre
+    n_inv = outward_normals(box.vertices, box.faces[:, ::-1], idx)  # inward winding is turned round
+    assert np.allclose(n_inv, n)
+    # Split vertices (a template with UV seams) still close up; an open mesh has no inside.
+    split_v = box.vertices[box.faces].reshape(-1, 3)
+    split_f = np.arange(len(split_v)).reshape(-1, 3)
+    assert outward_normals(split_v, split_f, idx) is not None
+    assert outward_normals(box.vertices, box.faces[1:], idx[:-1]) is None
 
 
 def test_joints2d_loss_known_projection_and_gate():
@@ -246,6 +279,28 @@ def test_hand_5cm_from_box_ends_in_contact(body):
     assert (dx > 0.0).all() and (dx < 0.05).all()
     assert (res.human.joints[:, idx, 0].min(1) < J[:, idx, 0].min(1) - 0.005).all()
     assert len(res.loss_log["contact"]) == res.steps_run and res.loss_log["contact"][-1] < res.loss_log["contact"][0]
+
+
+def _box_signed_distance(joints, idx, pose, half):
+    q = np.abs(np.einsum("tji,tpj->tpi", pose[:, :3, :3], joints[:, idx] - pose[:, None, :3, 3]))
+    outside = np.linalg.norm(np.maximum(q - half, 0.0), axis=-1)
+    return np.where((q < half).all(-1), -(half - q).min(-1), outside)
+
+
+def test_hand_inside_the_box_is_pushed_out_to_the_skin(body):
+    T = 3
+    p, J, idx, pose, obj = _box_beside_right_hand(body, T, -0.03)  # the face 3 cm past the hand's tip
+    assert _box_signed_distance(J, idx, pose, 0.05).min() < -0.01
+    contacts = np.tile([0.0, 1.0], (T, 1))
+    cfg = JointOptConfig(n_steps=150, w_pen=0.0)
+    # The contact term alone is content with a hand point one skin depth inside the surface.
+    res = optimize_joint(p, body, obj, contacts, CAM, cfg=replace(cfg, w_hand_pen=0.0))
+    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() < -0.01
+    res = optimize_joint(p, body, obj, contacts, CAM, cfg=cfg)
+    sd = _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05)
+    assert sd.min() > 0.0  # every hand point outside the box ...
+    assert _hand_box_distance(res.human.joints, idx, res.object.pose, 0.05).max() < 0.01  # ... and touching it
+    assert res.loss_log["hand_pen"][-1] < 0.01 * res.loss_log["hand_pen"][0]
 
 
 def test_hand_skin_depth_zero_at_surface_keypoints_and_a_finger_radius_inside(body):

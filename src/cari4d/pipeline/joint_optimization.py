@@ -87,6 +87,11 @@ class JointOptConfig:
     # (`hand_skin_depth`): a finger joint pulled onto the surface puts the finger inside the
     # object (measured on synth-bench: docs).
     contact_skin_offset: bool = True
+    # Hand points (in contact frames) closer to the object's inside than their skin depth: the
+    # contact term's unsigned distance is also zero one skin depth inside the surface, and the
+    # penetration proxy leaves the hands out. Weight as the contact term's: a millimetre inside
+    # costs what a millimetre of gap does. Needs a closed object mesh (off otherwise).
+    w_hand_pen: float = 200.0
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
@@ -371,20 +376,7 @@ class _NearestState:
 
     def contact_nearest(self, hand, R, tr, active):
         """(B, 2, P) nearest contact sample of each hand point (0 where the hand is inactive)."""
-        import torch
-
-        with torch.no_grad():
-            near = torch.zeros(hand.shape[:3], dtype=torch.long, device=hand.device)
-            t, h = (active > 0).nonzero(as_tuple=True)
-            if len(t):
-                x = torch.einsum("nji,npj->npi", R[t], hand[t, h] - tr[t, None])  # R^T (x - t)
-                if self.tree is not None:
-                    _, idx = self.tree.query(x.reshape(-1, 3).double().numpy())
-                    near[t, h] = torch.as_tensor(idx, dtype=torch.long).reshape(x.shape[:2])
-                else:
-                    d = torch.matmul(x, -2.0 * self.P_contact.T).add_(self.P_contact_sq)
-                    near[t, h] = d.min(-1).indices
-            return near
+        return contact_nearest(hand, R, tr, active, self.P_contact, self.P_contact_sq, self.tree)
 
     def refresh(self, R, tr, camera, chunk: int = 64):
         """Exact mask search over all frames with object poses R (T, 3, 3), tr (T, 3)."""
@@ -401,6 +393,40 @@ class _NearestState:
         from cari4d.pipeline import losses as L
 
         self.mask[s:e] = L.track_nearest(self.mt.pixels[s:e], uv.detach(), self.mask[s:e], self.g_mask, self.hops)
+
+
+def contact_nearest(hand, R, tr, active, P, P_sq=None, tree=None):
+    """(B, 2, P) index of each hand point's nearest object sample P (N, 3), object frame, with
+    poses R (B, 3, 3), tr (B, 3); 0 where ``active`` (B, 2) is 0. Searched in the object frame,
+    where the samples are fixed (a k-d ``tree`` over P on CPUs)."""
+    import torch
+
+    with torch.no_grad():
+        near = torch.zeros(hand.shape[:3], dtype=torch.long, device=hand.device)
+        t, h = (active > 0).nonzero(as_tuple=True)
+        if len(t):
+            x = torch.einsum("nji,npj->npi", R[t], hand[t, h] - tr[t, None])  # R^T (x - t)
+            if tree is not None:
+                _, idx = tree.query(x.reshape(-1, 3).double().numpy())
+                near[t, h] = torch.as_tensor(idx, dtype=torch.long).reshape(x.shape[:2])
+            else:
+                P_sq = P.pow(2).sum(-1) if P_sq is None else P_sq
+                near[t, h] = torch.matmul(x, -2.0 * P.T).add_(P_sq).min(-1).indices
+        return near
+
+
+def outward_normals(vertices, faces, face_idx):
+    """(n, 3) outward unit normals of the faces ``face_idx`` of a closed mesh; None when the mesh
+    is not closed (an object built from one depth view has no inside)."""
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    closed = m.copy()
+    closed.merge_vertices()  # templates often split vertices along UV seams; face order is kept
+    if not (closed.is_watertight and closed.is_winding_consistent):
+        return None
+    n = m.face_normals[np.asarray(face_idx)]
+    return -n if closed.volume < 0 else n
 
 
 def _hand_object_distance(hand, R, tr, P):
@@ -479,7 +505,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     # One sample set, each term a prefix of it; its size does not follow n_pen_points so that
     # the other terms' samples stay the same when the penetration uses fewer.
     n_max = max(cfg.n_pen_points, cfg.pen_sum_points, cfg.n_contact_points, cfg.n_mask_points, cfg.n_acc_points)
-    pts, _, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
+    pts, face_idx, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
     P = torch.as_tensor(pts, dtype=dt, device=dev)
     pose0 = torch.as_tensor(obj.pose, dtype=dt, device=dev)
     R0, t0 = pose0[:, :3, :3], pose0[:, :3, 3].clone()
@@ -523,6 +549,10 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     n_h = min(len(h) for h in hand_idx)
     hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)
     P_contact = P[: cfg.n_contact_points]
+    N_contact = None
+    if cfg.w_hand_pen > 0:
+        normals = outward_normals(obj.vertices, obj.faces, face_idx[: cfg.n_contact_points])
+        N_contact = None if normals is None else torch.as_tensor(normals, dtype=dt, device=dev)
     skin = None
     if cfg.contact_skin_offset:
         skin = torch.as_tensor(hand_skin_depth(body_model, bp.shape, hand_idx.cpu().numpy()), dtype=dt, device=dev)
@@ -561,7 +591,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     opt = torch.optim.Adam(variables, lr=cfg.lr)
     pen_start = int(round(cfg.n_steps * (1.0 - cfg.pen_last_fraction))) if pairs is not None else cfg.n_steps
-    names = ["contact", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior", "body_prior"]
+    names = ["contact", "hand_pen", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior", "body_prior"]
     log_rows: list[torch.Tensor] = []
     log_meta: list[tuple[int, float]] = []
     ema = None
@@ -612,17 +642,28 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         Q = torch.einsum("bij,nj->bni", R, P[:n_dense]) + tr[:, None]  # (B, N, 3) camera frame
         zero = Q.sum() * 0.0
         terms = {}
+        pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
+        in_contact = bool(active[s:e].any())
+        near = None
+        if in_contact and (nn is not None or N_contact is not None):
+            near = timed("contact_search", lambda: nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
+                         if nn is not None else contact_nearest(J[:, hand_idx], R, tr, active[s:e], P_contact))
+
         def contact_term():
-            pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
-            if nn is not None:
-                near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
+            if near is not None:
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
                                       nearest=near, offset=skin)
             with torch.no_grad():  # the search points; the chosen ones are posed with gradients
                 Qc = torch.einsum("bij,nj->bni", R, P_contact) + tr[:, None]
             return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
                                   offset=skin)
-        terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
+        terms["contact"] = timed("contact", contact_term) if in_contact else zero
+        if near is not None and N_contact is not None:
+            normal_fn = lambda t, n: (R[t] @ N_contact[n][..., None])[..., 0]  # noqa: E731
+            terms["hand_pen"] = timed("hand_pen", lambda: L.hand_penetration_loss(
+                J[:, hand_idx], active[s:e], near, pose_fn, normal_fn, skin))
+        else:
+            terms["hand_pen"] = zero
         if kp is not None:
             uv, valid, jidx = kp
             terms["j2d"] = timed("j2d", lambda: L.joints2d_loss(
@@ -652,7 +693,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))
         terms["transl_prior"] = timed("transl_prior", lambda: L.translation_prior(tr, t0[s:e]))
         terms["body_prior"] = L.translation_prior(J, J0[s:e]) if J0 is not None else zero
-        w = {"contact": cfg.w_contact, "j2d": cfg.w_j2d, "mask": cfg.w_mask, "pen": cfg.w_pen,
+        w = {"contact": cfg.w_contact, "hand_pen": cfg.w_hand_pen, "j2d": cfg.w_j2d, "mask": cfg.w_mask, "pen": cfg.w_pen,
              "acc_body": cfg.w_acc_body, "acc_object": cfg.w_acc_object, "transl_prior": cfg.w_transl_prior,
              "body_prior": cfg.w_body_prior}
         weighted = torch.stack([w[n] * terms[n] for n in names])

@@ -77,6 +77,33 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     return (active[t, h] * per_hand).sum() / B
 
 
+def hand_penetration_loss(hand_points: torch.Tensor, active: torch.Tensor, nearest: torch.Tensor,
+                          object_fn, normal_fn, offset: torch.Tensor | None = None) -> torch.Tensor:
+    """Squared depth (m^2) by which hand points sit closer to the object's inside than their skin.
+
+    hand_points (B, H, P, 3) camera frame; active (B, H) weights; nearest (B, H, P) each point's
+    nearest object sample; ``object_fn`` / ``normal_fn`` (frame (M,), sample (M,)) -> (M, 3) pose
+    the chosen samples and their outward normals. A point's signed distance is the point-to-plane
+    distance (x - y) . n to its nearest sample; below ``offset`` (H, P; its depth under the skin,
+    0 if None) the skin is inside the object. The contact term alone cannot see this: its
+    unsigned distance has a second zero one skin depth inside the surface.
+    Returns the sum over points and active hands, averaged over the B frames.
+    """
+    B = hand_points.shape[0]
+    t, h = (active > 0).nonzero(as_tuple=True)
+    if len(t) == 0:
+        return hand_points.sum() * 0.0
+    x = hand_points[t, h]  # (n, P, 3)
+    q = nearest[t, h]
+    tq = t[:, None].expand_as(q).reshape(-1)
+    y = object_fn(tq, q.reshape(-1)).reshape(x.shape)
+    n = normal_fn(tq, q.reshape(-1)).reshape(x.shape)
+    sd = ((x - y) * n).sum(-1)  # (n, P)
+    r = 0.0 if offset is None else offset[h]
+    depth = (r - sd).clamp_min(0.0)
+    return (active[t, h] * depth.pow(2).sum(-1)).sum() / B
+
+
 def _offset_sq(diff: torch.Tensor, offset: torch.Tensor | None) -> torch.Tensor:
     """(|diff| - offset)^2, or |diff|^2 without an offset; diff (..., 3), offset diff.shape[:-1]."""
     sq = diff.pow(2).sum(-1)
