@@ -287,20 +287,28 @@ def _box_signed_distance(joints, idx, pose, half):
     return np.where((q < half).all(-1), -(half - q).min(-1), outside)
 
 
-def test_hand_inside_the_box_is_pushed_out_to_the_skin(body):
+@pytest.mark.parametrize("skin_points", [48, 0])
+def test_hand_inside_the_box_is_pushed_out_to_the_skin(body, skin_points):
+    from cari4d.pipeline.joint_optimization import _hand_joints, joint_parents
+
     T = 3
     p, J, idx, pose, obj = _box_beside_right_hand(body, T, -0.03)  # the face 3 cm past the hand's tip
     assert _box_signed_distance(J, idx, pose, 0.05).min() < -0.01
+    skin = np.nonzero(np.isin(body._weights.argmax(1).numpy(),
+                              sorted(_hand_joints(body, joint_parents(body), ("right",)))))[0]
     contacts = np.tile([0.0, 1.0], (T, 1))
-    cfg = JointOptConfig(n_steps=150, w_pen=0.0)
+    cfg = JointOptConfig(n_steps=150, w_pen=0.0, hand_skin_points=skin_points)
     # The contact term alone is content with a hand point one skin depth inside the surface.
     res = optimize_joint(p, body, obj, contacts, CAM, cfg=replace(cfg, w_hand_pen=0.0))
     assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() < -0.01
+    inside_before = (_box_signed_distance(res.human.vertices, skin, res.object.pose, 0.05) < 0).sum()
     res = optimize_joint(p, body, obj, contacts, CAM, cfg=cfg)
-    sd = _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05)
-    assert sd.min() > 0.0  # every hand point outside the box ...
-    assert _hand_box_distance(res.human.joints, idx, res.object.pose, 0.05).max() < 0.01  # ... and touching it
+    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > 0.0  # joints outside ...
+    assert _hand_box_distance(res.human.joints, idx, res.object.pose, 0.05).max() < 0.01  # ... and touching
     assert res.loss_log["hand_pen"][-1] < 0.01 * res.loss_log["hand_pen"][0]
+    if skin_points:  # the skin itself: measured 248 -> 23 of 1 602 hand vertices inside, at most 3 mm
+        sd_skin = _box_signed_distance(res.human.vertices, skin, res.object.pose, 0.05)
+        assert sd_skin.min() > -0.005 and (sd_skin < 0).sum() < 0.2 * inside_before
 
 
 def test_hand_skin_depth_zero_at_surface_keypoints_and_a_finger_radius_inside(body):

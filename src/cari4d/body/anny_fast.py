@@ -150,11 +150,12 @@ class AnnyJointsFast:
         PR, Pt = allR[:, self._slot_pos], allt[:, self._slot_pos]
         return PR, Pt
 
-    def attach_points(self, points, bones) -> None:
+    def attach_points(self, points, bones) -> np.ndarray:
         """Attach extra points rigidly to bones; they are appended to the joints from then on.
 
         points (S, 3) camera-frame positions at the zero pose (zero global_orient and transl);
-        bones (S,) bone index each follows (its posed ancestor-or-self carries it).
+        bones (S,) bone index each follows (its posed ancestor-or-self carries it). Returns the
+        points' indices among all attached points (for `attached_at`); earlier ones are kept.
         """
         import torch
 
@@ -164,7 +165,9 @@ class AnnyJointsFast:
         slot = self.head_slot[torch.as_tensor(bones, device=self.device)]
         p = torch.as_tensor(points, dtype=self.dtype, device=self.device) @ self.R_canon  # R^T x, row form
         u = (PR[0, slot].transpose(-1, -2) @ (p - Pt[0, slot])[..., None])[..., 0]
-        self.att_slot, self.att_u = slot, u
+        start = len(self.att_slot)
+        self.att_slot, self.att_u = torch.cat([self.att_slot, slot]), torch.cat([self.att_u, u])
+        return np.arange(start, start + len(slot))
 
     def state(self, global_orient, body_pose, hand_pose, transl):
         """Per-frame bone frames of a window: (slot rotations (W, slots, 3, 3), slot origins

@@ -92,6 +92,9 @@ class JointOptConfig:
     # penetration proxy leaves the hands out. Weight as the contact term's: a millimetre inside
     # costs what a millimetre of gap does. Needs a closed object mesh (off otherwise).
     w_hand_pen: float = 200.0
+    # Hand skin vertices per hand that the term keeps outside (anny's fast kinematics; other
+    # models, or 0: the hand's contact points with their skin depth instead)
+    hand_skin_points: int = 48
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
@@ -249,10 +252,10 @@ def joint_parents(body_model) -> np.ndarray:
     return np.where(pred < 0, -1, pred)
 
 
-def _hand_joints(body_model, parents: np.ndarray) -> set[int]:
+def _hand_joints(body_model, parents: np.ndarray, sides=("left", "right")) -> set[int]:
     """Wrist joints and all their descendants."""
     out = set()
-    for side in ("left", "right"):
+    for side in sides:
         out.add(int(body_model.hand_point_indices(side)[0]))
     changed = True
     while changed:
@@ -262,6 +265,32 @@ def _hand_joints(body_model, parents: np.ndarray) -> set[int]:
                 out.add(j)
                 changed = True
     return out
+
+
+def attach_hand_skin(body_model, shape, fast, n_per_hand: int) -> np.ndarray | None:
+    """Attach ``n_per_hand`` vertices of each hand's skin to the fast kinematics (rigidly, to
+    their dominant bone); (2, n) attached-point indices (left, right), or None without the
+    skinning weights. Spread by farthest-point sampling over the rest mesh, deterministically."""
+    import torch
+
+    if fast is None or not hasattr(body_model, "_weights") or n_per_hand <= 0:
+        return None
+    with torch.no_grad():
+        p = replace(body_model.zero_params(1), shape=shape[:1].detach())
+        V = body_model.forward(p, vertices=True).vertices[0].double().cpu().numpy()
+    dominant = body_model._weights.argmax(1).cpu().numpy()
+    parents = joint_parents(body_model)
+    out = []
+    for side in ("left", "right"):
+        cand = np.nonzero(np.isin(dominant, sorted(_hand_joints(body_model, parents, (side,)))))[0]
+        pick = [int(cand[0])]
+        d = np.linalg.norm(V[cand] - V[pick[0]], axis=1)
+        for _ in range(min(n_per_hand, len(cand)) - 1):
+            pick.append(int(cand[int(d.argmax())]))
+            d = np.minimum(d, np.linalg.norm(V[cand] - V[pick[-1]], axis=1))
+        out.append(fast.attach_points(V[pick], dominant[pick]))
+    n = min(len(o) for o in out)
+    return np.stack([o[:n] for o in out])
 
 
 def hand_skin_depth(body_model, shape, hand_idx: np.ndarray) -> np.ndarray:
@@ -334,9 +363,7 @@ def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, rad
     sel = radius > 0
     if not sel.any():
         return proxy
-    fast.attach_points(centre[sel], dominant[cand[sel]])
-    nJ = len(body_model.joint_names)
-    ids = nJ + np.arange(int(sel.sum()))
+    ids = len(body_model.joint_names) + fast.attach_points(centre[sel], dominant[cand[sel]])
     return CapsuleProxy(np.concatenate([proxy.start, ids]), np.concatenate([proxy.end, ids]),
                         np.concatenate([proxy.r0, radius[sel]]), np.concatenate([proxy.r1, radius[sel]]),
                         proxy.fit_rmse)
@@ -582,6 +609,10 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                                cfg.capsule_radius_scale)
         pairs = L.PenetrationPairs(proxy, cfg.pen_margin, clearance=cfg.pen_clearance, slack=cfg.pen_pair_slack,
                                    n_joints=nJ if fast is not None else None)
+    hand_skin = None
+    if N_contact is not None:
+        hs = attach_hand_skin(body_model, bp.shape, fast, cfg.hand_skin_points)
+        hand_skin = None if hs is None else torch.as_tensor(hs, device=dev)
     # Object samples: the terms use nested prefixes of one sample set; the dense ones only
     # need the largest of the mask / acceleration / contact prefixes in each step.
     n_dense = max(cfg.n_mask_points if mt is not None else 0, cfg.n_acc_points)
@@ -617,6 +648,19 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     if cfg.w_body_prior > 0:
         with torch.no_grad():
             J0 = torch.cat([window_state(a, min(a + 256, T))[0] for a in range(0, T, 256)])
+
+    def hand_pen_term(J, attached, R, tr, pose_fn, near, s, e):
+        normal_fn = lambda t, n: (R[t] @ N_contact[n][..., None])[..., 0]  # noqa: E731
+        act = active[s:e]
+        if hand_skin is None or attached is None:  # the contact points, each with its skin depth
+            return L.hand_penetration_loss(J[:, hand_idx], act, near, pose_fn, normal_fn, skin)
+        B = e - s
+        t_ = torch.arange(B, device=dev)[:, None, None].expand(B, *hand_skin.shape)
+        a_ = hand_skin[None].expand(B, -1, -1)
+        x = attached(t_.reshape(-1), a_.reshape(-1)).reshape(B, *hand_skin.shape, 3)  # (B, 2, n, 3)
+        near_skin = contact_nearest(x, R, tr, act, P_contact, nn.P_contact_sq if nn is not None else None,
+                                    nn.tree if nn is not None else None)
+        return L.hand_penetration_loss(x, act, near_skin, pose_fn, normal_fn)
 
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)
@@ -659,9 +703,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                                   offset=skin)
         terms["contact"] = timed("contact", contact_term) if in_contact else zero
         if near is not None and N_contact is not None:
-            normal_fn = lambda t, n: (R[t] @ N_contact[n][..., None])[..., 0]  # noqa: E731
-            terms["hand_pen"] = timed("hand_pen", lambda: L.hand_penetration_loss(
-                J[:, hand_idx], active[s:e], near, pose_fn, normal_fn, skin))
+            terms["hand_pen"] = timed("hand_pen", lambda: hand_pen_term(J, attached, R, tr, pose_fn, near, s, e))
         else:
             terms["hand_pen"] = zero
         if kp is not None:
