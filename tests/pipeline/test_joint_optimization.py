@@ -491,3 +491,13 @@ def test_mask_term_pulls_object_onto_mask_and_ignores_occluded_part(body):
     shift_blind = np.abs(blind.object.pose[:, 0, 3] - true[0, 3]).max()
     # measured 1.1 cm (mostly the depth bias above, seen along x) vs 4.9 cm without the person mask
     assert shift_ok < 0.015 and shift_blind > 3 * shift_ok, (shift_ok, shift_blind)
+
+
+def test_hand_near_the_object_is_kept_out_without_predicted_contact(body):
+    T = 3
+    p, J, idx, pose, obj = _box_beside_right_hand(body, T, -0.03)
+    no_contact = np.zeros((T, 2))
+    res = optimize_joint(p, body, obj, no_contact, CAM, cfg=JointOptConfig(n_steps=150, w_pen=0.0))
+    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > -0.002
+    far = optimize_joint(p, body, obj, no_contact, CAM, cfg=JointOptConfig(n_steps=150, w_pen=0.0, hand_pen_near=0.0))
+    assert _box_signed_distance(far.human.joints, idx, far.object.pose, 0.05).min() < -0.01

@@ -95,6 +95,7 @@ class JointOptConfig:
     # Hand skin vertices per hand that the term keeps outside (anny's fast kinematics; other
     # models, or 0: the hand's contact points with their skin depth instead)
     hand_skin_points: int = 48
+    hand_pen_near: float = 0.10  # metres: hands this near the object at the start are kept out of it
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
@@ -583,11 +584,16 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     skin = None
     if cfg.contact_skin_offset:
         skin = torch.as_tensor(hand_skin_depth(body_model, bp.shape, hand_idx.cpu().numpy()), dtype=dt, device=dev)
-    if cfg.contact_gate is not None and bool(active.any()):
+    d0 = None
+    if (cfg.contact_gate is not None and bool(active.any())) or N_contact is not None:
         with torch.no_grad():
             d0 = torch.cat([_hand_object_distance(joints_fn(bp.frames(slice(a, min(a + 64, T))))[:, hand_idx],
                                                   R0[a : a + 64], t0[a : a + 64], P_contact) for a in range(0, T, 64)])
+    if cfg.contact_gate is not None and bool(active.any()):
         active = active * (d0 < cfg.contact_gate).to(dt)
+    # Hands the penetration of hand and object is checked for: near the object at the start, in
+    # contact or not (a missed or gated contact must not let the object slide into the hand).
+    near_hands = None if N_contact is None else torch.maximum(active, (d0 < cfg.hand_pen_near).to(dt))
     kp = None
     if obs2d is not None and cfg.w_j2d > 0:
         k = keypoints_from_observations(obs2d, body_model)
@@ -649,18 +655,19 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         with torch.no_grad():
             J0 = torch.cat([window_state(a, min(a + 256, T))[0] for a in range(0, T, 256)])
 
-    def hand_pen_term(J, attached, R, tr, pose_fn, near, s, e):
+    def hand_pen_term(J, attached, R, tr, pose_fn, s, e):
         normal_fn = lambda t, n: (R[t] @ N_contact[n][..., None])[..., 0]  # noqa: E731
-        act = active[s:e]
+        act = near_hands[s:e]
         if hand_skin is None or attached is None:  # the contact points, each with its skin depth
-            return L.hand_penetration_loss(J[:, hand_idx], act, near, pose_fn, normal_fn, skin)
-        B = e - s
-        t_ = torch.arange(B, device=dev)[:, None, None].expand(B, *hand_skin.shape)
-        a_ = hand_skin[None].expand(B, -1, -1)
-        x = attached(t_.reshape(-1), a_.reshape(-1)).reshape(B, *hand_skin.shape, 3)  # (B, 2, n, 3)
-        near_skin = contact_nearest(x, R, tr, act, P_contact, nn.P_contact_sq if nn is not None else None,
-                                    nn.tree if nn is not None else None)
-        return L.hand_penetration_loss(x, act, near_skin, pose_fn, normal_fn)
+            x, offset = J[:, hand_idx], skin
+        else:  # skin vertices, on the surface
+            B = e - s
+            t_ = torch.arange(B, device=dev)[:, None, None].expand(B, *hand_skin.shape)
+            a_ = hand_skin[None].expand(B, -1, -1)
+            x, offset = attached(t_.reshape(-1), a_.reshape(-1)).reshape(B, *hand_skin.shape, 3), None
+        near = contact_nearest(x, R, tr, act, P_contact, nn.P_contact_sq if nn is not None else None,
+                               nn.tree if nn is not None else None)
+        return L.hand_penetration_loss(x, act, near, pose_fn, normal_fn, offset)
 
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)
@@ -687,23 +694,19 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         zero = Q.sum() * 0.0
         terms = {}
         pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
-        in_contact = bool(active[s:e].any())
-        near = None
-        if in_contact and (nn is not None or N_contact is not None):
-            near = timed("contact_search", lambda: nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
-                         if nn is not None else contact_nearest(J[:, hand_idx], R, tr, active[s:e], P_contact))
 
         def contact_term():
-            if near is not None:
+            if nn is not None:
+                near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
                                       nearest=near, offset=skin)
             with torch.no_grad():  # the search points; the chosen ones are posed with gradients
                 Qc = torch.einsum("bij,nj->bni", R, P_contact) + tr[:, None]
             return L.contact_loss(J[:, hand_idx], Qc, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
                                   offset=skin)
-        terms["contact"] = timed("contact", contact_term) if in_contact else zero
-        if near is not None and N_contact is not None:
-            terms["hand_pen"] = timed("hand_pen", lambda: hand_pen_term(J, attached, R, tr, pose_fn, near, s, e))
+        terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
+        if near_hands is not None and bool(near_hands[s:e].any()):
+            terms["hand_pen"] = timed("hand_pen", lambda: hand_pen_term(J, attached, R, tr, pose_fn, s, e))
         else:
             terms["hand_pen"] = zero
         if kp is not None:
