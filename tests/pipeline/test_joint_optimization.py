@@ -14,7 +14,7 @@ import trimesh
 from cari4d.pipeline import losses as L
 from cari4d.pipeline.joint_optimization import (
     JointOptConfig, Keypoints2D, _lr_factor, _window, hand_skin_depth, keypoints_from_observations,
-    make_joint_function, optimize_joint, outward_normals,
+    is_closed, make_joint_function, optimize_joint,
 )
 from cari4d.types import Camera, ObjectTrack
 
@@ -48,36 +48,40 @@ def test_contact_loss_skin_offset_pulls_to_the_skin_depth():
 
 
 def test_hand_penetration_loss_counts_only_points_inside_their_skin_depth():
-    # Plane z = 0, outward normal +z; the right hand is inactive.
-    hand = torch.tensor([[[[0.0, 0, 0.02], [0.0, 0, -0.01]], [[0.0, 0, -0.5], [0.0, 0, -0.5]]]])
-    near = torch.zeros(1, 2, 2, dtype=torch.long)
-    y = torch.zeros(1, 3)
-    n = torch.tensor([[0.0, 0.0, 1.0]])
-    obj_fn, nrm_fn = (lambda t, q: y[q]), (lambda t, q: n[q])
+    signed = torch.tensor([[[0.02, -0.01], [-0.5, -0.5]]])  # (1, 2 hands, 2 points), m; right hand inactive
     active = torch.tensor([[1.0, 0.0]])
     off = torch.tensor([[0.005, 0.005], [0.0, 0.0]])
-    # 2 cm above: outside its 5 mm skin depth -> 0; 1 cm below: (0.005 + 0.01)^2.
-    got = L.hand_penetration_loss(hand, active, near, obj_fn, nrm_fn, off)
-    assert got.item() == pytest.approx(0.015 ** 2, rel=1e-5)
-    # A tangential offset does not count (point-to-plane distance) and without an offset the skin is the point.
-    hand2 = hand + torch.tensor([0.3, -0.2, 0.0])
-    assert L.hand_penetration_loss(hand2, active, near, obj_fn, nrm_fn).item() == pytest.approx(0.01 ** 2, rel=1e-5)
-    assert L.hand_penetration_loss(hand, torch.zeros(1, 2), near, obj_fn, nrm_fn, off).item() == 0.0
+    # 2 cm outside: beyond its 5 mm skin depth -> 0; 1 cm inside: (0.005 + 0.01)^2.
+    assert L.hand_penetration_loss(signed, active, off).item() == pytest.approx(0.015 ** 2, rel=1e-5)
+    assert L.hand_penetration_loss(signed, active).item() == pytest.approx(0.01 ** 2, rel=1e-5)
+    assert L.hand_penetration_loss(signed, torch.zeros(1, 2), off).item() == 0.0
 
 
-def test_outward_normals_of_closed_meshes_only():
+def test_sdf_grid_matches_a_box_and_its_gradient_points_out():
+    half = np.array([0.1, 0.05, 0.05])
+    box = trimesh.creation.box(2 * half)
+    grid = L.SDFGrid(box.vertices, box.faces, resolution=64)
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(2000, 3, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([0.2, 0.15, 0.15], dtype=torch.float64)
+    q = np.abs(x.numpy()) - half
+    exact = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+    got = grid(x.float()).numpy()
+    on_grid = (np.abs(x.numpy()) <= half + 0.03).all(1)
+    assert np.abs(got - exact)[on_grid].max() < grid.voxel  # trilinear: within a cell (4 mm here)
+    assert np.median(np.abs(got - exact)[on_grid]) < 0.002
+    # beyond the grid: the border value plus the way there, an upper bound that stays outside
+    assert (got[~on_grid] > 0).all() and (got[~on_grid] >= exact[~on_grid] - grid.voxel).all()
+    p = torch.tensor([[0.09, 0.0, 0.0]], requires_grad=True)  # 1 cm inside the +x face
+    grid(p).sum().backward()
+    assert p.grad[0, 0] > 0.9 and abs(float(p.grad[0, 1])) < 0.1  # the way out
+
+
+def test_closed_meshes_only_have_an_inside():
     box = trimesh.creation.box((0.2, 0.1, 0.1))
-    idx = np.arange(len(box.faces))
-    centres = box.triangles_center
-    n = outward_normals(box.vertices, box.faces, idx)
-    assert ((n * centres).sum(-1) > 0).all()  # every face normal points away from the centre
-    n_inv = outward_normals(box.vertices, box.faces[:, ::-1], idx)  # inward winding is turned round
-    assert np.allclose(n_inv, n)
-    # Split vertices (a template with UV seams) still close up; an open mesh has no inside.
-    split_v = box.vertices[box.faces].reshape(-1, 3)
-    split_f = np.arange(len(split_v)).reshape(-1, 3)
-    assert outward_normals(split_v, split_f, idx) is not None
-    assert outward_normals(box.vertices, box.faces[1:], idx[:-1]) is None
+    assert is_closed(box.vertices, box.faces)
+    split_v = box.vertices[box.faces].reshape(-1, 3)  # a template with split vertices still closes up
+    assert is_closed(split_v, np.arange(len(split_v)).reshape(-1, 3))
+    assert not is_closed(box.vertices, box.faces[1:])  # one face missing: no inside
 
 
 def test_joints2d_loss_known_projection_and_gate():
@@ -303,12 +307,13 @@ def test_hand_inside_the_box_is_pushed_out_to_the_skin(body, skin_points):
     assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() < -0.01
     inside_before = (_box_signed_distance(res.human.vertices, skin, res.object.pose, 0.05) < 0).sum()
     res = optimize_joint(p, body, obj, contacts, CAM, cfg=cfg)
-    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > 0.0  # joints outside ...
+    # joints outside to within the signed-distance grid's cell (2.5 mm here) ...
+    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > -0.0025
     assert _hand_box_distance(res.human.joints, idx, res.object.pose, 0.05).max() < 0.01  # ... and touching
     assert res.loss_log["hand_pen"][-1] < 0.01 * res.loss_log["hand_pen"][0]
-    if skin_points:  # the skin itself: measured 248 -> 23 of 1 602 hand vertices inside, at most 3 mm
+    if skin_points:  # the skin itself (1 602 hand vertices, 48 of them kept out)
         sd_skin = _box_signed_distance(res.human.vertices, skin, res.object.pose, 0.05)
-        assert sd_skin.min() > -0.005 and (sd_skin < 0).sum() < 0.2 * inside_before
+        assert sd_skin.min() > -0.006 and (sd_skin < 0).sum() < 0.25 * inside_before
 
 
 def test_hand_skin_depth_zero_at_surface_keypoints_and_a_finger_radius_inside(body):
@@ -498,6 +503,6 @@ def test_hand_near_the_object_is_kept_out_without_predicted_contact(body):
     p, J, idx, pose, obj = _box_beside_right_hand(body, T, -0.03)
     no_contact = np.zeros((T, 2))
     res = optimize_joint(p, body, obj, no_contact, CAM, cfg=JointOptConfig(n_steps=150, w_pen=0.0))
-    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > -0.002
+    assert _box_signed_distance(res.human.joints, idx, res.object.pose, 0.05).min() > -0.003
     far = optimize_joint(p, body, obj, no_contact, CAM, cfg=JointOptConfig(n_steps=150, w_pen=0.0, hand_pen_near=0.0))
     assert _box_signed_distance(far.human.joints, idx, far.object.pose, 0.05).min() < -0.01

@@ -90,12 +90,16 @@ class JointOptConfig:
     # Hand points (in contact frames) closer to the object's inside than their skin depth: the
     # contact term's unsigned distance is also zero one skin depth inside the surface, and the
     # penetration proxy leaves the hands out. Weight as the contact term's: a millimetre inside
-    # costs what a millimetre of gap does. Needs a closed object mesh (off otherwise).
+    # costs what a millimetre of gap does. Needs a closed object mesh (off otherwise): its
+    # signed distance comes from a grid (nearest-sample normals pushed hands through thin parts).
     w_hand_pen: float = 200.0
     # Hand skin vertices per hand that the term keeps outside (anny's fast kinematics; other
     # models, or 0: the hand's contact points with their skin depth instead)
     hand_skin_points: int = 48
     hand_pen_near: float = 0.10  # metres: hands this near the object at the start are kept out of it
+    # cells per side of the object's signed-distance grid (built once, object frame; 96: 1.1 cm
+    # cells for a 1 m chair, ~3 s of setup on these CPUs)
+    hand_pen_grid: int = 96
     n_contact_points: int = 1000
     j2d_min_conf: float = 0.3
     n_pen_points: int = 2000  # measured against 6 000 (docs); raise it for objects much larger than ~30 cm
@@ -443,18 +447,14 @@ def contact_nearest(hand, R, tr, active, P, P_sq=None, tree=None):
         return near
 
 
-def outward_normals(vertices, faces, face_idx):
-    """(n, 3) outward unit normals of the faces ``face_idx`` of a closed mesh; None when the mesh
-    is not closed (an object built from one depth view has no inside)."""
+def is_closed(vertices, faces) -> bool:
+    """Whether a mesh has an inside (watertight, consistent winding) once split vertices are
+    merged (templates often split them along UV seams); a mesh built from one depth view has none."""
     import trimesh
 
     m = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
-    closed = m.copy()
-    closed.merge_vertices()  # templates often split vertices along UV seams; face order is kept
-    if not (closed.is_watertight and closed.is_winding_consistent):
-        return None
-    n = m.face_normals[np.asarray(face_idx)]
-    return -n if closed.volume < 0 else n
+    m.merge_vertices()
+    return bool(m.is_watertight and m.is_winding_consistent)
 
 
 def _hand_object_distance(hand, R, tr, P):
@@ -533,7 +533,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     # One sample set, each term a prefix of it; its size does not follow n_pen_points so that
     # the other terms' samples stay the same when the penetration uses fewer.
     n_max = max(cfg.n_pen_points, cfg.pen_sum_points, cfg.n_contact_points, cfg.n_mask_points, cfg.n_acc_points)
-    pts, face_idx, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
+    pts, _, _ = sample_surface(obj.vertices, obj.faces, n_max, seed=cfg.seed)
     P = torch.as_tensor(pts, dtype=dt, device=dev)
     pose0 = torch.as_tensor(obj.pose, dtype=dt, device=dev)
     R0, t0 = pose0[:, :3, :3], pose0[:, :3, 3].clone()
@@ -577,15 +577,14 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     n_h = min(len(h) for h in hand_idx)
     hand_idx = torch.as_tensor([h[:n_h] for h in hand_idx], device=dev)  # (2, P)
     P_contact = P[: cfg.n_contact_points]
-    N_contact = None
-    if cfg.w_hand_pen > 0:
-        normals = outward_normals(obj.vertices, obj.faces, face_idx[: cfg.n_contact_points])
-        N_contact = None if normals is None else torch.as_tensor(normals, dtype=dt, device=dev)
+    sdf = None
+    if cfg.w_hand_pen > 0 and is_closed(obj.vertices, obj.faces):
+        sdf = timed("sdf_grid", lambda: L.SDFGrid(obj.vertices, obj.faces, cfg.hand_pen_grid, dtype=dt, device=dev))
     skin = None
     if cfg.contact_skin_offset:
         skin = torch.as_tensor(hand_skin_depth(body_model, bp.shape, hand_idx.cpu().numpy()), dtype=dt, device=dev)
     d0 = None
-    if (cfg.contact_gate is not None and bool(active.any())) or N_contact is not None:
+    if (cfg.contact_gate is not None and bool(active.any())) or sdf is not None:
         with torch.no_grad():
             d0 = torch.cat([_hand_object_distance(joints_fn(bp.frames(slice(a, min(a + 64, T))))[:, hand_idx],
                                                   R0[a : a + 64], t0[a : a + 64], P_contact) for a in range(0, T, 64)])
@@ -593,7 +592,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         active = active * (d0 < cfg.contact_gate).to(dt)
     # Hands the penetration of hand and object is checked for: near the object at the start, in
     # contact or not (a missed or gated contact must not let the object slide into the hand).
-    near_hands = None if N_contact is None else torch.maximum(active, (d0 < cfg.hand_pen_near).to(dt))
+    near_hands = None if sdf is None else torch.maximum(active, (d0 < cfg.hand_pen_near).to(dt))
     kp = None
     if obs2d is not None and cfg.w_j2d > 0:
         k = keypoints_from_observations(obs2d, body_model)
@@ -616,7 +615,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         pairs = L.PenetrationPairs(proxy, cfg.pen_margin, clearance=cfg.pen_clearance, slack=cfg.pen_pair_slack,
                                    n_joints=nJ if fast is not None else None)
     hand_skin = None
-    if N_contact is not None:
+    if sdf is not None:
         hs = attach_hand_skin(body_model, bp.shape, fast, cfg.hand_skin_points)
         hand_skin = None if hs is None else torch.as_tensor(hs, device=dev)
     # Object samples: the terms use nested prefixes of one sample set; the dense ones only
@@ -655,8 +654,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         with torch.no_grad():
             J0 = torch.cat([window_state(a, min(a + 256, T))[0] for a in range(0, T, 256)])
 
-    def hand_pen_term(J, attached, R, tr, pose_fn, s, e):
-        normal_fn = lambda t, n: (R[t] @ N_contact[n][..., None])[..., 0]  # noqa: E731
+    def hand_pen_term(J, attached, R, tr, s, e):
         act = near_hands[s:e]
         if hand_skin is None or attached is None:  # the contact points, each with its skin depth
             x, offset = J[:, hand_idx], skin
@@ -665,9 +663,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             t_ = torch.arange(B, device=dev)[:, None, None].expand(B, *hand_skin.shape)
             a_ = hand_skin[None].expand(B, -1, -1)
             x, offset = attached(t_.reshape(-1), a_.reshape(-1)).reshape(B, *hand_skin.shape, 3), None
-        near = contact_nearest(x, R, tr, act, P_contact, nn.P_contact_sq if nn is not None else None,
-                               nn.tree if nn is not None else None)
-        return L.hand_penetration_loss(x, act, near, pose_fn, normal_fn, offset)
+        x_obj = torch.einsum("bji,bhpj->bhpi", R, x - tr[:, None, None])  # R^T (x - t): the grid's frame
+        return L.hand_penetration_loss(sdf(x_obj), act, offset)
 
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)
@@ -706,7 +703,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
                                   offset=skin)
         terms["contact"] = timed("contact", contact_term) if bool(active[s:e].any()) else zero
         if near_hands is not None and bool(near_hands[s:e].any()):
-            terms["hand_pen"] = timed("hand_pen", lambda: hand_pen_term(J, attached, R, tr, pose_fn, s, e))
+            terms["hand_pen"] = timed("hand_pen", lambda: hand_pen_term(J, attached, R, tr, s, e))
         else:
             terms["hand_pen"] = zero
         if kp is not None:

@@ -77,31 +77,49 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     return (active[t, h] * per_hand).sum() / B
 
 
-def hand_penetration_loss(hand_points: torch.Tensor, active: torch.Tensor, nearest: torch.Tensor,
-                          object_fn, normal_fn, offset: torch.Tensor | None = None) -> torch.Tensor:
+def hand_penetration_loss(signed: torch.Tensor, active: torch.Tensor,
+                          offset: torch.Tensor | None = None) -> torch.Tensor:
     """Squared depth (m^2) by which hand points sit closer to the object's inside than their skin.
 
-    hand_points (B, H, P, 3) camera frame; active (B, H) weights; nearest (B, H, P) each point's
-    nearest object sample; ``object_fn`` / ``normal_fn`` (frame (M,), sample (M,)) -> (M, 3) pose
-    the chosen samples and their outward normals. A point's signed distance is the point-to-plane
-    distance (x - y) . n to its nearest sample; below ``offset`` (H, P; its depth under the skin,
-    0 if None) the skin is inside the object. The contact term alone cannot see this: its
-    unsigned distance has a second zero one skin depth inside the surface.
+    signed (B, H, P) signed distance of each hand point to the object, negative inside; active
+    (B, H) weights; ``offset`` (H, P) each point's depth under the skin (0 if None): below it
+    the skin is inside the object. The contact term alone cannot see this: its unsigned distance
+    has a second zero one skin depth inside the surface.
     Returns the sum over points and active hands, averaged over the B frames.
     """
-    B = hand_points.shape[0]
-    t, h = (active > 0).nonzero(as_tuple=True)
-    if len(t) == 0:
-        return hand_points.sum() * 0.0
-    x = hand_points[t, h]  # (n, P, 3)
-    q = nearest[t, h]
-    tq = t[:, None].expand_as(q).reshape(-1)
-    y = object_fn(tq, q.reshape(-1)).reshape(x.shape)
-    n = normal_fn(tq, q.reshape(-1)).reshape(x.shape)
-    sd = ((x - y) * n).sum(-1)  # (n, P)
-    r = 0.0 if offset is None else offset[h]
-    depth = (r - sd).clamp_min(0.0)
-    return (active[t, h] * depth.pow(2).sum(-1)).sum() / B
+    r = 0.0 if offset is None else offset
+    depth = (r - signed).clamp_min(0.0).pow(2).sum(-1)  # (B, H)
+    return (active * depth).sum() / signed.shape[0]
+
+
+class SDFGrid:
+    """Signed distance of a closed mesh sampled on a regular grid (its own frame), looked up
+    trilinearly; differentiable in the query points. Outside the grid the distance to the grid's
+    box is added to the border value, so far points stay outside."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, resolution: int = 64, margin: float = 0.03,
+                 dtype=None, device=None):
+        from cari4d.geometry.mesh_query import signed_distance
+
+        V = np.asarray(vertices, np.float64)
+        lo, hi = V.min(0) - margin, V.max(0) + margin
+        axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        sd = signed_distance(g, V, faces).reshape((resolution,) * 3)  # [x, y, z]
+        dtype = dtype or torch.float32
+        # grid_sample reads volumes as (D, H, W) = (z, y, x) and coordinates as (x, y, z)
+        self.volume = torch.as_tensor(sd.transpose(2, 1, 0).copy(), dtype=dtype, device=device)[None, None]
+        self.lo = torch.as_tensor(lo, dtype=dtype, device=device)
+        self.hi = torch.as_tensor(hi, dtype=dtype, device=device)
+        self.voxel = float((hi - lo).max() / (resolution - 1))
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., 3) points -> (...) signed distance (m), negative inside."""
+        u = 2.0 * (x - self.lo) / (self.hi - self.lo) - 1.0
+        val = torch.nn.functional.grid_sample(self.volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
+                                              padding_mode="border", align_corners=True)
+        beyond = (x - torch.maximum(torch.minimum(x, self.hi), self.lo)).norm(dim=-1)
+        return val.reshape(x.shape[:-1]) + beyond
 
 
 def _offset_sq(diff: torch.Tensor, offset: torch.Tensor | None) -> torch.Tensor:
