@@ -135,6 +135,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads during the loop (0 = torch's)")
+    ap.add_argument("--compare", default=None, metavar="KEY=VALUE[,KEY=VALUE]",
+                    help="also run with these JointOptConfig overrides in the same process, e.g. w_hand_pen=0")
     ap.add_argument("--out", default="benchmarks/results/joint_opt.json")
     args = ap.parse_args()
 
@@ -150,6 +152,12 @@ def main() -> None:
     _, r = run(optimize_joint, JointOptConfig, bm, scene, args.steps, args.device, args.threads)
     out = {"frames": args.frames, "device": args.device, "torch_threads": args.threads, "torch": torch.__version__,
            "machine": platform.processor() or platform.machine(), "seconds_scene_build": t_scene, **r}
+    if args.compare:
+        over = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.compare.split(","))}
+        _, c = run(optimize_joint, JointOptConfig, bm, scene, args.steps, args.device, args.threads, **over)
+        out["compare"] = {"overrides": over, **c,
+                          "ratio_default_over_compare_total": r["seconds_total"] / c["seconds_total"],
+                          "ratio_default_over_compare_cpu_loop": r["cpu_seconds_loop"] / c["cpu_seconds_loop"]}
     print(json.dumps(out, indent=2))
     with open(args.out, "w") as f:
         json.dump(out, f, indent=2)

@@ -87,7 +87,7 @@ class JointOptConfig:
     # (`hand_skin_depth`): a finger joint pulled onto the surface puts the finger inside the
     # object (measured on synth-bench: docs).
     contact_skin_offset: bool = True
-    # Hand points (in contact frames) closer to the object's inside than their skin depth: the
+    # Hand skin inside the object, for hands near it: the
     # contact term's unsigned distance is also zero one skin depth inside the surface, and the
     # penetration proxy leaves the hands out. Weight as the contact term's: a millimetre inside
     # costs what a millimetre of gap does. Needs a closed object mesh (off otherwise): its
@@ -408,7 +408,20 @@ class _NearestState:
 
     def contact_nearest(self, hand, R, tr, active):
         """(B, 2, P) nearest contact sample of each hand point (0 where the hand is inactive)."""
-        return contact_nearest(hand, R, tr, active, self.P_contact, self.P_contact_sq, self.tree)
+        import torch
+
+        with torch.no_grad():
+            near = torch.zeros(hand.shape[:3], dtype=torch.long, device=hand.device)
+            t, h = (active > 0).nonzero(as_tuple=True)
+            if len(t):
+                x = torch.einsum("nji,npj->npi", R[t], hand[t, h] - tr[t, None])  # R^T (x - t)
+                if self.tree is not None:
+                    _, idx = self.tree.query(x.reshape(-1, 3).double().numpy())
+                    near[t, h] = torch.as_tensor(idx, dtype=torch.long).reshape(x.shape[:2])
+                else:
+                    d = torch.matmul(x, -2.0 * self.P_contact.T).add_(self.P_contact_sq)
+                    near[t, h] = d.min(-1).indices
+            return near
 
     def refresh(self, R, tr, camera, chunk: int = 64):
         """Exact mask search over all frames with object poses R (T, 3, 3), tr (T, 3)."""
@@ -425,26 +438,6 @@ class _NearestState:
         from cari4d.pipeline import losses as L
 
         self.mask[s:e] = L.track_nearest(self.mt.pixels[s:e], uv.detach(), self.mask[s:e], self.g_mask, self.hops)
-
-
-def contact_nearest(hand, R, tr, active, P, P_sq=None, tree=None):
-    """(B, 2, P) index of each hand point's nearest object sample P (N, 3), object frame, with
-    poses R (B, 3, 3), tr (B, 3); 0 where ``active`` (B, 2) is 0. Searched in the object frame,
-    where the samples are fixed (a k-d ``tree`` over P on CPUs)."""
-    import torch
-
-    with torch.no_grad():
-        near = torch.zeros(hand.shape[:3], dtype=torch.long, device=hand.device)
-        t, h = (active > 0).nonzero(as_tuple=True)
-        if len(t):
-            x = torch.einsum("nji,npj->npi", R[t], hand[t, h] - tr[t, None])  # R^T (x - t)
-            if tree is not None:
-                _, idx = tree.query(x.reshape(-1, 3).double().numpy())
-                near[t, h] = torch.as_tensor(idx, dtype=torch.long).reshape(x.shape[:2])
-            else:
-                P_sq = P.pow(2).sum(-1) if P_sq is None else P_sq
-                near[t, h] = torch.matmul(x, -2.0 * P.T).add_(P_sq).min(-1).indices
-        return near
 
 
 def is_closed(vertices, faces) -> bool:
@@ -690,9 +683,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         Q = torch.einsum("bij,nj->bni", R, P[:n_dense]) + tr[:, None]  # (B, N, 3) camera frame
         zero = Q.sum() * 0.0
         terms = {}
-        pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
-
         def contact_term():
+            pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
             if nn is not None:
                 near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
