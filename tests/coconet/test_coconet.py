@@ -53,7 +53,7 @@ def test_blend_factor_is_in_unit_interval():
         blk.blend_logit.data.fill_(v)
         assert 0.0 <= float(blk.blend.detach()) <= 1.0
     blk.blend_logit.data.fill_(0.0)
-    assert float(blk.blend) == pytest.approx(0.5)
+    assert float(blk.blend.detach()) == pytest.approx(0.5)
 
 
 def test_rot6d_round_trip():
