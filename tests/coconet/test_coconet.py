@@ -136,7 +136,7 @@ def test_a_few_steps_overfit_one_batch():
     first = None
     for _ in range(150):
         loss = sum(losses(net(obs, ren), target, LossWeights(contacts=1.0)).values())
-        first = first if first is not None else float(loss)
+        first = first if first is not None else float(loss.detach())
         opt.zero_grad()
         loss.backward()
         opt.step()
