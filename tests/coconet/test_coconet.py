@@ -140,7 +140,7 @@ def test_a_few_steps_overfit_one_batch():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < first / 5
+    assert float(loss.detach()) < first / 5
 
 
 def test_fused_input_carries_the_signed_offset_between_branches():
