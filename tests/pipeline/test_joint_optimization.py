@@ -249,9 +249,15 @@ def test_keypoints_from_observations_maps_and_gates(body):
     assert np.allclose(k.conf[1], 0.0) and k.conf[0, :n_pose].min() == pytest.approx(0.9)
 
 
+def _box_signed_distance(joints, idx, pose, half):
+    """(T, P) signed distance of points ``joints[:, idx]`` to a cube of half-size ``half``."""
+    q = np.abs(np.einsum("tji,tpj->tpi", pose[:, :3, :3], joints[:, idx] - pose[:, None, :3, 3]))
+    outside = np.linalg.norm(np.maximum(q - half, 0.0), axis=-1)
+    return np.where((q < half).all(-1), -(half - q).min(-1), outside)
+
+
 def _hand_box_distance(joints, idx, pose, half):
-    q = np.einsum("tji,tpj->tpi", pose[:, :3, :3], joints[:, idx] - pose[:, None, :3, 3])
-    return np.linalg.norm(np.maximum(np.abs(q) - half, 0.0), axis=-1).min(-1)
+    return np.maximum(_box_signed_distance(joints, idx, pose, half), 0.0).min(-1)
 
 
 def _box_beside_right_hand(body, T, gap):
@@ -283,12 +289,6 @@ def test_hand_5cm_from_box_ends_in_contact(body):
     assert (dx > 0.0).all() and (dx < 0.05).all()
     assert (res.human.joints[:, idx, 0].min(1) < J[:, idx, 0].min(1) - 0.005).all()
     assert len(res.loss_log["contact"]) == res.steps_run and res.loss_log["contact"][-1] < res.loss_log["contact"][0]
-
-
-def _box_signed_distance(joints, idx, pose, half):
-    q = np.abs(np.einsum("tji,tpj->tpi", pose[:, :3, :3], joints[:, idx] - pose[:, None, :3, 3]))
-    outside = np.linalg.norm(np.maximum(q - half, 0.0), axis=-1)
-    return np.where((q < half).all(-1), -(half - q).min(-1), outside)
 
 
 @pytest.mark.parametrize("skin_points", [48, 0])

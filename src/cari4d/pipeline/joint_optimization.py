@@ -272,17 +272,23 @@ def _hand_joints(body_model, parents: np.ndarray, sides=("left", "right")) -> se
     return out
 
 
+def _rest_mesh(body_model, shape) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), joints (J, 3)) float64 of the body with ``shape`` (1, S) at the zero pose."""
+    import torch
+
+    with torch.no_grad():
+        p = body_model.zero_params(1)
+        out = body_model.forward(replace(p, shape=shape[:1].detach().to(p.shape)), vertices=True)
+    return out.vertices[0].double().cpu().numpy(), out.joints[0].double().cpu().numpy()
+
+
 def attach_hand_skin(body_model, shape, fast, n_per_hand: int) -> np.ndarray | None:
     """Attach ``n_per_hand`` vertices of each hand's skin to the fast kinematics (rigidly, to
     their dominant bone); (2, n) attached-point indices (left, right), or None without the
     skinning weights. Spread by farthest-point sampling over the rest mesh, deterministically."""
-    import torch
-
     if fast is None or not hasattr(body_model, "_weights") or n_per_hand <= 0:
         return None
-    with torch.no_grad():
-        p = replace(body_model.zero_params(1), shape=shape[:1].detach())
-        V = body_model.forward(p, vertices=True).vertices[0].double().cpu().numpy()
+    V, _ = _rest_mesh(body_model, shape)
     dominant = body_model._weights.argmax(1).cpu().numpy()
     parents = joint_parents(body_model)
     out = []
@@ -302,15 +308,9 @@ def hand_skin_depth(body_model, shape, hand_idx: np.ndarray) -> np.ndarray:
     """(H, P) depth (m) of each hand contact point under the skin: its distance to the nearest
     vertex of the rest mesh of the body with ``shape`` (1, S). Fingertip keypoints lie on the
     skin (~0); finger joints sit about a finger radius deep."""
-    import torch
     from scipy.spatial import cKDTree
 
-    with torch.no_grad():
-        p = body_model.zero_params(1)
-        p = replace(p, shape=shape[:1].detach().to(p.shape))
-        out = body_model.forward(p, vertices=True)
-    V = out.vertices[0].double().cpu().numpy()
-    J = out.joints[0].double().cpu().numpy()
+    V, J = _rest_mesh(body_model, shape)
     depth, _ = cKDTree(V).query(J[np.asarray(hand_idx)].reshape(-1, 3))
     return depth.reshape(np.shape(hand_idx))
 
@@ -335,12 +335,7 @@ def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, rad
     from cari4d.geometry.mesh_query import signed_distance
     from cari4d.pipeline.losses import CapsuleProxy, capsule_sdf, fit_capsules, skeleton_segments
 
-    with torch.no_grad():
-        p = body_model.zero_params(1)
-        p = replace(p, shape=shape[:1].detach().to(p.shape))
-        out = body_model.forward(p, vertices=True)
-    V = out.vertices[0].double().cpu().numpy()
-    J = out.joints[0].double().cpu().numpy()
+    V, J = _rest_mesh(body_model, shape)
     parents = joint_parents(body_model)
     start, end = skeleton_segments(J, parents)
     proxy = fit_capsules(V, J, start, end, radius_scale=radius_scale, inscribe_quantile=inscribe_quantile)
@@ -649,7 +644,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     def hand_pen_term(J, attached, R, tr, s, e):
         act = near_hands[s:e]
-        if hand_skin is None or attached is None:  # the contact points, each with its skin depth
+        if hand_skin is None:  # the contact points, each with its skin depth
             x, offset = J[:, hand_idx], skin
         else:  # skin vertices, on the surface
             B = e - s
