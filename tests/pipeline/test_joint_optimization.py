@@ -194,6 +194,27 @@ def test_penetration_pairs_match_dense_sdf():
     assert L.PenetrationPairs(proxy, 0.05, slack=0.0).refresh(local, R, tr, joints) < pairs.num_pairs
 
 
+def test_penetration_pairs_gradient_equals_the_dense_one():
+    """The loss differentiates only each penetrating point's nearest primitive: the gradient with
+    respect to points and joints must still be the dense min's."""
+    g = torch.Generator().manual_seed(1)
+    proxy = L.CapsuleProxy(np.array([0, 1]), np.array([1, 2]), np.array([0.1, 0.08]), np.array([0.1, 0.06]))
+    j0 = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5]]]).repeat(2, 1, 1)
+    p0 = (torch.rand(2, 3000, 3, generator=g) - 0.5) * torch.tensor([0.4, 1.0, 1.2]) + torch.tensor([0, 0.1, 0.3])
+    pairs = L.PenetrationPairs(proxy, margin=0.05, slack=0.01)
+    pairs.refresh(p0[0], torch.eye(3).repeat(2, 1, 1), torch.zeros(2, 3), j0)  # both frames: same points
+    grads = []
+    for sparse in (True, False):
+        j, p = j0.clone().requires_grad_(True), p0[:1].expand(2, -1, -1).clone().requires_grad_(True)
+        loss = pairs.loss(p, j, 0) if sparse else torch.relu(-L.capsule_sdf(p, j, proxy)).pow(2).sum(-1).mean()
+        loss.backward()
+        grads.append((loss.item(), j.grad, p.grad))
+    (ls, gj, gp), (ld, gj_d, gp_d) = grads
+    assert ls == pytest.approx(ld, rel=1e-5) and ls > 0
+    assert torch.allclose(gj, gj_d, atol=1e-6) and torch.allclose(gp, gp_d, atol=1e-6)
+    assert int((gp.norm(dim=-1) > 0).sum()) > 10  # many points inside: the test is not vacuous
+
+
 def test_window_covers_ends_and_schedule():
     rng = np.random.default_rng(0)
     hits = np.zeros(300)

@@ -644,15 +644,19 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     def hand_pen_term(J, attached, R, tr, s, e):
         act = near_hands[s:e]
+        to_obj = lambda x, t: torch.einsum("...ji,...j->...i", R[t], x - tr[t])  # noqa: E731  R^T (x - t): the grid's frame
         if hand_skin is None:  # the contact points, each with its skin depth
-            x, offset = J[:, hand_idx], skin
-        else:  # skin vertices, on the surface
-            B = e - s
-            t_ = torch.arange(B, device=dev)[:, None, None].expand(B, *hand_skin.shape)
-            a_ = hand_skin[None].expand(B, -1, -1)
-            x, offset = attached(t_.reshape(-1), a_.reshape(-1)).reshape(B, *hand_skin.shape, 3), None
-        x_obj = torch.einsum("bji,bhpj->bhpi", R, x - tr[:, None, None])  # R^T (x - t): the grid's frame
-        return L.hand_penetration_loss(sdf(x_obj), act, offset)
+            t_ = torch.arange(e - s, device=dev)[:, None, None]
+            return L.hand_penetration_loss(sdf(to_obj(J[:, hand_idx], t_)), act, skin)
+        # Skin vertices, on the surface. Only the few inside the object have a gradient: all of
+        # the near hands' vertices are checked without autograd, those inside posed again with it.
+        with torch.no_grad():
+            t, h = (act > 0).nonzero(as_tuple=True)
+            tp, ap = t[:, None].expand(-1, hand_skin.shape[1]), hand_skin[h]
+            inside = (sdf(to_obj(attached(tp.reshape(-1), ap.reshape(-1)), tp.reshape(-1))) < 0).nonzero()[:, 0]
+            ti, ai, w = tp.reshape(-1)[inside], ap.reshape(-1)[inside], act[t, h][:, None].expand_as(tp).reshape(-1)[inside]
+        depth = (-sdf(to_obj(attached(ti, ai), ti))).clamp_min(0.0)
+        return (w * depth.pow(2)).sum() / (e - s)
 
     while step < cfg.n_steps:
         s, e = _window(rng, T, cfg.window)

@@ -627,26 +627,43 @@ class PenetrationPairs:
         if cb == ca:
             return joints.sum() * 0.0
         pt_t, pt_n = self.pt_t[pa:pb] - frame0, self.pt_n[pa:pb]
-        X = points(pt_t, pt_n) if callable(points) else points[pt_t, pt_n]
         pr_t, pr_k = self.pr_t[qa:qb] - frame0, self.pr_k[qa:qb]
-        st_all, en_all, r0_all, r1_all = self._prims(dev, dt)
-        st, en = st_all[pr_k], en_all[pr_k]
-        att = (st >= self.n_joints) if (self.n_joints is not None and attached is not None) else None
-        if att is not None and bool(att.any()):
-            cap = ~att
-            A = joints.new_zeros(len(st), 3)
-            A = A.index_put((cap.nonzero()[:, 0],), joints[pr_t[cap], st[cap]])
-            sph = attached(pr_t[att], st[att] - self.n_joints)
-            A = A.index_put((att.nonzero()[:, 0],), sph)
-            Bn = A.index_put((cap.nonzero()[:, 0],), joints[pr_t[cap], en[cap]])  # spheres: end = start
-        else:
-            A, Bn = joints[pr_t, st], joints[pr_t, en]
         pp, pq = self.pair_p[ca:cb] - pa, self.pair_q[ca:cb] - qa
         k = self.pair_k[ca:cb]
-        r0, r1 = r0_all[k], r1_all[k]
-        sdf = segment_sdf(X[pp], A[pq], Bn[pq], r0, r1)
-        # Where primitives overlap a point is only as deep as in its shallowest one.
-        per_point = torch.full((pb - pa,), float("inf"), device=dev, dtype=dt)
-        per_point = per_point.scatter_reduce(0, pp, sdf, "amin", include_self=False)
-        depth = torch.relu(self.clearance - per_point[torch.isfinite(per_point)])
+        _, _, r0_all, r1_all = self._prims(dev, dt)
+        # Where primitives overlap a point is only as deep as in its shallowest one, so only each
+        # penetrating point's nearest primitive has a gradient (as through the min): all candidate
+        # pairs are evaluated without autograd, and only those pairs again with it.
+        with torch.no_grad():
+            X = points(pt_t, pt_n) if callable(points) else points[pt_t, pt_n]
+            A, Bn = self._endpoints(pr_t, pr_k, joints, attached)
+            sdf = segment_sdf(X[pp], A[pq], Bn[pq], r0_all[k], r1_all[k])
+            per_point = torch.full((pb - pa,), float("inf"), device=dev, dtype=dt)
+            per_point = per_point.scatter_reduce(0, pp, sdf, "amin", include_self=False)
+            hit = ((sdf == per_point[pp]) & (sdf < self.clearance)).nonzero()[:, 0]
+            # one pair per point where two primitives tie
+            first = torch.full((pb - pa,), len(sdf), device=dev, dtype=torch.long)
+            first = first.scatter_reduce(0, pp[hit], hit, "amin")
+            sel = first[first < len(sdf)]
+        if len(sel) == 0:
+            return joints.sum() * 0.0
+        ps, qs = pp[sel], pq[sel]
+        Xs = points(pt_t[ps], pt_n[ps]) if callable(points) else points[pt_t[ps], pt_n[ps]]
+        As, Bs = self._endpoints(pr_t[qs], pr_k[qs], joints, attached)
+        depth = torch.relu(self.clearance - segment_sdf(Xs, As, Bs, r0_all[k[sel]], r1_all[k[sel]]))
         return depth.pow(2).sum() / B
+
+    def _endpoints(self, t, k, joints, attached):
+        """Both ends (n, 3) of primitives k (n,) in window frames t (n,): capsule ends from the
+        window's joints, attached spheres (start = end) from ``attached`` when given."""
+        st_all, en_all, _, _ = self._prims(joints.device, joints.dtype)
+        st, en = st_all[k], en_all[k]
+        att = (st >= self.n_joints) if (self.n_joints is not None and attached is not None) else None
+        if att is None or not bool(att.any()):
+            return joints[t, st], joints[t, en]
+        cap = ~att
+        ci, ai = cap.nonzero()[:, 0], att.nonzero()[:, 0]
+        sph = attached(t[att], st[att] - self.n_joints)
+        A = joints.new_zeros(len(st), 3).index_put((ci,), joints[t[cap], st[cap]]).index_put((ai,), sph)
+        Bn = joints.new_zeros(len(st), 3).index_put((ci,), joints[t[cap], en[cap]]).index_put((ai,), sph)
+        return A, Bn
