@@ -143,11 +143,11 @@ class AnnyJointsFast:
         allR = torch.eye(3, dtype=self.dtype, device=self.device).expand(W, 1, 3, 3)
         allt = torch.zeros(W, 1, 3, dtype=self.dtype, device=self.device)
         for idx, anc in zip(self._lv_idx, self._lv_anchor_pos):
-            aR, at = allR[:, anc], allt[:, anc]
-            R_ = aR @ (self.G_R[idx] @ L_R[:, idx])
+            aR, at = allR.index_select(1, anc), allt.index_select(1, anc)
+            R_ = aR @ (self.G_R[idx] @ L_R.index_select(1, idx))
             t_ = (aR @ self.G_t[idx][..., None])[..., 0] + at
             allR, allt = torch.cat([allR, R_], 1), torch.cat([allt, t_], 1)
-        PR, Pt = allR[:, self._slot_pos], allt[:, self._slot_pos]
+        PR, Pt = allR.index_select(1, self._slot_pos), allt.index_select(1, self._slot_pos)
         return PR, Pt
 
     def attach_points(self, points, bones) -> np.ndarray:
@@ -184,20 +184,23 @@ class AnnyJointsFast:
         import torch
 
         PR, Pt, G, tr = state
-        heads = (PR[:, self.head_slot] @ self.head_off[..., None])[..., 0] + Pt[:, self.head_slot]
+        heads = (PR.index_select(1, self.head_slot) @ self.head_off[..., None])[..., 0] + Pt.index_select(1, self.head_slot)
         kp = torch.einsum("wapq,kaq->wkp", PR, self.kp_u) + torch.einsum("ka,wap->wkp", self.kp_s, Pt)
         parts = [heads, kp]
         if attached and len(self.att_slot):
-            parts.append((PR[:, self.att_slot] @ self.att_u[..., None])[..., 0] + Pt[:, self.att_slot])
+            parts.append((PR.index_select(1, self.att_slot) @ self.att_u[..., None])[..., 0]
+                         + Pt.index_select(1, self.att_slot))
         joints = torch.cat(parts, 1)
         return (G[:, None] @ joints[..., None])[..., 0] + tr[:, None]
 
     def attached_at(self, state, t, a):
         """Camera-frame positions (M, 3) of attached points a (M,) in window frames t (M,)."""
+        from cari4d.geometry.gather import take, take2
+
         PR, Pt, G, tr = state
-        slot = self.att_slot[a]
-        x = (PR[t, slot] @ self.att_u[a][..., None])[..., 0] + Pt[t, slot]
-        return (G[t] @ x[..., None])[..., 0] + tr[t]
+        slot = take(self.att_slot, a)
+        x = (take2(PR, t, slot) @ take(self.att_u, a)[..., None])[..., 0] + take2(Pt, t, slot)
+        return (take(G, t) @ x[..., None])[..., 0] + take(tr, t)
 
     def __call__(self, global_orient, body_pose, hand_pose, transl):
         """(W, 3), (W, 21, 3), (W, 2, 15, 3) | None, (W, 3) -> joints (W, 131 + S, 3) camera frame

@@ -491,6 +491,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     import roma
     import torch
 
+    from cari4d.geometry.gather import take, take2
     from cari4d.geometry.sampling import sample_surface
     from cari4d.pipeline import losses as L
 
@@ -511,7 +512,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             return fn()
         sync()
         t0 = time.perf_counter()
-        out = fn()
+        with torch.profiler.record_function(name):  # a label for torch's profiler
+            out = fn()
         sync()
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
         return out
@@ -644,7 +646,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     def hand_pen_term(J, attached, R, tr, s, e):
         act = near_hands[s:e]
-        to_obj = lambda x, t: torch.einsum("...ji,...j->...i", R[t], x - tr[t])  # noqa: E731  R^T (x - t): the grid's frame
+        to_obj = lambda x, t: torch.einsum("...ji,...j->...i", take(R, t), x - take(tr, t))  # noqa: E731  R^T (x - t): the grid's frame
         if hand_skin is None:  # the contact points, each with its skin depth
             t_ = torch.arange(e - s, device=dev)[:, None, None]
             return L.hand_penetration_loss(sdf(to_obj(J[:, hand_idx], t_)), act, skin)
@@ -652,9 +654,10 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         # the near hands' vertices are checked without autograd, those inside posed again with it.
         with torch.no_grad():
             t, h = (act > 0).nonzero(as_tuple=True)
-            tp, ap = t[:, None].expand(-1, hand_skin.shape[1]), hand_skin[h]
-            inside = (sdf(to_obj(attached(tp.reshape(-1), ap.reshape(-1)), tp.reshape(-1))) < 0).nonzero()[:, 0]
-            ti, ai, w = tp.reshape(-1)[inside], ap.reshape(-1)[inside], act[t, h][:, None].expand_as(tp).reshape(-1)[inside]
+            tp, ap = t[:, None].expand(-1, hand_skin.shape[1]).reshape(-1), take(hand_skin, h).reshape(-1)
+            inside = (sdf(to_obj(attached(tp, ap), tp)) < 0).nonzero()[:, 0]
+            w = take2(act, t, h)[:, None].expand(-1, hand_skin.shape[1]).reshape(-1)
+            ti, ai, w = take(tp, inside), take(ap, inside), take(w, inside)
         depth = (-sdf(to_obj(attached(ti, ai), ti))).clamp_min(0.0)
         return (w * depth.pow(2)).sum() / (e - s)
 
@@ -683,7 +686,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         zero = Q.sum() * 0.0
         terms = {}
         def contact_term():
-            pose_fn = lambda t, n: (R[t] @ P_contact[n][..., None])[..., 0] + tr[t]  # noqa: E731
+            pose_fn = lambda t, n: (take(R, t) @ take(P_contact, n)[..., None])[..., 0] + take(tr, t)  # noqa: E731
             if nn is not None:
                 near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
@@ -718,7 +721,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         else:
             terms["mask"] = zero
         def pen_points(t, n):  # only the candidate samples are posed
-            return (R[t] @ P_pen[n][..., None])[..., 0] + tr[t]
+            return (take(R, t) @ take(P_pen, n)[..., None])[..., 0] + take(tr, t)
         pen_scale = cfg.pen_sum_points / cfg.n_pen_points
         terms["pen"] = timed("pen", lambda: pen_scale * pairs.loss(pen_points, J, s, attached)) if pen_on else zero
         terms["acc_body"] = timed("acc_body", lambda: L.acceleration_loss(J))

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cari4d.geometry.gather import take, take2
+
 
 # ----------------------------------------------------------------------------------------------
 # Contact, 2D joints, acceleration, translation prior
@@ -45,15 +47,15 @@ def contact_loss(hand_points: torch.Tensor, object_points: torch.Tensor | None, 
     t, h = (active > 0).nonzero(as_tuple=True)  # only (frame, hand) pairs in contact are evaluated
     if len(t) == 0:
         return hand_points.sum() * 0.0
-    x = hand_points[t, h]  # (n, P, 3)
+    x = take2(hand_points, t, h)  # (n, P, 3)
     if nearest is not None:
-        q = nearest[t, h]  # (n, P)
+        q = take2(nearest, t, h)  # (n, P)
         tq = t[:, None].expand_as(q)
         ys = object_fn(tq.reshape(-1), q.reshape(-1)).reshape(*q.shape, 3) if object_fn is not None \
-            else object_points[tq, q]
-        d = _offset_sq(x - ys, None if offset is None else offset[h])
+            else take2(object_points, tq, q)
+        d = _offset_sq(x - ys, None if offset is None else take(offset, h))
         per_hand = d.amin(-1) if reduce == "min" else d.mean(-1)
-        return (active[t, h] * per_hand).sum() / B
+        return (take2(active, t, h) * per_hand).sum() / B
     # Only the nearest sample of each hand point gets a gradient (as through cdist + amin): the
     # search runs without autograd and only the chosen pairs are differentiated.
     with torch.no_grad():
@@ -179,9 +181,9 @@ def track_nearest(x: torch.Tensor, y: torch.Tensor, current: torch.Tensor, graph
     with torch.no_grad():
         n = current.shape[0]
         for _ in range(hops):
-            cand = graph[current]  # (n, P, k)
+            cand = take(graph, current)  # (n, P, k)
             if y.dim() == 2:
-                yc = y[cand]
+                yc = take(y, cand)
             else:
                 yc = torch.gather(y, 1, cand.reshape(n, -1, 1).expand(-1, -1, y.shape[-1])).reshape(*cand.shape, -1)
             best = (x[:, :, None] - yc).pow(2).sum(-1).argmin(-1, keepdim=True)
@@ -602,6 +604,7 @@ class PenetrationPairs:
         self.pt_t, self.pt_n, self.pair_p = _dense_unique(t, n, T, N)
         self.pr_t, self.pr_k, self.pair_q = _dense_unique(t, k, T, K)
         self.pair_t, self.pair_k = t, k
+        self.pair_r0, self.pair_r1 = r0[k], r1[k]  # constant until the next refresh: sliced per window
         self.num_pairs = int(len(t))
         return self.num_pairs
 
@@ -629,41 +632,41 @@ class PenetrationPairs:
         pt_t, pt_n = self.pt_t[pa:pb] - frame0, self.pt_n[pa:pb]
         pr_t, pr_k = self.pr_t[qa:qb] - frame0, self.pr_k[qa:qb]
         pp, pq = self.pair_p[ca:cb] - pa, self.pair_q[ca:cb] - qa
-        k = self.pair_k[ca:cb]
-        _, _, r0_all, r1_all = self._prims(dev, dt)
+        r0, r1 = self.pair_r0[ca:cb], self.pair_r1[ca:cb]
         # Where primitives overlap a point is only as deep as in its shallowest one, so only each
         # penetrating point's nearest primitive has a gradient (as through the min): all candidate
         # pairs are evaluated without autograd, and only those pairs again with it.
         with torch.no_grad():
-            X = points(pt_t, pt_n) if callable(points) else points[pt_t, pt_n]
+            X = points(pt_t, pt_n) if callable(points) else take2(points, pt_t, pt_n)
             A, Bn = self._endpoints(pr_t, pr_k, joints, attached)
-            sdf = segment_sdf(X[pp], A[pq], Bn[pq], r0_all[k], r1_all[k])
+            sdf = segment_sdf(take(X, pp), take(A, pq), take(Bn, pq), r0, r1)
             per_point = torch.full((pb - pa,), float("inf"), device=dev, dtype=dt)
             per_point = per_point.scatter_reduce(0, pp, sdf, "amin", include_self=False)
-            hit = ((sdf == per_point[pp]) & (sdf < self.clearance)).nonzero()[:, 0]
+            hit = ((sdf == take(per_point, pp)) & (sdf < self.clearance)).nonzero()[:, 0]
             # one pair per point where two primitives tie
             first = torch.full((pb - pa,), len(sdf), device=dev, dtype=torch.long)
-            first = first.scatter_reduce(0, pp[hit], hit, "amin")
+            first = first.scatter_reduce(0, take(pp, hit), hit, "amin")
             sel = first[first < len(sdf)]
+            ps, qs = take(pp, sel), take(pq, sel)
+            tp, np_, tq, kq = take(pt_t, ps), take(pt_n, ps), take(pr_t, qs), take(pr_k, qs)
         if len(sel) == 0:
             return joints.sum() * 0.0
-        ps, qs = pp[sel], pq[sel]
-        Xs = points(pt_t[ps], pt_n[ps]) if callable(points) else points[pt_t[ps], pt_n[ps]]
-        As, Bs = self._endpoints(pr_t[qs], pr_k[qs], joints, attached)
-        depth = torch.relu(self.clearance - segment_sdf(Xs, As, Bs, r0_all[k[sel]], r1_all[k[sel]]))
+        Xs = points(tp, np_) if callable(points) else take2(points, tp, np_)
+        As, Bs = self._endpoints(tq, kq, joints, attached)
+        depth = torch.relu(self.clearance - segment_sdf(Xs, As, Bs, take(r0, sel), take(r1, sel)))
         return depth.pow(2).sum() / B
 
     def _endpoints(self, t, k, joints, attached):
         """Both ends (n, 3) of primitives k (n,) in window frames t (n,): capsule ends from the
         window's joints, attached spheres (start = end) from ``attached`` when given."""
         st_all, en_all, _, _ = self._prims(joints.device, joints.dtype)
-        st, en = st_all[k], en_all[k]
+        st, en = take(st_all, k), take(en_all, k)
         att = (st >= self.n_joints) if (self.n_joints is not None and attached is not None) else None
         if att is None or not bool(att.any()):
-            return joints[t, st], joints[t, en]
-        cap = ~att
-        ci, ai = cap.nonzero()[:, 0], att.nonzero()[:, 0]
-        sph = attached(t[att], st[att] - self.n_joints)
-        A = joints.new_zeros(len(st), 3).index_put((ci,), joints[t[cap], st[cap]]).index_put((ai,), sph)
-        Bn = joints.new_zeros(len(st), 3).index_put((ci,), joints[t[cap], en[cap]]).index_put((ai,), sph)
+            return take2(joints, t, st), take2(joints, t, en)
+        ci, ai = (~att).nonzero()[:, 0], att.nonzero()[:, 0]
+        tc, ta = take(t, ci), take(t, ai)
+        sph = attached(ta, take(st, ai) - self.n_joints)
+        A = joints.new_zeros(len(st), 3).index_copy(0, ci, take2(joints, tc, take(st, ci))).index_copy(0, ai, sph)
+        Bn = joints.new_zeros(len(st), 3).index_copy(0, ci, take2(joints, tc, take(en, ci))).index_copy(0, ai, sph)
         return A, Bn
