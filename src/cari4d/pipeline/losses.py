@@ -180,13 +180,16 @@ def track_nearest(x: torch.Tensor, y: torch.Tensor, current: torch.Tensor, graph
     """
     with torch.no_grad():
         n = current.shape[0]
+        if y.dim() == 2:
+            y = y[None].expand(n, -1, -1)
+        # one coordinate at a time, as flat rows: a size-2/3 last axis makes every pass slow on CPUs
+        comp = [y[..., c].reshape(-1) for c in range(y.shape[-1])]
+        row = (torch.arange(n, device=y.device) * y.shape[1])[:, None, None]
         for _ in range(hops):
             cand = take(graph, current)  # (n, P, k)
-            if y.dim() == 2:
-                yc = take(y, cand)
-            else:
-                yc = torch.gather(y, 1, cand.reshape(n, -1, 1).expand(-1, -1, y.shape[-1])).reshape(*cand.shape, -1)
-            best = (x[:, :, None] - yc).pow(2).sum(-1).argmin(-1, keepdim=True)
+            flat = cand + row
+            d = sum((x[..., c, None] - take(yc, flat)).pow(2) for c, yc in enumerate(comp))
+            best = d.argmin(-1, keepdim=True)
             nxt = cand.gather(-1, best)[..., 0]
             if torch.equal(nxt, current):
                 break
@@ -363,7 +366,8 @@ def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: t
     if nearest is None:
         sq = nearest_sq_dist(pixels, uv)
     else:
-        sq = (pixels - torch.gather(uv, 1, nearest[..., None].expand(-1, -1, uv.shape[-1]))).pow(2).sum(-1)
+        row = (torch.arange(uv.shape[0], device=uv.device) * uv.shape[1])[:, None]
+        sq = (pixels - take(uv.flatten(0, 1), nearest + row)).pow(2).sum(-1)
     d2 = torch.relu(sq.clamp(min=1e-12).sqrt() - tol).pow(2)  # (B, M)
     b = (pix_valid * d2).sum(-1) / pix_valid.sum(-1).clamp(min=1.0)
     per_frame = a + b if scale is None else (a + b) * scale.pow(2)
