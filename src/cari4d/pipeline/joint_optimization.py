@@ -107,9 +107,10 @@ class JointOptConfig:
     # fewer samples estimate the same surface integral and w_pen keeps its meaning
     pen_sum_points: int = 6000
     pen_margin: float = 0.03  # metres; candidate pairs closer than this are kept between refreshes
-    # 50: on the benchmark scene no active pair was missed and the final penetration equalled the
-    # 25-step run's to 8 digits (100: 1e-4 off; docs: speed)
-    pen_refresh_steps: int = 50
+    # 100: on the benchmark scene no active pair was missed at 25, 50 or 100 (final penetration
+    # 1e-4 relative from the 25-step run's); on six synth-bench sequences every metric equals the
+    # 50-step run's to 3 digits, in 5 % less time (docs: speed)
+    pen_refresh_steps: int = 100
     # candidate pairs more than this farther than the point's nearest primitive are dropped
     # (metres; None keeps all): the loss takes the minimum over primitives (docs: accuracy)
     pen_pair_slack: float | None = 0.01
