@@ -184,7 +184,8 @@ class AnnyJointsFast:
         import torch
 
         PR, Pt, G, tr = state
-        heads = (PR.index_select(1, self.head_slot) @ self.head_off[..., None])[..., 0] + Pt.index_select(1, self.head_slot)
+        heads = (PR.index_select(1, self.head_slot) @ self.head_off[..., None])[..., 0] \
+            + Pt.index_select(1, self.head_slot)
         kp = torch.einsum("wapq,kaq->wkp", PR, self.kp_u) + torch.einsum("ka,wap->wkp", self.kp_s, Pt)
         parts = [heads, kp]
         if attached and len(self.att_slot):

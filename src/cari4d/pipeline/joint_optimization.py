@@ -647,7 +647,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
 
     def hand_pen_term(J, attached, R, tr, s, e):
         act = near_hands[s:e]
-        to_obj = lambda x, t: torch.einsum("...ji,...j->...i", take(R, t), x - take(tr, t))  # noqa: E731  R^T (x - t): the grid's frame
+        # R^T (x - t): the grid's frame
+        to_obj = lambda x, t: torch.einsum("...ji,...j->...i", take(R, t), x - take(tr, t))  # noqa: E731
         if hand_skin is None:  # the contact points, each with its skin depth
             t_ = torch.arange(e - s, device=dev)[:, None, None]
             return L.hand_penetration_loss(sdf(to_obj(J[:, hand_idx], t_)), act, skin)
