@@ -446,6 +446,14 @@ def is_closed(vertices, faces) -> bool:
     return bool(m.is_watertight and m.is_winding_consistent)
 
 
+def _posed_at(R, tr, samples):
+    """(frame t (M,), sample n (M,)) -> (M, 3): object-frame ``samples`` posed by R (B, 3, 3),
+    tr (B, 3) at window frames t; lets a term pose only the samples it uses."""
+    from cari4d.geometry.gather import take
+
+    return lambda t, n: (take(R, t) @ take(samples, n)[..., None])[..., 0] + take(tr, t)
+
+
 def _hand_object_distance(hand, R, tr, P):
     """(B, 2) distance (m) from each hand's nearest point (hand (B, 2, P, 3) camera frame) to the
     nearest object sample P (N, 3), object frame, with poses R (B, 3, 3), tr (B, 3)."""
@@ -619,6 +627,8 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
     opt = torch.optim.Adam(variables, lr=cfg.lr)
     pen_start = int(round(cfg.n_steps * (1.0 - cfg.pen_last_fraction))) if pairs is not None else cfg.n_steps
     names = ["contact", "hand_pen", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior", "body_prior"]
+    weights = {n: getattr(cfg, "w_" + n) for n in names}
+    pen_scale = cfg.pen_sum_points / cfg.n_pen_points
     log_rows: list[torch.Tensor] = []
     log_meta: list[tuple[int, float]] = []
     ema = None
@@ -688,7 +698,7 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
         zero = Q.sum() * 0.0
         terms = {}
         def contact_term():
-            pose_fn = lambda t, n: (take(R, t) @ take(P_contact, n)[..., None])[..., 0] + take(tr, t)  # noqa: E731
+            pose_fn = _posed_at(R, tr, P_contact)
             if nn is not None:
                 near = nn.contact_nearest(J[:, hand_idx], R, tr, active[s:e])
                 return L.contact_loss(J[:, hand_idx], None, active[s:e], cfg.contact_reduce, object_fn=pose_fn,
@@ -722,19 +732,15 @@ def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, hu
             terms["mask"] = timed("mask", mask_term)
         else:
             terms["mask"] = zero
-        def pen_points(t, n):  # only the candidate samples are posed
-            return (take(R, t) @ take(P_pen, n)[..., None])[..., 0] + take(tr, t)
-        pen_scale = cfg.pen_sum_points / cfg.n_pen_points
-        terms["pen"] = timed("pen", lambda: pen_scale * pairs.loss(pen_points, J, s, attached)) if pen_on else zero
+        # only the candidate samples are posed
+        terms["pen"] = timed("pen", lambda: pen_scale * pairs.loss(_posed_at(R, tr, P_pen), J, s, attached)) \
+            if pen_on else zero
         terms["acc_body"] = timed("acc_body", lambda: L.acceleration_loss(J))
         terms["acc_object"] = timed("acc_object", lambda: L.acceleration_loss(
             tr[:, None] if symmetric else Q[:, : cfg.n_acc_points]))
         terms["transl_prior"] = timed("transl_prior", lambda: L.translation_prior(tr, t0[s:e]))
         terms["body_prior"] = L.translation_prior(J, J0[s:e]) if J0 is not None else zero
-        w = {"contact": cfg.w_contact, "hand_pen": cfg.w_hand_pen, "j2d": cfg.w_j2d, "mask": cfg.w_mask, "pen": cfg.w_pen,
-             "acc_body": cfg.w_acc_body, "acc_object": cfg.w_acc_object, "transl_prior": cfg.w_transl_prior,
-             "body_prior": cfg.w_body_prior}
-        weighted = torch.stack([w[n] * terms[n] for n in names])
+        weighted = torch.stack([weights[n] * terms[n] for n in names])
         total = weighted.sum()
 
         def backward():

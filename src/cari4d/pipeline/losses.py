@@ -170,7 +170,7 @@ def track_nearest(x: torch.Tensor, y: torch.Tensor, current: torch.Tensor, graph
     """Up to ``hops`` hops of a greedy nearest-neighbour search on a k-NN graph of the y samples,
     no autograd.
 
-    x (n, P, D) query points; y (n, N, D) or (N, D) (shared by all rows) the samples now;
+    x (n, P, D) query points; y (n, N, D) the samples now;
     current (n, P) each query's nearest sample from an earlier step; graph (N, k) sample
     neighbours (`knn_graph`, itself first). Returns (n, P): per hop, the nearest of the current
     sample's neighbours (stops early when no query moves).
@@ -179,16 +179,12 @@ def track_nearest(x: torch.Tensor, y: torch.Tensor, current: torch.Tensor, graph
     (`nearest_index`) every few steps to bound what a miss can cost.
     """
     with torch.no_grad():
-        n = current.shape[0]
-        if y.dim() == 2:
-            y = y[None].expand(n, -1, -1)
-        # one coordinate at a time, as flat rows: a size-2/3 last axis makes every pass slow on CPUs
-        comp = [y[..., c].reshape(-1) for c in range(y.shape[-1])]
-        row = (torch.arange(n, device=y.device) * y.shape[1])[:, None, None]
+        rows = torch.arange(current.shape[0], device=y.device)[:, None, None]
+        # one coordinate at a time: a size-2/3 last axis makes every pass slow on CPUs
+        comp = [y[..., c].contiguous() for c in range(y.shape[-1])]
         for _ in range(hops):
             cand = take(graph, current)  # (n, P, k)
-            flat = cand + row
-            d = sum((x[..., c, None] - take(yc, flat)).pow(2) for c, yc in enumerate(comp))
+            d = sum((x[..., c, None] - take2(yc, rows, cand)).pow(2) for c, yc in enumerate(comp))
             best = d.argmin(-1, keepdim=True)
             nxt = cand.gather(-1, best)[..., 0]
             if torch.equal(nxt, current):
@@ -366,8 +362,8 @@ def mask_chamfer_loss(uv: torch.Tensor, targets_dt: torch.Tensor, targets_roi: t
     if nearest is None:
         sq = nearest_sq_dist(pixels, uv)
     else:
-        row = (torch.arange(uv.shape[0], device=uv.device) * uv.shape[1])[:, None]
-        sq = (pixels - take(uv.flatten(0, 1), nearest + row)).pow(2).sum(-1)
+        rows = torch.arange(uv.shape[0], device=uv.device)[:, None]
+        sq = (pixels - take2(uv, rows, nearest)).pow(2).sum(-1)
     d2 = torch.relu(sq.clamp(min=1e-12).sqrt() - tol).pow(2)  # (B, M)
     b = (pix_valid * d2).sum(-1) / pix_valid.sum(-1).clamp(min=1.0)
     per_frame = a + b if scale is None else (a + b) * scale.pow(2)
