@@ -49,7 +49,7 @@ VARIANTS: dict[str, dict] = {
     "paper_j2d3000": {"n_steps": 3000, "w_j2d": 0.03},
     "paper_weights3000": {"n_steps": 3000, "w_j2d": 0.03, "w_mask": 0.002},
 }
-METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "mpjpe",
+METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "pen_inside", "mpjpe",
            "trans_err", "rot_err")
 NEEDED = ("human_observe", "scale", "object_track", "human_fit", "refine", "contacts")
 GT_CONTACT_DISTANCE = 0.015  # metres: the synthetic ground truth's contact label
@@ -78,6 +78,7 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     import torch
 
     from cari4d.config import load_config
+    from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
     from cari4d.io.sequence import open_sequence
     from cari4d.pipeline import stages
@@ -95,7 +96,11 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     track = stages.assemble_result(ctx)
     ev = stages.evaluate_if_gt(ctx, track)
     metrics, cam = ev["summary"], ev.get("camera_frame") or {}
+    # One similarity over all frames' bodies: the paper's first-frame alignment rests on one frame's
+    # body, whose change by the optimisation moves every frame (docs/joint_optimization.md).
+    seq_cfg = replace(ctx.cfg.eval, alignment="window", window=len(ctx.reader), penetration=False)
     gt = load_result(ctx.reader.ground_truth_path())
+    seq_al = evaluate(track, gt, seq_cfg).means
     gt_c = np.asarray(gt.contacts) > 0.5
     made = hand_object_distance(track.human, track.object, ctx.body) < GT_CONTACT_DISTANCE
     given = np.asarray(ctx.outputs["contacts"]) > 0.5
@@ -104,6 +109,7 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     return {
         "metrics": {k: float(metrics[k]) for k in METRICS if k in metrics},
         "metrics_camera_frame": {k: float(cam[k]) for k in METRICS if k in cam},
+        "metrics_sequence_aligned": {k: float(seq_al[k]) for k in METRICS if k in seq_al},
         "input_contact_f1": f1(given, gt_c), "geom_contact_f1": f1(made, gt_c),
         "gt_contact_frames": int(gt_c.any(-1).sum()), "frames": int(len(gt_c)),
         "steps_run": int(jo.steps_run), "seconds_wall": wall, "seconds_cpu": cpu,
@@ -125,18 +131,22 @@ def relative(rows: dict, base: str, metric: str) -> dict:
 
 def table(rows: dict, variants: list[str]) -> str:
     """A markdown table: one row per (sequence, variant) and the means over sequences."""
-    cols = ["cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max"]
-    head = "| sequence | variant | " + " | ".join(cols) + " | made-contact F1 |"
-    lines = [head, "|" + "---|" * (len(cols) + 3)]
+    cols = ["cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "pen_inside"]
+    extra = [("metrics_camera_frame", "cd_c"), ("metrics_sequence_aligned", "cd_c")]
+    head = ("| sequence | variant | " + " | ".join(cols)
+            + " | made-contact F1 | CD-c camera frame | CD-c sequence-aligned |")
+    lines = [head, "|" + "---|" * (len(cols) + 5)]
+
+    def cells(r):
+        return ([r["metrics"].get(c, np.nan) for c in cols] + [r["geom_contact_f1"]]
+                + [r.get(group, {}).get(c, np.nan) for group, c in extra])
+
     for seq, r in rows.items():
         for v in variants:
-            m = r[v]["metrics"]
-            lines.append(f"| {seq} | {v} | " + " | ".join(f"{m.get(c, np.nan):.2f}" for c in cols)
-                         + f" | {r[v]['geom_contact_f1']:.2f} |")
+            lines.append(f"| {seq} | {v} | " + " | ".join(f"{x:.2f}" for x in cells(r[v])) + " |")
     for v in variants:
-        mean = [np.nanmean([r[v]["metrics"].get(c, np.nan) for r in rows.values()]) for c in cols]
-        g = np.nanmean([r[v]["geom_contact_f1"] for r in rows.values()])
-        lines.append(f"| **mean** | {v} | " + " | ".join(f"{x:.2f}" for x in mean) + f" | {g:.2f} |")
+        mean = np.nanmean([cells(r[v]) for r in rows.values()], axis=0)
+        lines.append(f"| **mean** | {v} | " + " | ".join(f"{x:.2f}" for x in mean) + " |")
     return "\n".join(lines)
 
 

@@ -260,3 +260,4 @@ def test_penetration_depth_of_object_inside_the_body():
     assert r.per_frame["pen_max"][:2] == pytest.approx([4.0, 4.0], abs=0.05)
     assert r.per_frame["pen_mean"][:2] == pytest.approx([4.0, 4.0], abs=0.05)
     assert r.per_frame["pen_max"][2] == 0.0
+    assert r.per_frame["pen_inside"] == pytest.approx([100.0, 100.0, 0.0])

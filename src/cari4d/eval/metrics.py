@@ -22,7 +22,9 @@ Protocol
 - Contacts: a hand is in contact where its value is > ``contact_threshold`` (predicted
   probabilities and ground-truth labels alike).
 - Penetration: object surface points inside the predicted body (negative signed distance), depth
-  in cm: per frame the maximum and the mean over the inside points (0 when none is inside).
+  in cm: per frame the maximum and the mean over the inside points (0 when none is inside), and
+  the share of the object's samples that is inside (%). The mean depth alone can rise when an
+  optimisation pushes most points out and leaves a few shallow ones, so read it with the share.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ UNITS: dict[str, str] = {
     "cd_h": "cm", "cd_o": "cm", "cd_c": "cm",
     "acc_h": "cm/frame^2", "acc_o": "cm/frame^2",
     "mpjpe": "cm", "rot_err": "deg", "trans_err": "cm",
-    "pen_max": "cm", "pen_mean": "cm",
+    "pen_max": "cm", "pen_mean": "cm", "pen_inside": "%",
 }
 for _side in ("left", "right", "both"):
     for _m in ("acc", "precision", "recall", "f1"):
@@ -456,15 +458,16 @@ def contact_metrics(pred_contacts: np.ndarray, gt_contacts: np.ndarray, threshol
 
 
 def penetration_cm(object_points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                   frame_pos: np.ndarray, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame (max, mean) depth in cm of object points inside the body; NaN at other frames.
+                   frame_pos: np.ndarray, num_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame (max, mean) depth in cm of object points inside the body and the percentage of
+    the points that is inside; NaN at other frames.
 
     object_points (K, n, 3) and body_vertices (K, V, 3) at the K positions ``frame_pos``.
     The mean is over the inside points, 0 if none is inside.
     """
     from cari4d.geometry.mesh_query import signed_distance
 
-    pmax, pmean = np.full(num_frames, np.nan), np.full(num_frames, np.nan)
+    pmax, pmean, inside = (np.full(num_frames, np.nan) for _ in range(3))
     for k, t in enumerate(frame_pos):
         pts, body = object_points[k], body_vertices[k]
         # Points outside the body's bounding box cannot be inside it: skip the SDF query for them.
@@ -473,7 +476,8 @@ def penetration_cm(object_points: np.ndarray, body_vertices: np.ndarray, body_fa
         depth = -sd[sd < 0]
         pmax[t] = depth.max() * M_TO_CM if depth.size else 0.0
         pmean[t] = depth.mean() * M_TO_CM if depth.size else 0.0
-    return pmax, pmean
+        inside[t] = 100.0 * depth.size / max(len(pts), 1)
+    return pmax, pmean, inside
 
 
 # ----------------------------------------------------------------------------------------------
@@ -512,7 +516,7 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
     if cfg.penetration:
         step = max(1, cfg.n_samples // max(1, cfg.penetration_samples))
         body = apply_per_frame(pred.human.vertices[chamfer_pos], [sims[i] for i in chamfer_pos])
-        per_frame["pen_max"], per_frame["pen_mean"] = penetration_cm(
+        per_frame["pen_max"], per_frame["pen_mean"], per_frame["pen_inside"] = penetration_cm(
             ps.object[:, ::step], body, pred.human.faces, chamfer_pos, T)
 
     means = {k: _nanmean(v) for k, v in per_frame.items()}

@@ -14,7 +14,7 @@ DISPLAY: dict[str, str] = {
     "cd_h": "CD-h", "cd_o": "CD-o", "cd_c": "CD-c",
     "acc_h": "Acc-h", "acc_o": "Acc-o",
     "mpjpe": "MPJPE", "rot_err": "Obj rot err", "trans_err": "Obj trans err",
-    "pen_max": "Penetration max", "pen_mean": "Penetration mean",
+    "pen_max": "Penetration max", "pen_mean": "Penetration mean", "pen_inside": "Object inside body",
 }
 for _side in ("left", "right", "both"):
     for _m, _n in (("acc", "acc"), ("precision", "precision"), ("recall", "recall"), ("f1", "F1")):
