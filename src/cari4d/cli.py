@@ -181,13 +181,14 @@ def batch(
 def train(
     out: Path = typer.Option(Path("out/coconet"), "--out", "-o"),
     data: Optional[Path] = typer.Option(None, help="folder of synthetic sequences (default: generate)"),
-    steps: int = typer.Option(600, help="training steps (the shipped model: 600)"),
+    steps: int = typer.Option(1200, help="training steps (the shipped model: 1200)"),
     resume: bool = typer.Option(True),
     init: str = typer.Option("real", help="initial poses: real (the pipeline's stages, shipped), perturbed (GT) or mix"),
+    normalise_targets: bool = typer.Option(True, help="divide each pose loss by its target's mean size (shipped)"),
 ) -> None:
     """Train the CoCoNet refinement and contact network on synthetic data."""
     train_cli = _entry("cari4d.coconet.train", "train_cli", "train")
-    train_cli(out, data=data, steps=steps, resume=resume, init=init)
+    train_cli(out, data=data, steps=steps, resume=resume, init=init, normalise_targets=normalise_targets)
 
 
 def main() -> None:

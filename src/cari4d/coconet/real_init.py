@@ -20,6 +20,12 @@ REAL_INIT_SPECS = (
     (300, "box", "lift_carry"), (301, "chair", "push"), (302, "stool", "rotate"), (303, "bottle", "one_hand"),
     (304, "bucket", "lift_carry"), (305, "irregular", "rotate"), (306, "table", "push"), (307, "crate", "rotate"),
     (308, "box", "push"), (309, "bag", "one_hand"), (310, "chair", "push"), (311, "irregular", "lift_carry"),
+    # added for m5 (2026-12-16): more of synth-bench's interactions and a few neighbours
+    (312, "box", "lift_carry"), (313, "bottle", "one_hand"), (314, "stool", "rotate"), (315, "chair", "push"),
+    (316, "bucket", "lift_carry"), (317, "irregular", "rotate"), (318, "crate", "lift_carry"),
+    (319, "bag", "lift_carry"), (320, "box", "rotate"), (321, "stool", "lift_carry"), (322, "bucket", "one_hand"),
+    (323, "irregular", "one_hand"), (324, "box", "lift_carry"), (325, "bottle", "one_hand"),
+    (326, "stool", "rotate"), (327, "chair", "push"), (328, "bucket", "lift_carry"),
 )
 _ALIGNED_MARK = "DEPTH_ALIGNED"
 

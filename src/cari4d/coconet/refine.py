@@ -22,9 +22,9 @@ class RefineConfig:
     enabled: bool = True
     checkpoint: str | None = None  # None: the packaged default when present
     window: int = 32  # frames per temporal window (reference: 96; inference on non-overlapping windows)
-    # The shipped checkpoint (docs/coconet.md) predicts contacts well on the pipeline's
-    # initialisations, but its pose deltas did not lower CD-c there (body-pose deltas: 4 of 6
-    # synth-bench sequences better, 2 worse, mean +0.7 cm), so they are off by default.
+    # The shipped checkpoint (m5, docs/coconet.md) predicts contacts well on the pipeline's
+    # initialisations (synth-bench F1 0.95), but its pose deltas make CD-c worse there under every
+    # alignment (body-pose deltas, one similarity over all frames: 5.83 -> 7.99 cm), so they are off.
     apply_object: bool = False
     apply_body_pose: bool = False
     apply_body_transl: bool = False

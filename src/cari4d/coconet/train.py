@@ -242,13 +242,14 @@ def default_training_sequences(root: Path, count: int = 8, frames: int = 64, fir
     return seqs
 
 
-def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bool = True,
-              align_depth: bool = True, init: str = "real") -> None:
+def train_cli(out: Path, data: Path | None = None, steps: int = 1200, resume: bool = True,
+              align_depth: bool = True, init: str = "real", normalise_targets: bool = True) -> None:
     """``init``: where the training inputs' initial poses come from -- ``"real"`` (the shipped model):
     the pipeline's own initialisation stages run on synthetic sequences generated, depth-aligned and
     initialised under OUT/real_init (`cari4d.coconet.real_init`, cached); ``"perturbed"``: ground
     truth perturbed by `PerturbConfig` on the sequences in ``data`` (default: generated seeds 100-107);
-    ``"mix"``: both."""
+    ``"mix"``: both. The shipped model (m5) is the default: real initialisations, 1 200 steps,
+    normalised pose targets (docs/coconet.md)."""
     from rich.console import Console
 
     from cari4d.body import load_body_model
@@ -259,7 +260,8 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 2000, resume: bo
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = TrainConfig(steps=steps, data=DataConfig(window=16, stride=8, draws=3, align_depth=align_depth))
+    cfg = TrainConfig(steps=steps, normalise_targets=normalise_targets,
+                      data=DataConfig(window=16, stride=8, draws=3, align_depth=align_depth))
     body = load_body_model("anny")
     parts: list = []  # None stands for the perturbed-ground-truth samples
     perturbed = None
