@@ -49,8 +49,8 @@ VARIANTS: dict[str, dict] = {
     "paper_j2d3000": {"n_steps": 3000, "w_j2d": 0.03},
     "paper_weights3000": {"n_steps": 3000, "w_j2d": 0.03, "w_mask": 0.002},
 }
-METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "pen_inside", "mpjpe",
-           "trans_err", "rot_err")
+METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "pen_inside",
+           "mpjpe", "trans_err", "rot_err")
 NEEDED = ("human_observe", "scale", "object_track", "human_fit", "refine", "contacts")
 GT_CONTACT_DISTANCE = 0.015  # metres: the synthetic ground truth's contact label
 

@@ -53,7 +53,9 @@ class TrainConfig:
     lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
-    normalise_targets: bool = False  # divide each L1 term by the target's mean size (`target_scales`)
+    # divide each L1 term by the target's mean size (`target_scales`); the shipped m5 recipe turns it on
+    # (`train_cli`), the unit tests and m3/m4 ran without it
+    normalise_targets: bool = False
     # Steps trained on the pose terms alone before the contact loss joins: the contact BCE is easy
     # to fit and otherwise dominates the trunk's gradient (docs/coconet.md).
     pose_first: int = 0
