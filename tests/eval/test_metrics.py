@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cari4d.eval import metrics as M
+from cari4d.eval.surface import draw_samples, sample_posed_surfaces
 from cari4d.types import HOITrack, HumanTrack, ObjectTrack
 
 JOINTS = ["pelvis", "left_wrist", "right_wrist", "head", "left_knee"]
@@ -49,28 +50,89 @@ def moved(track: HOITrack, s, R, t) -> HOITrack:
 
 
 NO_PEN = M.EvalConfig(penetration=False, n_samples=3000)
+CHAMFERS = ("cd_h", "cd_o", "cd_c")
 
 
-def test_identical_tracks_give_zero_errors():
+def brute_nearest(a, b):
+    """(N,) distance of each point of a to its nearest point of b, from the full distance matrix."""
+    return np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min(1)
+
+
+def reference_chamfer_cm(a, b):
+    """The reference's chamfer: mean unsquared nearest distance each way, summed (cm)."""
+    return 100 * (brute_nearest(a, b).mean() + brute_nearest(b, a).mean())
+
+
+def test_identical_tracks_score_the_sampling_floor_and_zero_elsewhere():
     gt = make_track()
     r = M.evaluate(gt, gt, NO_PEN)
-    for k in ("cd_h", "cd_o", "cd_c", "mpjpe", "acc_h", "acc_o", "rot_err", "trans_err"):
+    for k in ("mpjpe", "mpjpe_abs", "acc_h", "acc_o", "rot_err", "rot_err_rel", "trans_err"):
         assert r.means[k] == pytest.approx(0.0, abs=1e-6), k
+    # Independent draws on the same surface: a floor above 0, shrinking with more samples.
+    for k in CHAMFERS:
+        assert r.means[k] > 0.2, k
+    dense = M.evaluate(gt, gt, M.EvalConfig(penetration=False, n_samples=12000))
+    for k in CHAMFERS:
+        assert dense.means[k] < 0.7 * r.means[k], k
     assert r.info["aligned_on"] == "vertices"
+    assert r.means["contact_acc_geom"] == 1.0
 
 
-def test_object_offset_along_plane_normal_gives_twice_the_offset():
-    # Same topology and samples: each sample's nearest neighbour is its own copy, 2 cm away.
+def test_chamfers_equal_the_reference_definitions_on_the_same_samples():
+    # Prediction off by a rotation, a translation and a scale change of the object, and a body that
+    # moves; CD-c is the chamfer of the unions of n human and n object samples of each track.
+    gt = make_track(T=4)
+    pose = gt.object.pose.copy()
+    pose[:, :3, :3] = Rotation.from_euler("xyz", [30, 10, -20], degrees=True).as_matrix()
+    pose[:, :3, 3] += [0.05, -0.1, 0.3]
+    hv = gt.human.vertices + np.array([0.02, 0.0, -0.03], np.float32) * np.arange(4)[:, None, None]
+    pred = make_track(T=4, human=(hv.astype(np.float64), gt.human.faces), pose=pose)
+    cfg = M.EvalConfig(penetration=False, n_samples=400, alignment="none")
+    r = M.evaluate(pred, gt, cfg)
+    ps, gs = draw_samples(pred, gt, 400, cfg.seed, np.arange(4))
+    for t in range(4):
+        ref_h = reference_chamfer_cm(ps.human[t], gs.human[t])
+        ref_o = reference_chamfer_cm(ps.object[t], gs.object[t])
+        ref_c = reference_chamfer_cm(np.concatenate([ps.human[t], ps.object[t]]),
+                                     np.concatenate([gs.human[t], gs.object[t]]))
+        assert r.per_frame["cd_h"][t] == pytest.approx(ref_h, abs=1e-6)
+        assert r.per_frame["cd_o"][t] == pytest.approx(ref_o, abs=1e-6)
+        assert r.per_frame["cd_c"][t] == pytest.approx(ref_c, abs=1e-6)
+
+
+def test_prediction_and_ground_truth_are_sampled_independently():
+    gt = make_track(T=3)
+    ps, gs = draw_samples(gt, gt, 500, 0, np.arange(3))
+    assert not np.allclose(ps.human, gs.human)
+    assert not np.allclose(ps.object_local, gs.object_local)
+    # The body is drawn afresh on every frame (the reference samples each posed mesh).
+    assert not np.allclose(ps.human[0], ps.human[1])
+
+
+def test_body_samples_are_area_weighted_and_on_the_surface():
+    # Two triangles of areas 1 and 3 in the z = 0 plane: a quarter of the samples on the first.
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [3, 0, 0], [4, 0, 0], [3, 6, 0]], np.float64)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    pts = sample_posed_surfaces(np.stack([v, v + [0, 0, 1]]), f, 20000, np.random.default_rng(1))
+    assert pts[0, :, 2] == pytest.approx(0.0) and pts[1, :, 2] == pytest.approx(1.0)
+    first = pts[0, :, 0] <= 1.0
+    assert first.mean() == pytest.approx(0.25, abs=0.01)
+    a = pts[0, first]  # inside the first triangle x / 1 + y / 2 <= 1
+    assert (a[:, 0] >= -1e-12).all() and (a[:, 1] >= -1e-12).all() and (a[:, 0] + a[:, 1] / 2 <= 1 + 1e-12).all()
+
+
+def test_object_offset_along_plane_normal():
     gt = make_track()
     pose = gt.object.pose.copy()
     pose[:, 2, 3] += 0.02
     pred = make_track(pose=pose)
     r = M.evaluate(pred, gt, NO_PEN)
-    assert r.means["cd_o"] == pytest.approx(4.0, abs=1e-6)
-    assert r.means["cd_h"] == pytest.approx(0.0, abs=1e-6)
+    floor = M.evaluate(gt, gt, NO_PEN)
     assert r.means["trans_err"] == pytest.approx(2.0, abs=1e-6)
-    # Combined: area-weighted union; human samples match exactly, the object part adds its share.
-    assert 0.0 < r.means["cd_c"] < 4.0
+    # Each way at least the 2 cm offset, at most the offset plus the in-plane floor.
+    assert 4.0 < r.means["cd_o"] < 4.0 + floor.means["cd_o"]
+    assert r.means["cd_h"] == pytest.approx(floor.means["cd_h"], abs=1e-9)
+    assert floor.means["cd_c"] < r.means["cd_c"] < r.means["cd_o"]
 
 
 def test_global_similarity_of_prediction_is_undone_by_first_frame_alignment():
@@ -80,10 +142,94 @@ def test_global_similarity_of_prediction_is_undone_by_first_frame_alignment():
     raw = M.evaluate(pred, gt, M.EvalConfig(alignment="none", penetration=False, n_samples=3000))
     assert raw.means["cd_c"] > 10.0
     r = M.evaluate(pred, gt, NO_PEN)
-    for k in ("cd_h", "cd_o", "cd_c", "mpjpe", "rot_err", "trans_err"):
+    floor = M.evaluate(gt, gt, NO_PEN)
+    for k in ("mpjpe", "rot_err", "trans_err"):
         assert r.means[k] == pytest.approx(0.0, abs=1e-5), k
+    for k in CHAMFERS:
+        assert r.means[k] == pytest.approx(floor.means[k], abs=1e-6), k
     assert r.info["scale"] == pytest.approx(1 / 1.3)
+    assert r.info["procrustes"] == "reference"
+    # The camera-frame view of the same call is the unaligned evaluation.
+    for k in CHAMFERS + ("trans_err",):
+        assert r.camera_means[k] == pytest.approx(raw.means[k], abs=1e-9), k
 
+
+def test_reference_fit_is_trimesh_procrustes_and_differs_from_umeyama_on_noisy_points():
+    import trimesh
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(50, 3))
+    b = 0.7 * a @ Rotation.from_euler("z", 40, degrees=True).as_matrix().T + [1, 2, 3] + rng.normal(0, 0.2, (50, 3))
+    sim = M.fit_similarity(a, b, method="reference")
+    mat = trimesh.registration.procrustes(a, b, return_cost=False)
+    assert sim.s * sim.R == pytest.approx(mat[:3, :3], abs=1e-12)
+    assert sim.t == pytest.approx(mat[:3, 3], abs=1e-12)
+    # trimesh's scale is the ratio of RMS radii; Umeyama's shrinks with the noise.
+    rms = lambda x: np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean())  # noqa: E731
+    assert sim.s == pytest.approx(rms(b) / rms(a), abs=1e-12)
+    assert M.fit_similarity(a, b, method="umeyama").s < sim.s - 0.01
+
+
+def test_root_relative_mpjpe_ignores_a_shift_that_the_absolute_one_sees():
+    gt = make_track(T=3)
+    pred = make_track(T=3)
+    pred.human.joints[1:] += [0.1, 0.0, 0.0]  # frames 1-2 shifted after the frame-0 alignment
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert r.per_frame["mpjpe"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+    assert r.per_frame["mpjpe_abs"] == pytest.approx([0.0, 10.0, 10.0], abs=1e-9)
+    one = pred.human.joints.copy()
+    one[:, 1] += [0.0, 0.05, 0.0]  # one of the 5 joints off by 5 cm relative to the root
+    pred.human.joints = one
+    r = M.evaluate(pred, gt, M.EvalConfig(penetration=False, n_samples=300, alignment="none"))
+    assert r.per_frame["mpjpe"] == pytest.approx([1.0, 1.0, 1.0], abs=1e-9)
+
+
+def test_relative_rotation_error_is_independent_of_the_object_frame():
+    # The prediction's mesh has its own frame (another topology): only its motion since frame 0
+    # can be compared. Its frame differs from the truth's by a fixed rotation C.
+    import trimesh
+
+    T = 4
+    turn = Rotation.from_euler("y", 10 * np.arange(T)[:, None], degrees=True).as_matrix()
+    gt_pose = np.tile(np.eye(4), (T, 1, 1))
+    gt_pose[:, :3, :3] = turn
+    gt_pose[:, :3, 3] = [0.5, 0, 0.2]
+    C = Rotation.from_euler("xyz", [50, 20, 5], degrees=True).as_matrix()
+    pred_pose = gt_pose.copy()
+    pred_pose[:, :3, :3] = turn @ C
+    pred_pose[2:, :3, :3] = Rotation.from_euler("x", 15, degrees=True).as_matrix() @ pred_pose[2:, :3, :3]
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    gt = make_track(T=T, pose=gt_pose)
+    pred = make_track(T=T, pose=pred_pose, obj=(np.asarray(sphere.vertices), np.asarray(sphere.faces)))
+    r = M.evaluate(pred, gt, NO_PEN)
+    assert "rot_err" not in r.means and r.info["object_frame"] == "own"
+    assert r.per_frame["rot_err_rel"] == pytest.approx([0, 0, 15, 15], abs=1e-6)
+
+
+def test_relative_rotation_error_respects_a_discrete_symmetry():
+    Rg = np.stack([np.eye(3), Rotation.from_euler("x", 30, degrees=True).as_matrix()])
+    half = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    Rp = np.stack([np.eye(3), Rg[1] @ half])  # turned and flipped about the object's z axis
+    assert M.relative_rotation_error_deg(Rp, Rg, "none")[1] == pytest.approx(180.0, abs=1e-6)
+    assert M.relative_rotation_error_deg(Rp, Rg, "discrete:2:z")[1] == pytest.approx(0.0, abs=1e-6)
+    assert M.relative_rotation_error_deg(Rp, Rg, "continuous:z")[1] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_geometric_contact_accuracy_counts_hand_joint_agreement():
+    # gt: the left wrist joint (box corner 1) sits 1 cm from the object in frames 0-1, far later.
+    names = ["pelvis", "left_wrist", "right_wrist", "head", "left_knee"]
+    gt = make_track(T=4, joint_names=names)
+    corner = gt.human.joints[0, 1].astype(np.float64)
+    pose = np.tile(np.eye(4), (4, 1, 1))
+    pose[:, :3, 3] = corner + [0, 0, 0.01]  # the small plane just above the corner
+    pose[2:, :3, 3] = corner + [0, 0, 0.5]
+    gt = make_track(T=4, joint_names=names, pose=pose, obj=plane_mesh(0.1))
+    far = pose.copy()
+    far[:, :3, 3] = corner + [0, 0, 0.5]  # the prediction never touches
+    pred = make_track(T=4, joint_names=names, pose=far, obj=plane_mesh(0.1))
+    r = M.evaluate(pred, gt, M.EvalConfig(penetration=False, n_samples=4000, alignment="none"))
+    # Right hand agrees everywhere, left hand disagrees in frames 0-1.
+    assert r.per_frame["contact_acc_geom"] == pytest.approx([0.5, 0.5, 1.0, 1.0])
 
 def test_alignment_on_shared_joints_when_topologies_differ():
     # gt is "SMPL-named", the prediction "anny-named" with another mesh topology.
@@ -99,7 +245,8 @@ def test_alignment_on_shared_joints_when_topologies_differ():
     r = M.evaluate(pred, gt, NO_PEN)
     assert r.info["aligned_on"] == "joints (5)"
     assert r.info["shared_joints"] == 5
-    assert r.means["cd_o"] == pytest.approx(0.0, abs=1e-5)
+    assert r.means["trans_err"] == pytest.approx(0.0, abs=1e-5)
+    assert r.means["cd_o"] == pytest.approx(M.evaluate(gt, gt, NO_PEN).means["cd_o"], abs=1e-5)
     assert r.means["mpjpe"] == pytest.approx(0.0, abs=1e-5)
 
 
@@ -126,7 +273,8 @@ def test_surface_icp_fallback_aligns_bodies_without_shared_joints():
     r = M.evaluate(pred, gt, NO_PEN)
     assert r.info["aligned_on"].startswith("surface ICP")
     assert r.info["scale"] == pytest.approx(1 / 1.1, abs=0.01)
-    assert r.means["cd_o"] < 0.3  # cm; the object rides on the recovered transform
+    floor = M.evaluate(gt, gt, NO_PEN)
+    assert r.means["cd_o"] < floor.means["cd_o"] + 0.1  # cm; the object rides on the recovered transform
     assert np.isnan(r.means.get("mpjpe", np.nan))
 
 
@@ -141,10 +289,11 @@ def test_window_alignment_undoes_a_different_transform_per_window():
     pred.human.joints[:] = np.concatenate([a.human.joints, b.human.joints])
     win = M.evaluate(pred, gt, M.EvalConfig(alignment="window", window=4, penetration=False, n_samples=3000))
     assert win.info["aligned_on"] == "vertices + object vertices"
+    floor = M.evaluate(gt, gt, NO_PEN)
     for k in ("cd_h", "cd_o", "cd_c"):
-        assert np.nanmax(win.per_frame[k]) == pytest.approx(0.0, abs=1e-5), k
+        assert win.per_frame[k] == pytest.approx(floor.per_frame[k], abs=1e-5), k
     first = M.evaluate(pred, gt, NO_PEN)
-    assert np.nanmax(first.per_frame["cd_h"][:4]) == pytest.approx(0.0, abs=1e-5)
+    assert first.per_frame["cd_h"][:4] == pytest.approx(floor.per_frame["cd_h"][:4], abs=1e-5)
     assert np.nanmin(first.per_frame["cd_h"][4:]) > 5.0
 
 
@@ -158,8 +307,8 @@ def test_constant_acceleration_gives_known_acc_error():
     hv = gt.human.vertices + shift[:, None].astype(np.float32)
     pred = make_track(T=T, human=(hv.astype(np.float64), gt.human.faces), pose=pose)
     r = M.evaluate(pred, gt, NO_PEN)  # frame 0 is unshifted, so the alignment is the identity
-    assert r.per_frame["acc_o"][1:-1] == pytest.approx(np.full(T - 2, 5.0), abs=1e-6)
-    assert np.isnan(r.per_frame["acc_o"][[0, -1]]).all()
+    # The end frames repeat their neighbours' values (the reference's padding).
+    assert r.per_frame["acc_o"] == pytest.approx(np.full(T, 5.0), abs=1e-6)
     assert r.means["acc_h"] == pytest.approx(5.0, abs=1e-4)
     assert r.means["acc_o"] == pytest.approx(5.0, abs=1e-6)
 
@@ -169,9 +318,8 @@ def test_acceleration_only_over_consecutive_frames():
     g = np.zeros((6, 3))
     x[:, 0] = [0, 1, 4, 9, 16, 25]  # a = 2 m per frame^2 where consecutive
     err = M.acceleration_error(x, g, np.array([0, 1, 2, 4, 5, 6]))
-    assert np.isnan(err[[0, 2, 3, 5]]).all()
-    assert err[1] == pytest.approx(200.0)
-    assert err[4] == pytest.approx(200.0)
+    assert np.isnan(err[[2, 3]]).all()  # around the gap between frames 2 and 4
+    assert err[[0, 1, 4, 5]] == pytest.approx([200.0] * 4)  # the ends repeat their neighbours
 
 
 def test_frames_are_matched_by_index():
@@ -182,7 +330,10 @@ def test_frames_are_matched_by_index():
     pred.object.pose = pose
     r = M.evaluate(pred, gt, NO_PEN)
     assert list(r.frames) == [0, 30, 60]
-    assert r.per_frame["cd_o"] == pytest.approx([0.0, 10.0, 0.0], abs=1e-6)
+    assert r.per_frame["trans_err"] == pytest.approx([0.0, 5.0, 0.0], abs=1e-6)
+    floor = M.evaluate(gt, gt, NO_PEN).per_frame["cd_o"]
+    assert r.per_frame["cd_o"][[0, 2]] == pytest.approx(floor[[0, 2]], abs=1e-9)
+    assert r.per_frame["cd_o"][1] > 10.0
     assert np.isnan(r.means["acc_o"])
 
 

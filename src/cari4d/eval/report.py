@@ -13,12 +13,15 @@ from cari4d.eval.metrics import UNITS, EvalConfig, evaluate
 DISPLAY: dict[str, str] = {
     "cd_h": "CD-h", "cd_o": "CD-o", "cd_c": "CD-c",
     "acc_h": "Acc-h", "acc_o": "Acc-o",
-    "mpjpe": "MPJPE", "rot_err": "Obj rot err", "trans_err": "Obj trans err",
+    "mpjpe": "MPJPE (root-relative)", "mpjpe_abs": "MPJPE (absolute)",
+    "rot_err": "Obj rot err", "rot_err_rel": "Obj rot err since frame 0", "trans_err": "Obj trans err",
+    "contact_acc_geom": "Contact acc (hand joint <= 1.5 cm)",
     "pen_max": "Penetration max", "pen_mean": "Penetration mean", "pen_inside": "Object inside body",
 }
 for _side in ("left", "right", "both"):
     for _m, _n in (("acc", "acc"), ("precision", "precision"), ("recall", "recall"), ("f1", "F1")):
         DISPLAY[f"contact_{_m}_{_side}"] = f"Contact {_n} ({_side})"
+DISPLAY.update({f"camera_{k}": f"{v} camera" for k, v in list(DISPLAY.items())})
 
 
 def evaluate_files(pred_path: str | Path, gt_path: str | Path, per_frame: bool = False,
@@ -51,18 +54,37 @@ def _fmt(value) -> str:
 
 
 def metrics_table(metrics: dict, title: str | None = None):
-    """A rich Table of ``metrics["means"]`` (the dict of `evaluate_files`) with units."""
+    """A rich Table of ``metrics["means"]`` (the dict of `evaluate_files`) beside the camera-frame
+    values of the metrics that depend on the alignment, with units."""
     from rich.table import Table
 
-    means = metrics["means"]
+    means, camera = metrics["means"], metrics.get("camera_frame") or {}
     table = Table(title=title)
     table.add_column("metric")
-    table.add_column("value", justify="right")
+    table.add_column(f"aligned ({metrics.get('info', {}).get('alignment', '?')})" if camera else "value",
+                     justify="right")
+    if camera:
+        table.add_column("camera frame", justify="right")
     table.add_column("unit")
     keys = [k for k in DISPLAY if k in means] + sorted(k for k in means if k not in DISPLAY)
     for k in keys:
-        table.add_row(DISPLAY.get(k, k), _fmt(means[k]), UNITS.get(k, ""))
+        cells = [DISPLAY.get(k, k), _fmt(means[k])] + ([_fmt(camera[k]) if k in camera else ""] if camera else [])
+        table.add_row(*cells, UNITS.get(k, ""))
     return table
+
+
+def alignment_footer(metrics: dict) -> str:
+    """One sentence on the frames and the alignment that ran."""
+    info = metrics.get("info", {})
+    scale = info.get("scale")
+    how = info.get("alignment", "?")
+    if how != "none":
+        how += f" ({info.get('procrustes', '?')} Procrustes on {info.get('aligned_on', '-')}"
+        how += f", scale {scale:.3f})" if isinstance(scale, float) else ")"
+    return (f"{metrics.get('num_frames', '?')} common frames; alignment {how}; chamfer on "
+            f"{info.get('chamfer_frames', '?')} frames with {info.get('samples', '?')} samples per human and "
+            f"per object mesh; object frame {info.get('object_frame', '?')}. Accelerations per frame^2 at the "
+            "sequence's frame rate.")
 
 
 def print_report(metrics: dict, console=None) -> None:
@@ -70,15 +92,9 @@ def print_report(metrics: dict, console=None) -> None:
     from rich.console import Console
 
     console = console or Console()
-    info = metrics.get("info", {})
     title = f"{Path(metrics.get('pred', 'prediction')).name} vs {Path(metrics.get('gt', 'ground truth')).name}"
     console.print(metrics_table(metrics, title=title))
-    scale = info.get("scale")
-    scale_txt = f", scale {scale:.3f}" if isinstance(scale, float) else ""
-    console.print(f"{metrics.get('num_frames', '?')} common frames; alignment {info.get('alignment', '?')} "
-                  f"on {info.get('aligned_on', '-')}{scale_txt}; chamfer on {info.get('chamfer_frames', '?')} "
-                  f"frames with {info.get('samples', '?')} samples per mesh. Accelerations per frame^2 at the "
-                  "sequence's frame rate.")
+    console.print(alignment_footer(metrics))
 
 
 def _json_safe(x):

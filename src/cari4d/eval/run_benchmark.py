@@ -52,6 +52,14 @@ def split_sequences(split: str, data_root: Path, limit: int | None = None,
     return out
 
 
+def _row_metrics(metrics: dict | None) -> dict | None:
+    """run.json's metrics as a benchmark row's: means, camera-frame means and the frame counts."""
+    if not metrics:
+        return None
+    return {"means": metrics["summary"], **{k: metrics[k] for k in ("camera_frame", "counts", "contact_counts")
+                                            if k in metrics}}
+
+
 def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
                   fast: bool = False, console=None, only: list[str] | None = None) -> dict[str, dict]:
     """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}."""
@@ -76,7 +84,7 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
             info = json.loads((work / "run.json").read_text())
             (work / f"run_{name}.json").write_text(json.dumps(info, indent=2))
             rows[name].append({
-                "sequence": seq.name, "metrics": info.get("metrics") and {"means": info["metrics"]["summary"]},
+                "sequence": seq.name, "metrics": _row_metrics(info.get("metrics")),
                 "timings": {k: v.get("seconds", v.get("computed_seconds")) for k, v in info["stages"].items()},
                 "peak_memory_mb": max((v.get("peak_rss_mb") or 0) for v in info["stages"].values()),
             })

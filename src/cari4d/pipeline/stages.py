@@ -1,5 +1,5 @@
 """Stage wrappers of the runner: each reads `ctx` (sequence, config, earlier outputs) and calls
-the pure stage function. Outputs must be picklable (they are cached)."""
+the pure stage function. Outputs are cached: their types must be ones `cache_codec` encodes."""
 
 from __future__ import annotations
 
@@ -266,14 +266,10 @@ def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
     from cari4d.io.results import load_result
 
     gt = load_result(gt_path)
+    # `camera_frame` beside the aligned `summary`: the paper's first-frame alignment moves the whole
+    # scene by the frame-0 human's error, so an object placed well in the camera can score badly.
     d = evaluate(track, gt, ctx.cfg.eval).to_dict(per_frame=False)
-    out = {"summary": d.get("means", d), **{k: v for k, v in d.items() if k != "means"}}
-    if ctx.cfg.eval.alignment != "none":
-        # The paper's first-frame alignment moves the whole scene by the frame-0 human's error, so an
-        # object placed well in the camera can score badly; the unaligned figures show where it is.
-        # (Penetration does not depend on the alignment: skipping it halves this second pass.)
-        out["camera_frame"] = evaluate(track, gt, replace(ctx.cfg.eval, alignment="none", penetration=False)).means
-    return out
+    return {"summary": d.pop("means"), **d}
 
 
 def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
