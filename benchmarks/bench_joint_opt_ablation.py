@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 import platform
 import time
 from dataclasses import replace
@@ -56,15 +55,14 @@ GT_CONTACT_DISTANCE = 0.015  # metres: the synthetic ground truth's contact labe
 
 
 def load_cache(cache: Path) -> dict | None:
-    """Stage outputs of one cached run (read only), None if a needed stage is missing."""
-    out = {}
-    for stage in NEEDED:
-        p = cache / f"{stage}.pkl"
-        if not p.is_file():
-            return None
-        with open(p, "rb") as f:
-            out[stage] = pickle.load(f)[1]
-    return out
+    """Stage outputs of one cached run (read only), None if a needed stage is missing or stale."""
+    from cari4d.errors import InputError
+    from cari4d.pipeline.cache import StageCache
+
+    try:
+        return {stage: StageCache(cache).read(stage) for stage in NEEDED}
+    except InputError:
+        return None
 
 
 def f1(pred: np.ndarray, gt: np.ndarray) -> float:

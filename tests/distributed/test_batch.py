@@ -69,7 +69,7 @@ def _seed_cache(ref_out: Path, out_dir: Path, stages) -> None:
     copies have the same input fingerprint), so that a test run computes only the later stages."""
     (out_dir / "cache").mkdir(parents=True)
     for s in stages:
-        for ext in (".pkl", ".json"):
+        for ext in (".npz", ".json"):
             shutil.copy2(ref_out / "cache" / f"{s}{ext}", out_dir / "cache" / f"{s}{ext}")
 
 
@@ -130,7 +130,7 @@ def _kill_after_first_stage(out_dir: Path, seeded, timeout_s: float = 180.0):
     def watch():
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            new = sorted(set(p.stem for p in (out_dir / "cache").glob("*.pkl")) - set(seeded))
+            new = sorted(set(p.stem for p in (out_dir / "cache").glob("*.npz")) - set(seeded))
             try:
                 pid = int((out_dir / "worker.pid").read_text())
             except (OSError, ValueError):

@@ -63,6 +63,9 @@ _PART_OF_JOINT = {
 
 
 def _load_arrays(path: Path) -> dict:
+    """The model file's arrays. Trusted input only: a ``.pkl`` is unpickled, which can run code, and
+    is read because the user installed and named it (the licence-gated SMPL-H download); the
+    ``.npz`` release is read without pickle and is the one to prefer."""
     if path.suffix == ".npz":
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}

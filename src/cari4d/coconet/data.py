@@ -104,19 +104,16 @@ class InitTrack:
 
 
 def load_init_from_cache(run_dir: str | Path, reader) -> InitTrack:
-    """`InitTrack` from a `cari4d run` output folder's stage cache (cache/<stage>.pkl)."""
-    import pickle
-
+    """`InitTrack` from a `cari4d run` output folder's stage cache (cache/<stage>.npz)."""
     from cari4d.errors import InputError
+    from cari4d.pipeline.cache import StageCache
 
-    cache = Path(run_dir) / "cache"
+    cache = StageCache(Path(run_dir) / "cache")
     outs = {}
     for stage in ("human_observe", "scale", "object_track", "human_align"):
-        path = cache / f"{stage}.pkl"
-        if not path.is_file():
-            raise InputError(f"{path} is missing: run the stages before `refine` on this sequence first.")
-        with open(path, "rb") as f:
-            outs[stage] = pickle.load(f)[1]
+        if not cache.path(stage).is_file():
+            raise InputError(f"{cache.path(stage)} is missing: run the stages before `refine` on this sequence first.")
+        outs[stage] = cache.read(stage)
     T = len(reader)
     if len(outs["object_track"].poses) != T:
         raise InputError(f"The cache in {run_dir} has {len(outs['object_track'].poses)} frames, the sequence {T}.")

@@ -60,12 +60,13 @@ def prepare_sequence(spec, root: Path, frames: int = 64, console=None) -> tuple[
     object beyond the scale search's depth range), which is reported and skipped."""
     from cari4d.config import load_config
     from cari4d.errors import InputError
+    from cari4d.pipeline.cache import StageCache
     from cari4d.pipeline.runner import run_sequence
     from cari4d.synth import generate_sequence
 
     seed, family, interaction = spec
     seq, run = root / "seqs" / spec_name(spec), root / "runs" / spec_name(spec)
-    if (run / "cache" / "human_align.pkl").is_file():
+    if StageCache(run / "cache").path("human_align").is_file():
         return seq, run
     if (run / "REJECTED").is_file():
         return None

@@ -63,7 +63,17 @@ def load_coconet(path: Path, device: str = "cpu"):
 
     from cari4d.coconet.model import CoCoNet, CoCoNetConfig
 
-    ckpt = torch.load(path, map_location=device, weights_only=False)
+    # weights_only: a checkpoint named in a shared config must not be able to run code; ours hold
+    # only tensors and plain data (dicts, lists, numbers, strings).
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # corrupt, truncated, or a pickle of arbitrary objects
+        raise BackendUnavailable(f"CoCoNet checkpoint {path} cannot be loaded ({type(exc).__name__}); it must be "
+                                 "a checkpoint written by `cari4d train` (tensors and plain data only), so "
+                                 "retrain it or leave refine.checkpoint unset for the packaged model.") from None
+    if not isinstance(ckpt, dict) or not {"model", "config"} <= set(ckpt):
+        raise BackendUnavailable(f"CoCoNet checkpoint {path} has no 'model' and 'config' entries; give a "
+                                 "checkpoint written by `cari4d train`.")
     # checkpoints written before the early-fusion encoder lack these entries: late fusion, pooled LayerNorm
     model = CoCoNet(CoCoNetConfig(**{"fusion": "late", "pool_norm": True, **ckpt["config"]}))
     model.load_state_dict(ckpt["model"])

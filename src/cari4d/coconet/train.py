@@ -155,7 +155,7 @@ def train(data: dict[str, np.ndarray], out: Path, cfg: TrainConfig, console=None
     curve = {"step": [], "train": [], "val": [], "val_step": [], "terms": {}}
     step = 0
     if resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, weights_only=False)
+        ckpt = torch.load(ckpt_path, weights_only=True)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         step, curve = ckpt["step"], ckpt["curve"]
@@ -219,7 +219,7 @@ def export_checkpoint(ckpt_path: Path, dest: Path) -> Path:
     """A small inference checkpoint (model weights as float16 + config) for shipping in the package."""
     import torch
 
-    ckpt = torch.load(ckpt_path, weights_only=False)
+    ckpt = torch.load(ckpt_path, weights_only=True)
     small = {"model": {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()},
              "config": ckpt["config"], "step": ckpt["step"], "train_config": ckpt.get("train_config")}
     buf = io.BytesIO()

@@ -351,6 +351,7 @@ class BatchProgress:
 
     def poll(self) -> None:
         """Look at the earliest unfinished sequences: started ones get a bar with their stage."""
+        from cari4d.pipeline.cache import StageCache
         from cari4d.pipeline.runner import STAGES
 
         with self._lock:
@@ -363,7 +364,8 @@ class BatchProgress:
             started = attempts[-1]["started"]
             # Stages run in order: once stage k is written in this attempt, all before it are done
             # (computed now or loaded from the cache).
-            fresh = [i for i, s in enumerate(STAGES) if _mtime(out_dir / "cache" / f"{s}.pkl") >= started]
+            cache = StageCache(out_dir / "cache")
+            fresh = [i for i, s in enumerate(STAGES) if _mtime(cache.path(s)) >= started]
             n_done = fresh[-1] + 1 if fresh else 0
             note = STAGES[n_done] if n_done < len(STAGES) else "result, metrics"
             if not fresh:

@@ -60,7 +60,11 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_pickle(path: Path):
-    """A dataset pickle (the datasets ship Python 2 pickles of numpy arrays). Only open trusted files."""
+    """A dataset pickle (the datasets ship Python 2 pickles of numpy arrays).
+
+    Trusted input only: unpickling can run code. These are files the user downloaded from the
+    dataset's site and named on the command line (a conversion tool's input), never files the
+    pipeline finds on its own; the conversion writes open formats (PNG, JSON, .npz) from them."""
     try:
         with open(path, "rb") as fh:
             return pickle.load(fh, encoding="latin1")

@@ -63,6 +63,9 @@ def _matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
 
 
 def _load_model_arrays(model_file: Path) -> dict:
+    """The SMPL-H arrays the rest pelvis needs. A ``.pkl`` model file is unpickled, which can run
+    code: it is read only because the user named it (CARI4D_SMPLH_DIR), like the licence-gated
+    download it is; the ``.npz`` release is read without pickle."""
     if model_file.suffix == ".pkl":
         import pickle
 
@@ -72,15 +75,18 @@ def _load_model_arrays(model_file: Path) -> dict:
         except Exception as exc:  # chumpy-pickled files need chumpy; the .npz needs nothing
             raise InputError(f"{model_file} cannot be read here ({type(exc).__name__}); use the SMPL-H .npz "
                              "model file instead.") from None
-    with np.load(model_file, allow_pickle=True) as m:
-        return {k: m[k] for k in ("J_regressor", "v_template", "shapedirs")}
+    try:
+        with np.load(model_file, allow_pickle=False) as m:
+            return {k: m[k] for k in ("J_regressor", "v_template", "shapedirs")}
+    except (OSError, ValueError, KeyError) as exc:  # not a zip, object arrays, a missing array
+        raise InputError(f"{model_file} is not a readable SMPL-H .npz model file ({type(exc).__name__}); use the "
+                         "SMPL-H release's .npz (arrays J_regressor, v_template, shapedirs).") from None
 
 
 def smplh_rest_pelvis(model_file: str | Path, betas: np.ndarray) -> np.ndarray:
     """(S,) or (T, S) betas -> (3,) or (T, 3) rest pelvis J0 of an SMPL-H model file (.npz or .pkl)."""
     m = _load_model_arrays(Path(model_file))
     J = m["J_regressor"]
-    J = J.item() if isinstance(J, np.ndarray) and J.dtype == object else J
     reg0 = np.asarray(J.toarray() if hasattr(J, "toarray") else J, np.float64)[0]  # sparse in .pkl files
     v_t = np.asarray(m["v_template"], np.float64)
     dirs = np.asarray(m["shapedirs"], np.float64)

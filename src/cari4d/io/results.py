@@ -5,8 +5,6 @@ Writes are atomic (temporary file + rename) so an interrupted run never leaves a
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,8 @@ REQUIRED_KEYS = (
     "frames", "object_pose", "object_vertices", "object_faces", "human_vertices", "human_faces",
     "human_joints", "joint_names", "contacts", "body_model",
 )
+_NUMERIC_KEYS = ("frames", "object_pose", "object_vertices", "object_faces", "human_vertices", "human_faces",
+                 "human_joints", "contacts")
 _OPTIONAL_TRACK_KEYS = {
     "object_visibility": ("object", "visibility"),
     "object_reliable": ("object", "reliable"),
@@ -60,10 +60,18 @@ def track_to_arrays(track: HOITrack) -> dict[str, np.ndarray]:
 
 def validate_arrays(d: dict[str, np.ndarray], source: str = "result") -> None:
     """Raise InputError naming the first inconsistency in a result dict."""
+    _check_schema_version(d, source)
     missing = [k for k in REQUIRED_KEYS if k not in d]
     if missing:
         raise InputError(f"{source} is missing the keys {missing}; it is not a cari4d result file "
                          "(write it with cari4d.io.results.save_result).")
+    for key in _NUMERIC_KEYS:
+        if d[key].dtype.kind not in "biuf":
+            raise InputError(f"{source}: '{key}' holds {d[key].dtype} values, not numbers; the file is not a "
+                             "valid result, regenerate it.")
+    if d["frames"].ndim != 1:
+        raise InputError(f"{source}: 'frames' has shape {d['frames'].shape}, expected one index per frame; "
+                         "regenerate the file.")
     T = d["frames"].shape[0]
     expect = {
         "object_pose": (T, 4, 4), "human_vertices": (T, None, 3), "human_joints": (T, None, 3),
@@ -76,12 +84,21 @@ def validate_arrays(d: dict[str, np.ndarray], source: str = "result") -> None:
             want = "x".join("N" if s is None else str(s) for s in shape)
             raise InputError(f"{source}: '{key}' has shape {got}, expected {want} for {T} frames; "
                              "the file is inconsistent, regenerate it.")
-    if d["joint_names"].shape[0] != d["human_joints"].shape[1]:
-        raise InputError(f"{source}: {d['joint_names'].shape[0]} joint names for "
+    if d["joint_names"].ndim != 1 or d["joint_names"].shape[0] != d["human_joints"].shape[1]:
+        raise InputError(f"{source}: {d['joint_names'].shape} joint names for "
                          f"{d['human_joints'].shape[1]} joints; regenerate the file.")
-    version = int(d.get("schema_version", SCHEMA_VERSION))
-    if version > SCHEMA_VERSION:
-        raise InputError(f"{source} has schema version {version}, newer than this cari4d "
+
+
+def _check_schema_version(d: dict[str, np.ndarray], source: str) -> None:
+    """First of all checks: a newer file may have changed any other key."""
+    if "schema_version" not in d:
+        return
+    v = d["schema_version"]
+    if v.shape != () or v.dtype.kind not in "iu":
+        raise InputError(f"{source} has a schema_version of {v.dtype} {v.shape}, not an integer; it is not a "
+                         "cari4d result file, regenerate it.")
+    if int(v) > SCHEMA_VERSION:
+        raise InputError(f"{source} has schema version {int(v)}, newer than this cari4d "
                          f"({SCHEMA_VERSION}); upgrade cari4d.")
 
 
@@ -90,17 +107,10 @@ def save_result(path: str | Path, track: HOITrack) -> Path:
     path = Path(path)
     arrays = track_to_arrays(track)
     validate_arrays(arrays, str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        from cari4d.pipeline.cache import publish
+    from cari4d.pipeline.cache import atomic_writer
 
-        publish(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_writer(path) as f:
+        np.savez_compressed(f, **arrays)
     return path
 
 
@@ -113,6 +123,8 @@ def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
+    except PermissionError:
+        raise InputError(f"{path} cannot be read (permission denied); make it readable (chmod a+r).") from None
     except Exception as exc:  # zip/npy errors of every kind mean the same thing to the user
         raise InputError(f"{path} is not a readable .npz file ({type(exc).__name__}); "
                          "regenerate it.") from None

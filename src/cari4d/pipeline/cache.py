@@ -1,10 +1,16 @@
-"""Per-stage result cache that makes runs resumable.
+"""Per-stage result cache that makes runs resumable, in a format that cannot execute code.
 
-Every stage output is stored as ``cache/<stage>.pkl`` together with the key of its inputs (hash
+Every stage output is stored as ``cache/<stage>.npz`` together with the key of its inputs (hash
 of the stage config, the keys of the stages it depends on, and the input fingerprint). A rerun
 loads outputs whose key matches; a changed config or upstream result recomputes that stage and
 everything after it. Files are written to a temporary name and renamed, so a killed run leaves
 either the old complete file or the new one, never half of one.
+
+The file is a zip (an uncompressed ``.npz``): ``meta.json`` with the format version, the stage,
+its key and the output's structure (`cache_codec`), then one ``.npy`` member per array. Output
+folders are shared and downloaded, so a cache file is untrusted input: loading reads and checks
+``meta.json`` before touching any array, never unpickles, and a file that fails any check is
+ignored with one warning line and its stage recomputed (docs/formats.md).
 """
 
 from __future__ import annotations
@@ -13,12 +19,22 @@ import dataclasses
 import hashlib
 import json
 import os
-import pickle
+import logging
+import math
+import struct
+import zipfile
+from contextlib import contextmanager
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Iterator
 
-CACHE_FORMAT = 1
+import numpy as np
+from numpy.lib import format as npy_format
+
+from cari4d.pipeline import cache_codec
+
+CACHE_FORMAT = 2  # 1: cache/<stage>.pkl (pickle), no longer read
+log = logging.getLogger(__name__)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -63,16 +79,103 @@ def publish(tmp: str, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+@contextmanager
+def atomic_writer(path: Path) -> Iterator[IO[bytes]]:
+    """A binary file that replaces ``path`` when the block ends without an error; on any error
+    (a full disk included) the temporary file is removed and ``path`` keeps its old contents."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
         publish(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    with atomic_writer(path) as f:
+        f.write(data)
+
+
+class StaleCache(Exception):
+    """A cache file that is unreadable or not for this stage, key or version (message: why)."""
+
+
+def _write_npz(f: IO[bytes], meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    # Uncompressed: the arrays are mostly masks and floats that compress poorly, and stored
+    # members can be read straight into numpy (see _read_stored_array).
+    with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        zf.writestr("meta.json", json.dumps(meta))
+        for name, arr in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
+                npy_format.write_array(member, arr, allow_pickle=False)
+
+
+def _read_stored_array(f: IO[bytes], info: zipfile.ZipInfo) -> np.ndarray:
+    """The array of a stored (uncompressed) ``.npy`` member, read directly from the file.
+
+    Reading through zipfile copies in small chunks and checks a CRC, ~4x slower than unpickling
+    the same masks; here the header is parsed with numpy's own safe parser and the data read
+    with one ``np.fromfile``, after checking that the header's shape matches the member's size
+    (so a forged header cannot make us allocate more than the file holds)."""
+    f.seek(info.header_offset)
+    local = f.read(30)
+    if len(local) != 30 or local[:4] != b"PK\x03\x04":
+        raise StaleCache(f"the zip entry of {info.filename} is damaged")
+    name_len, extra_len = struct.unpack("<HH", local[26:30])
+    start = info.header_offset + 30 + name_len + extra_len
+    f.seek(start)
+    version = npy_format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = npy_format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = npy_format.read_array_header_2_0(f)
+    else:
+        raise StaleCache(f"{info.filename} has .npy version {version}")
+    if dtype.hasobject:
+        raise StaleCache(f"{info.filename} holds Python objects")
+    count = math.prod(shape)
+    if f.tell() - start + count * dtype.itemsize != info.file_size:
+        raise StaleCache(f"{info.filename} has a header that does not match its size")
+    arr = np.fromfile(f, dtype=dtype, count=count) if count else np.zeros(0, dtype)
+    if arr.size != count:
+        raise StaleCache(f"{info.filename} is truncated")
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def _read_npz(path: Path, stage: str, key: str | None) -> Any:
+    """The stage output stored in ``path``; raises StaleCache naming what is wrong."""
+    try:
+        with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
+            meta = json.loads(zf.read("meta.json"))
+            if not isinstance(meta, dict):
+                raise StaleCache("its meta.json is not an object")
+            fmt = meta.get("format")
+            if fmt != CACHE_FORMAT:
+                raise StaleCache(f"it has cache format {fmt!r} and this cari4d reads format {CACHE_FORMAT}")
+            if meta.get("stage") != stage or (key is not None and meta.get("key") != key):
+                raise StaleCache("it was computed with other settings, inputs or earlier stages")
+            members = {i.filename: i for i in zf.infolist()}
+
+            def array(name: str) -> np.ndarray:
+                info = members.get(f"{name}.npy") if isinstance(name, str) else None
+                if info is None:
+                    raise StaleCache(f"its array {name!r} is missing")
+                if info.compress_type == zipfile.ZIP_STORED:
+                    return _read_stored_array(f, info)
+                with zf.open(info) as member:  # not written by cari4d, but still a plain array
+                    return npy_format.read_array(member, allow_pickle=False)
+
+            return cache_codec.decode(meta.get("tree"), array)
+    except StaleCache:
+        raise
+    except cache_codec.CacheDecodeError as exc:
+        raise StaleCache(f"it does not match this version's {stage} output ({exc})") from None
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+        # json, zip and npy errors of every kind (ValueError covers JSON and .npy headers)
+        raise StaleCache(f"it cannot be read ({type(exc).__name__}: {exc})") from None
 
 
 class StageCache:
@@ -80,23 +183,54 @@ class StageCache:
 
     def __init__(self, root: Path):
         self.root = Path(root)
+        self._warned_legacy = False
 
-    def _path(self, stage: str) -> Path:
-        return self.root / f"{stage}.pkl"
+    def path(self, stage: str) -> Path:
+        """The cache file of ``stage`` (its modification time says when the stage finished)."""
+        return self.root / f"{stage}.npz"
 
     def load(self, stage: str, key: str) -> Any | None:
-        path = self._path(stage)
+        """The cached output of ``stage`` for ``key``, or None (recompute). A file that exists but
+        cannot be used is reported in one warning line."""
+        path = self.path(stage)
         if not path.is_file():
+            self._warn_legacy(stage)
             return None
         try:
-            with open(path, "rb") as f:
-                stored_key, value = pickle.load(f)
-        except Exception:  # a cache file from an older version or a foreign write: recompute
+            return _read_npz(path, stage, key)
+        except StaleCache as why:
+            log.warning("ignoring %s: %s; recomputing %s.", path, why, stage)
             return None
-        return value if stored_key == key else None
+
+    def read(self, stage: str) -> Any:
+        """The cached output of ``stage`` whatever its key, for tools that read a finished run
+        (CoCoNet training data); an InputError naming the problem when there is none to read."""
+        from cari4d.errors import InputError
+
+        path = self.path(stage)
+        if not path.is_file():
+            raise InputError(f"{path} is missing: run `cari4d run` on this sequence (at least up to the "
+                             f"{stage} stage) with this folder as --out first.")
+        try:
+            return _read_npz(path, stage, None)
+        except StaleCache as why:
+            raise InputError(f"{path} cannot be used ({why}); rerun `cari4d run` with this folder as "
+                             "--out to recompute it.") from None
 
     def save(self, stage: str, key: str, value: Any) -> None:
-        atomic_write_bytes(self._path(stage), pickle.dumps((key, value), protocol=pickle.HIGHEST_PROTOCOL))
+        """Store ``value``; raises cache_codec.UncacheableType for a type the cache does not encode."""
+        tree, arrays = cache_codec.encode(value)
+        meta = {"format": CACHE_FORMAT, "stage": stage, "key": key, "tree": tree}
+        with atomic_writer(self.path(stage)) as f:
+            _write_npz(f, meta, arrays)
+
+    def _warn_legacy(self, stage: str) -> None:
+        legacy = self.root / f"{stage}.pkl"
+        if not self._warned_legacy and legacy.is_file():
+            self._warned_legacy = True
+            log.warning("ignoring the pickle files in %s (an older cari4d's cache, never loaded because a "
+                        "pickle can run code); the stages are recomputed, delete them to save space.",
+                        self.root)
 
     def save_record(self, stage: str, record: dict) -> None:
         """Timing of the run that computed a stage, reported again when the stage is served from cache."""
@@ -104,9 +238,7 @@ class StageCache:
 
     def load_record(self, stage: str) -> dict:
         try:
-            return json.loads((self.root / f"{stage}.json").read_text())
-        except (OSError, json.JSONDecodeError):
+            record = json.loads((self.root / f"{stage}.json").read_text())
+        except (OSError, ValueError):
             return {}
-
-    def invalidate(self, stage: str) -> None:
-        self._path(stage).unlink(missing_ok=True)
+        return record if isinstance(record, dict) else {}
