@@ -25,6 +25,7 @@ from cari4d.errors import InputError
 from cari4d.io.results import save_result
 from cari4d.io.sequence import SequenceReader, open_sequence
 from cari4d.pipeline.cache import StageCache, atomic_write_bytes, input_fingerprint, stage_key
+from cari4d.pipeline.output_folder import claim_output_folder, disk_full_is_reported
 from cari4d.pipeline.resources import measure
 from cari4d.types import HOITrack
 
@@ -126,14 +127,20 @@ def run_sequence(
     show_progress: bool = True,
     outputs: bool = True,
 ) -> HOITrack:
-    """Reconstruct one sequence into ``out`` (result.npz, run.json, cache/ and the visual outputs)."""
-    from cari4d.pipeline import stages
+    """Reconstruct one sequence into ``out`` (result.npz, run.json, cache/ and the visual outputs).
 
+    ``out`` is locked for the run: a second run on it raises an InputError (pipeline/output_folder.py)."""
     cfg = cfg or RunConfig()
     if from_stage is not None and from_stage not in STAGES:
         raise InputError(f"--from {from_stage!r} is not a stage; choose one of {', '.join(STAGES)}.")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with claim_output_folder(out) as out, disk_full_is_reported(out):
+        return _run_claimed(seq, out, cfg, from_stage, show_progress, outputs)
+
+
+def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_progress: bool,
+                 outputs: bool) -> HOITrack:
+    from cari4d.pipeline import stages
+
     reader = open_sequence(seq)
     stages.check_inputs(reader, cfg)
     cache = StageCache(out / "cache")
