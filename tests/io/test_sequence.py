@@ -71,7 +71,37 @@ def test_corrupt_and_truncated_video(tmp_path, seq):
 
 def test_frame_count_mismatch(seq):
     (seq / "depth" / "000003.png").unlink()
-    with pytest.raises(InputError, match="3 images but the video has 4 frames"):
+    with pytest.raises(InputError, match=r"no image for frame 3 \(000003.png; 3 images for 4 frames\)"):
+        open_sequence(seq)
+
+
+def test_a_hole_in_the_colour_frames_names_the_missing_frame(seq):
+    for folder in ("rgb", "depth", "masks/object", "masks/human"):
+        (seq / folder / "000002.png").unlink(missing_ok=True)
+    with pytest.raises(InputError, match=r"no frame 2 \(000002.png\) although later frames exist"):
+        open_sequence(seq)
+
+
+def test_colour_frames_are_numbered_from_zero(seq):
+    for p in sorted((seq / "rgb").iterdir(), reverse=True):
+        p.rename(p.with_name(f"{int(p.stem) + 1:06d}.png"))
+    with pytest.raises(InputError, match="starts at frame 1 .*numbered from 000000"):
+        open_sequence(seq)
+
+
+def test_unpadded_frame_names_are_read_in_frame_order(tmp_path):
+    frames = list(tiny_frames(T=12))
+    seq = write_sequence(tmp_path / "s", tiny_camera(), frames)
+    for p in (seq / "rgb").iterdir():
+        p.rename(p.with_name(f"{int(p.stem)}.png"))  # 0.png 1.png ... 10.png 11.png: name order differs
+    r = open_sequence(seq)
+    np.testing.assert_array_equal(r[10].rgb, frames[10].rgb)
+    np.testing.assert_array_equal(r[2].rgb, frames[2].rgb)
+
+
+def test_two_files_for_one_frame(seq):
+    shutil.copy(seq / "rgb" / "000001.png", seq / "rgb" / "1.png")
+    with pytest.raises(InputError, match="two images for frame 1"):
         open_sequence(seq)
 
 
@@ -83,9 +113,8 @@ def test_mask_beyond_video(seq):
 
 def test_wrong_image_size(seq):
     write_depth(seq / "depth" / "000002.png", np.ones((10, 10), np.float32))
-    r = open_sequence(seq)
-    with pytest.raises(InputError, match="10x10 but the frames are 32x24"):
-        r[2]
+    with pytest.raises(InputError, match="000002.png is 10x10 but the frames are 32x24"):
+        open_sequence(seq)  # found from the file's header, before any frame is decoded
 
 
 def test_empty_and_missing_first_mask(seq):
@@ -125,6 +154,31 @@ def test_bad_camera_json(seq):
     (seq / "camera.json").write_text(json.dumps({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 64, "height": 48}))
     with pytest.raises(InputError, match="says 64x48"):
         open_sequence(seq)
+
+
+GOOD_CAMERA = {"fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5, "width": 32, "height": 24, "fps": 30.0}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"fx": -30.0}, "fx = -30.0; focal lengths must be positive"),
+    ({"fy": 0.0}, "fy = 0.0; focal lengths must be positive"),
+    ({"fx": float("nan")}, "fx = nan"),
+    ({"fy": float("inf")}, "fy = inf"),
+    ({"fx": 1e7}, "over 100 times the image size"),
+    ({"cx": 40.0}, "cx = 40, outside the 32x24 image"),
+    ({"cy": -3.0}, "cy = -3, outside the 32x24 image"),
+    ({"fps": 0.0}, "fps = 0.0"),
+])
+def test_camera_intrinsics_are_checked(seq, change, message):
+    (seq / "camera.json").write_text(json.dumps({**GOOD_CAMERA, **change}))
+    with pytest.raises(InputError, match=message.replace("(", r"\(")):
+        open_sequence(seq)
+
+
+def test_principal_point_may_be_slightly_outside_the_image(seq):
+    # a decentred crop: 10 % of the width outside is accepted (PRINCIPAL_POINT_MARGIN)
+    (seq / "camera.json").write_text(json.dumps({**GOOD_CAMERA, "cx": 34.5, "cy": -2.0}))
+    assert open_sequence(seq).camera.cx == 34.5
 
 
 def test_camera_projection_round_trip():

@@ -12,20 +12,46 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # A depth map whose valid pixels have a median below this many millimetres is almost surely
 # stored in metres (0..8 as integers), which would silently destroy every metric result.
 _MIN_PLAUSIBLE_MEDIAN_MM = 50
+# ... and one whose median is beyond this (20 m) is not millimetres of a scene a person handles
+# an object in (e.g. tenths of millimetres, or a saturated sensor).
+_MAX_PLAUSIBLE_MEDIAN_MM = 20000
+DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")  # PIL's modes of 16-bit grey PNGs
 
 
-def _open_image(path: Path):
+def _open_image(path: Path, load: bool = True):
     from PIL import Image
 
     try:
         img = Image.open(path)
-        img.load()
+        if load:
+            img.load()
     except FileNotFoundError:
         raise InputError(f"Image {path} does not exist; check the sequence folder.") from None
+    except PermissionError:
+        raise InputError(f"Image {path} cannot be read (permission denied); make it readable "
+                         "(e.g. chmod a+r).") from None
+    except IsADirectoryError:
+        raise InputError(f"{path} is a folder, not an image; remove it or replace it with the image.") from None
     except Exception as exc:
         raise InputError(f"Image {path} cannot be read ({type(exc).__name__}); it is corrupt, "
                          "re-export it.") from None
     return img
+
+
+def probe_image(path: Path) -> tuple[tuple[int, int], str, str]:
+    """((width, height), PIL mode, format) from the file's header, without decoding the pixels."""
+    img = _open_image(path, load=False)
+    try:
+        return img.size, img.mode, img.format or ""
+    finally:
+        img.close()
+
+
+def check_depth_header(path: Path, mode: str, fmt: str) -> None:
+    """Depth files must be 16-bit grey PNGs (what `write_depth` writes)."""
+    if fmt != "PNG" or mode not in DEPTH_MODES:
+        raise InputError(f"Depth image {path} is a {fmt or 'non-image'} file in mode {mode}; depth must be a "
+                         "16-bit PNG in millimetres (0 = invalid): save it as (depth_m * 1000).astype(uint16).")
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -36,14 +62,16 @@ def read_rgb(path: Path) -> np.ndarray:
 def read_depth(path: Path) -> np.ndarray:
     """(H, W) float32 metres from a 16-bit millimetre PNG (0 = invalid)."""
     img = _open_image(path)
+    check_depth_header(path, img.mode, img.format or "")
     arr = np.asarray(img)
-    if path.suffix.lower() != ".png" or arr.dtype not in (np.uint16, np.int32, np.uint32) or img.mode in ("L", "RGB", "RGBA", "F"):
-        raise InputError(f"Depth image {path} is {img.mode} ({arr.dtype}); depth must be a 16-bit PNG in "
-                         "millimetres (0 = invalid): save it as (depth_m * 1000).astype(uint16).")
     valid = arr[arr > 0]
-    if valid.size and np.median(valid) < _MIN_PLAUSIBLE_MEDIAN_MM:
-        raise InputError(f"Depth image {path} has a median of {np.median(valid):.0f} mm, which looks like "
+    median = float(np.median(valid)) if valid.size else None
+    if median is not None and median < _MIN_PLAUSIBLE_MEDIAN_MM:
+        raise InputError(f"Depth image {path} has a median of {median:.0f} mm, which looks like "
                          "metres stored as integers; depth PNGs must be in millimetres (depth_m * 1000).")
+    if median is not None and median > _MAX_PLAUSIBLE_MEDIAN_MM:
+        raise InputError(f"Depth image {path} has a median of {median / 1000:.1f} m, beyond any scene this method "
+                         "handles; depth PNGs must be in millimetres (depth_m * 1000), 0 where invalid.")
     return arr.astype(np.float32) / 1000.0
 
 

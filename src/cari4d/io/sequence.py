@@ -1,4 +1,13 @@
-"""Sequence folders (layout in docs/formats.md): validated on open, frames decoded lazily."""
+"""Sequence folders (layout in docs/formats.md): validated on open, frames decoded lazily.
+
+Frame numbering (docs/formats.md): colour frames in rgb/ are numbered 0..T-1 without gaps, and
+depth/ holds exactly those numbers; masks are optional per frame (frame 0's object mask is
+required), and every mask number must be one of the frames. A hole or an extra file would pair a
+colour frame with another frame's depth or mask, so it is an error naming the number. Every
+image's header (size, and for depth the 16-bit PNG format) is checked on open, which costs a
+fraction of a millisecond per file and saves finding a bad frame minutes into a run; the pixels
+are decoded, and checked, when a frame is read.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +20,19 @@ import numpy as np
 
 from cari4d.errors import InputError
 from cari4d.io.images import (
-    list_images, read_depth, read_mask, read_rgb, write_depth, write_mask, write_png,
+    check_depth_header, list_images, probe_image, read_depth, read_mask, read_rgb, write_depth, write_mask,
+    write_png,
 )
 from cari4d.types import Camera, Frame, HOITrack
 
 DEFAULT_HFOV_DEG = 60.0
 VIDEO_NAMES = ("rgb.mp4", "rgb.mov", "rgb.avi", "rgb.mkv")
+# The principal point may lie this fraction of the image size outside the image (decentred crops);
+# further out, cx/cy are almost surely in other units or for another resolution.
+PRINCIPAL_POINT_MARGIN = 0.1
+# A focal length above this many image sizes is a field of view under 0.6 degrees: no camera that
+# films a person handling an object; usually millimetres or a value for another unit.
+MAX_FOCAL_IN_IMAGE_SIZES = 100.0
 
 
 class MissingCameraWarning(UserWarning):
@@ -26,16 +42,46 @@ class MissingCameraWarning(UserWarning):
 def _indexed_images(folder: Path) -> dict[int, Path]:
     """Frame index -> file, from names like 000012.png."""
     out: dict[int, Path] = {}
-    for p in list_images(folder):
+    try:
+        files = list_images(folder)
+    except PermissionError:
+        raise InputError(f"{folder} cannot be listed (permission denied); make it readable (chmod a+rx).") from None
+    for p in files:
         try:
-            out[int(p.stem)] = p
+            index = int(p.stem)
         except ValueError:
             raise InputError(f"{p} is not named by its frame index; name frames 000000.png, 000001.png, ...") from None
+        if index in out:
+            raise InputError(f"{folder} has two images for frame {index} ({out[index].name} and {p.name}); "
+                             "keep one.")
+        out[index] = p
     return out
+
+
+def _first_gap(indices, count: int) -> int | None:
+    """The smallest frame number in 0..count-1 that ``indices`` lacks."""
+    return next((i for i in range(count) if i not in indices), None)
+
+
+def _rgb_frames(folder: Path) -> list[Path]:
+    """Colour frame files in frame order; numbered 0..T-1 without gaps."""
+    files = _indexed_images(folder)
+    if not files:
+        raise InputError(f"{folder} holds no .png/.jpg frames; add the colour frames.")
+    if min(files) != 0:
+        raise InputError(f"{folder} starts at frame {min(files)} ({files[min(files)].name}); colour frames are "
+                         "numbered from 000000 (rename them, e.g. ffmpeg -start_number 0).")
+    gap = _first_gap(files, max(files) + 1)
+    if gap is not None:
+        raise InputError(f"{folder} has no frame {gap} ({gap:06d}.png) although later frames exist; colour frames "
+                         "must be numbered without gaps (restore the frame or renumber the files).")
+    return [files[i] for i in range(len(files))]
 
 
 def _read_camera(path: Path, width: int, height: int) -> Camera:
     cam_file = path / "camera.json"
+    if cam_file.exists() and not cam_file.is_file():
+        raise InputError(f"{cam_file} is not a file; replace it with the camera's JSON file.")
     if not cam_file.is_file():
         warnings.warn(f"{cam_file} is missing; assuming a {DEFAULT_HFOV_DEG:.0f} degree horizontal field of "
                       "view and 30 fps. Add camera.json with fx, fy, cx, cy for metric accuracy.",
@@ -45,13 +91,41 @@ def _read_camera(path: Path, width: int, height: int) -> Camera:
         d = json.loads(cam_file.read_text())
         cam = Camera(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
                      int(d.get("width", width)), int(d.get("height", height)), float(d.get("fps", 30.0)))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except PermissionError:
+        raise InputError(f"{cam_file} cannot be read (permission denied); make it readable (chmod a+r).") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"{cam_file} is invalid ({type(exc).__name__}: {exc}); it must be JSON with "
                          'numbers "fx", "fy", "cx", "cy" and optionally "width", "height", "fps".') from None
+    except OSError as exc:
+        raise InputError(f"{cam_file} cannot be read ({exc.strerror}); replace it with the camera's JSON file.") from None
     if (cam.width, cam.height) != (width, height):
         raise InputError(f"{cam_file} says {cam.width}x{cam.height} but the frames are {width}x{height}; "
                          "fix width/height in camera.json (or rescale the intrinsics with the frames).")
+    _check_intrinsics(cam, cam_file)
     return cam
+
+
+def _check_intrinsics(cam: Camera, cam_file: Path) -> None:
+    """Intrinsics that the camera model can use: positive finite focal lengths of a plausible size,
+    the principal point in (or near) the image, a positive frame rate."""
+    size = max(cam.width, cam.height)
+    for name in ("fx", "fy"):
+        f = getattr(cam, name)
+        if not np.isfinite(f) or f <= 0:
+            raise InputError(f"{cam_file} has {name} = {f}; focal lengths must be positive numbers of pixels "
+                             "(from the camera's calibration).")
+        if f > MAX_FOCAL_IN_IMAGE_SIZES * size:
+            raise InputError(f"{cam_file} has {name} = {f:g} px, over {MAX_FOCAL_IN_IMAGE_SIZES:g} times the image "
+                             "size (a field of view under 0.6 degrees); give the focal length in pixels.")
+    for name, extent in (("cx", cam.width), ("cy", cam.height)):
+        c = getattr(cam, name)
+        margin = PRINCIPAL_POINT_MARGIN * extent
+        if not np.isfinite(c) or not -margin <= c <= extent + margin:
+            raise InputError(f"{cam_file} has {name} = {c:g}, outside the {cam.width}x{cam.height} image; the "
+                             "principal point must be in pixels of these frames (about width/2, height/2).")
+    if not np.isfinite(cam.fps) or cam.fps <= 0:
+        raise InputError(f"{cam_file} has fps = {cam.fps}; give the video's positive frame rate (or leave it out "
+                         "for 30).")
 
 
 class SequenceReader:
@@ -73,9 +147,7 @@ class SequenceReader:
             n_frames = len(self._video)
             width, height = self._video.width, self._video.height
         elif (self.path / "rgb").is_dir():
-            self._rgb_files = list_images(self.path / "rgb")
-            if not self._rgb_files:
-                raise InputError(f"{self.path / 'rgb'} holds no .png/.jpg frames; add the colour frames.")
+            self._rgb_files = _rgb_frames(self.path / "rgb")
             n_frames = len(self._rgb_files)
             height, width = read_rgb(self._rgb_files[0]).shape[:2]
         else:
@@ -86,6 +158,7 @@ class SequenceReader:
         self._depth = self._optional_folder("depth", require_all=True)
         self._object_masks = self._optional_folder("masks/object", require_all=False)
         self._human_masks = self._optional_folder("masks/human", require_all=False)
+        self._check_headers()
         self._validate_first_frame()
 
     # -- validation -------------------------------------------------------------------------
@@ -94,14 +167,29 @@ class SequenceReader:
         if not folder.is_dir():
             return {}
         files = _indexed_images(folder)
-        if require_all and files and len(files) != self._len:
-            raise InputError(f"{folder} has {len(files)} images but the video has {self._len} frames; "
-                             f"give one {rel} image per frame (or remove {rel}/).")
-        extra = [i for i in files if not 0 <= i < self._len]
+        extra = sorted(i for i in files if not 0 <= i < self._len)
         if extra:
             raise InputError(f"{folder} has frame index {extra[0]} but the video has only {self._len} "
                              "frames (0..T-1); the files do not belong to this video.")
+        gap = _first_gap(files, self._len) if require_all and files else None
+        if gap is not None:
+            raise InputError(f"{folder} has no image for frame {gap} ({gap:06d}.png; {len(files)} images for "
+                             f"{self._len} frames); give one {rel} image per colour frame (or remove {rel}/).")
         return files
+
+    def _check_headers(self) -> None:
+        """Every image file is readable as an image of the frames' size (and depth a 16-bit PNG)."""
+        folders = [(self._depth, True), (self._object_masks, False), (self._human_masks, False)]
+        if self._rgb_files is not None:
+            folders.insert(0, (dict(enumerate(self._rgb_files)), False))
+        for files, is_depth in folders:
+            for path in files.values():
+                (w, h), mode, fmt = probe_image(path)
+                if (w, h) != (self.camera.width, self.camera.height):
+                    raise InputError(f"{path} is {w}x{h} but the frames are {self.camera.width}x"
+                                     f"{self.camera.height}; resize it to match (all images share one size).")
+                if is_depth:
+                    check_depth_header(path, mode, fmt)
 
     def _check_size(self, arr: np.ndarray, file: Path) -> None:
         if arr.shape[:2] != self.camera.size:
