@@ -412,3 +412,15 @@ def test_penetration_depth_of_object_inside_the_body():
     assert r.per_frame["pen_mean"][:2] == pytest.approx([4.0, 4.0], abs=0.05)
     assert r.per_frame["pen_max"][2] == 0.0
     assert r.per_frame["pen_inside"] == pytest.approx([100.0, 100.0, 0.0])
+
+
+def test_mpjpe_and_acc_h_use_the_shared_body_joints_only():
+    # A finger joint that is badly off does not enter MPJPE when >= 3 body joints are shared.
+    names = ["pelvis", "left_wrist", "right_wrist", "head", "finger2-1.L"]
+    gt = make_track(T=3, joint_names=names)
+    pred = make_track(T=3, joint_names=names)
+    pred.human.joints[:, 4] += [0.0, 0.3, 0.0]
+    r = M.evaluate(pred, gt, M.EvalConfig(penetration=False, n_samples=300, alignment="none"))
+    assert r.info["shared_joints"] == 5 and r.info["evaluated_joints"] == 4
+    assert r.means["mpjpe"] == pytest.approx(0.0, abs=1e-9)
+    assert r.means["mpjpe_abs"] == pytest.approx(0.0, abs=1e-9)

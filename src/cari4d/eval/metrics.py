@@ -6,9 +6,9 @@
   (trimesh Procrustes with scale) of the first frame's body, applied to every frame.
 - CD-h / CD-o / CD-c (`cari4d.eval.surface`): ``n_samples`` (8 196) samples per human and per
   object mesh, drawn independently for prediction and ground truth; CD-c on their unions.
-- Acc-h: mean over shared joints of |a_pred - a_gt|, a = x[t+1] - 2 x[t] + x[t-1], in cm/frame^2.
+- Acc-h: mean over the shared body joints (`evaluated_joints`) of |a_pred - a_gt|, a = x[t+1] - 2 x[t] + x[t-1], in cm/frame^2.
   Acc-o: the same on the object's surface centroid (independent of the object-frame convention).
-- MPJPE: root-relative over the shared joints (the reference); ``mpjpe_abs`` without the root.
+- MPJPE: root-relative over the shared body joints (the reference); ``mpjpe_abs`` without the root.
 - Object rotation: ``rot_err`` (absolute, symmetry aware) when prediction and ground truth share
   the object frame (the same mesh topology: a template run), ``rot_err_rel`` (since frame 0)
   always.
@@ -45,6 +45,8 @@ UNITS: dict[str, str] = {
 for _side in ("left", "right", "both"):
     for _m in ("acc", "precision", "recall", "f1"):
         UNITS[f"contact_{_m}_{_side}"] = "ratio"
+
+BODY_JOINTS = frozenset(n for n in JOINT_ALIASES if "index" not in n)
 
 # Metrics that move with the alignment: computed once aligned and once in the camera frame.
 ALIGNED_METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "mpjpe", "mpjpe_abs", "rot_err",
@@ -133,6 +135,19 @@ def surface_centroid_track(track: HOITrack) -> np.ndarray:
     return P[:, :3, :3] @ c + P[:, :3, 3]
 
 
+def evaluated_joints(pred_names: list[str], gt_names: list[str],
+                     joint_map: dict[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Joints of MPJPE and Acc-h: the shared body joints of `JOINT_ALIASES` (pelvis, hips, knees,
+    ankles, shoulders, elbows, wrists, neck, head), so that two anny bodies and anny against SMPL
+    are scored on the same 15 points as the reference's body joints; all shared joints when fewer
+    than 3 of those are shared, or exactly ``joint_map`` when one is given."""
+    jp, jg = shared_joints(pred_names, gt_names, joint_map)
+    if joint_map:
+        return jp, jg
+    body = np.array([canonical_joint(gt_names[j]) in BODY_JOINTS for j in jg], bool)
+    return (jp[body], jg[body]) if body.sum() >= 3 else (jp, jg)
+
+
 def _hand_joint(names: list[str], side: str) -> int | None:
     """Index of the hand joint of the reference's geometric contact (index finger base, else wrist)."""
     canon = [canonical_joint(n) for n in names]
@@ -159,7 +174,7 @@ def _view_metrics(pred: HOITrack, gt: HOITrack, frames: np.ndarray, sims: list[S
     (``ps``: the prediction's samples moved likewise)."""
     T = len(frames)
     out = {}
-    jp, jg = shared_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
+    jp, jg = evaluated_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
     if len(jp):
         pj = apply_per_frame(pred.human.joints[:, jp], sims)
         gj = np.asarray(gt.human.joints[:, jg], np.float64)
@@ -222,6 +237,8 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
         camera_means = {k: means[k] for k in ALIGNED_METRICS if k in means}
     info.update(shared_joints=int(len(shared_joints(pred.human.joint_names, gt.human.joint_names,
                                                      cfg.joint_map)[0])),
+                evaluated_joints=int(len(evaluated_joints(pred.human.joint_names, gt.human.joint_names,
+                                                          cfg.joint_map)[0])),
                 chamfer_frames=int(len(pos)), samples=cfg.n_samples, object_symmetry=gt.object.symmetry,
                 object_frame="shared" if "rot_err" in per_frame else "own")
     return EvalResult(frames=frames, per_frame=per_frame, means=means, info=info, camera_means=camera_means,
