@@ -133,6 +133,9 @@ class SequenceReader:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise InputError(f"{self.path} is a file, not a sequence folder; give the folder that holds rgb.mp4 "
+                             "(or rgb/) and camera.json.")
         if not self.path.is_dir():
             raise InputError(f"Sequence folder {self.path} does not exist; give the folder that holds "
                              "rgb.mp4 (or rgb/) and camera.json.")
