@@ -257,3 +257,49 @@ def test_pose_first_steps_train_without_the_contact_loss(tmp_path):
     curve = train(data, tmp_path, cfg)
     assert curve["terms"]["contacts"][:2] == [0.0, 0.0]
     assert min(curve["terms"]["contacts"][2:]) > 0.1  # BCE of an untrained head is ~0.69
+
+
+class _RunsCode:
+    """Unpickling this creates a file: the proof that loading a checkpoint executed code."""
+
+    marker = None
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_unrun(tmp_path):
+    from cari4d.coconet.refine import PACKAGED_CHECKPOINT, load_coconet
+    from cari4d.errors import BackendUnavailable
+
+    _RunsCode.marker = tmp_path / "CODE_RAN"
+    net = CoCoNet(SMALL)
+    torch.save({"model": net.state_dict(), "config": SMALL.to_dict(), "extra": _RunsCode()}, tmp_path / "evil.pt")
+    with pytest.raises(BackendUnavailable, match="evil.pt cannot be loaded .*tensors and plain data only"):
+        load_coconet(tmp_path / "evil.pt")
+    assert not _RunsCode.marker.exists()
+    (tmp_path / "cut.pt").write_bytes(PACKAGED_CHECKPOINT.read_bytes()[:1000])
+    with pytest.raises(BackendUnavailable, match="cut.pt cannot be loaded"):
+        load_coconet(tmp_path / "cut.pt")
+    model, ckpt = load_coconet(PACKAGED_CHECKPOINT)  # the shipped file is weights-only loadable
+    assert ckpt["config"]["encoder"] == "cnn" and not model.training
+
+
+def test_training_resumes_from_its_checkpoint_loaded_weights_only(tmp_path):
+    from dataclasses import replace
+
+    from cari4d.coconet.train import TrainConfig, export_checkpoint, train
+
+    g = np.random.default_rng(0)
+    n, t = 6, 3
+    data = {"observed": g.normal(size=(n, t, 8, 32, 32)), "rendered": g.normal(size=(n, t, 8, 32, 32)),
+            "obj_rot6d": g.normal(size=(n, t, 6)), "obj_transl": g.normal(size=(n, t, 3)),
+            "body_rot6d": g.normal(size=(n, t, 3, 6)), "body_transl": g.normal(size=(n, t, 3)),
+            "contacts": (g.random((n, t, 2)) > 0.5).astype(float)}
+    cfg = TrainConfig(steps=2, batch=2, save_every=1, normalise_targets=True,
+                      model=replace(SMALL, num_body_joints=3))
+    first = train(data, tmp_path, cfg)
+    resumed = train(data, tmp_path, replace(cfg, steps=3))  # optimizer state, curve, scales: weights_only
+    assert resumed["step"] == [1, 2, 3] and resumed["train"][:2] == first["train"]
+    small = export_checkpoint(tmp_path / "checkpoint.pt", tmp_path / "small.pt")
+    assert torch.load(small, weights_only=True)["step"] == 3
