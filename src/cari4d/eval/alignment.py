@@ -98,16 +98,26 @@ class Similarity:
 IDENTITY = Similarity(1.0, np.eye(3), np.zeros(3))
 
 
+def reference_similarity(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Similarity:
+    """The reference's fit, `trimesh.registration.procrustes(src, dst)` with its defaults (written
+    here from its definition, so that `cari4d eval` need not import trimesh; a test checks that the
+    two agree): both point sets centred, divided by their RMS radii, R = U V^T from the SVD of
+    their cross-covariance (reflections allowed) and s = RMS(dst) / RMS(src)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    rms_s, rms_d = (np.sqrt((a * a).sum(1).mean()), np.sqrt((b * b).sum(1).mean())) if with_scale else (1.0, 1.0)
+    u, _, vt = np.linalg.svd((b / rms_d).T @ (a / rms_s))
+    R = u @ vt
+    s = float(rms_d / rms_s)
+    return Similarity(s, R, mu_d - s * R @ mu_s)
+
+
 def fit_similarity(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
                    method: Procrustes = "reference") -> Similarity:
     """Similarity from corresponding points ``src`` (N, 3) onto ``dst`` (N, 3)."""
     src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
     if method == "reference":
-        import trimesh
-
-        M = trimesh.registration.procrustes(src, dst, scale=with_scale, return_cost=False)
-        s = float(np.cbrt(abs(np.linalg.det(M[:3, :3]))))
-        return Similarity(s, M[:3, :3] / s, M[:3, 3].copy())
+        return reference_similarity(src, dst, with_scale)
     if method == "umeyama":
         from cari4d.geometry.procrustes import similarity_procrustes
 
