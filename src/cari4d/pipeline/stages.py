@@ -275,13 +275,15 @@ def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
 def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
     """object.obj, scene.glb, overlay.mp4, recording.rrd (when rerun is installed), report.html."""
     from cari4d.errors import BackendUnavailable
+    from cari4d.pipeline.cache import atomic_writer
     from cari4d.viz.glb import write_animated_glb
     from cari4d.viz.overlay import write_overlay_video
     from cari4d.viz.report import write_report
 
     out = ctx.out
     obj = ctx.outputs["scale"].mesh
-    obj.to_trimesh().export(out / "object.obj")
+    with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
+        obj.to_trimesh().export(f, file_type="obj")
     steps = 4
     ctx.progress(0, steps)
     write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
