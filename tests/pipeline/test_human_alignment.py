@@ -89,7 +89,7 @@ def test_implausible_depth_falls_back(body, scene):
     assert res.fell_back and "scale 0.2" in res.reason  # first guard: the scale range
     wide = HumanAlignmentConfig(refit_iters=0, scale_range=(0.1, 10.0))
     res = align_to_depth(p, body, near, CAM, wide, track=track)
-    assert res.fell_back and "mean depth 0.7" in res.reason  # second guard: METHOD.md's 1 m
+    assert res.fell_back and "mean depth 0.7" in res.reason  # second guard: the reference's 1 m (docs/method.md §3)
     assert res.scale == 1.0 and np.all(res.offset == 0)
     assert res.track is track
 

@@ -4,7 +4,7 @@ Initial poses are the ground truth perturbed with the error sizes our initialisa
 (defaults in `PerturbConfig`, see docs/coconet.md for where they come from): a per-window offset
 plus a smaller per-frame jitter, so that temporal attention sees the structured errors that real
 initialisations have. Before the observed branch is built, the estimated depth is aligned to the
-true depth with a median/MAD scale and shift over the human and object pixels (METHOD.md 4;
+true depth with a median/MAD scale and shift over the human and object pixels (docs/method.md §4;
 `align_depth=False` is the ablation). At test time no alignment is done.
 """
 
@@ -224,7 +224,7 @@ def build_samples_from_init(seq_dir: str | Path, init: InitTrack, body_model, cf
     `load_init_from_cache`) rather than perturbed ground truth.
 
     The observed branch uses the sequence's depth as stored -- the depth the initialisation saw
-    (for training, the estimate aligned to the truth before initialising; METHOD.md 4) -- so
+    (for training, the estimate aligned to the truth before initialising; docs/method.md §4) -- so
     ``cfg.align_depth`` is not applied here. Draw 0 of each window is the initialisation itself;
     further draws (``cfg.draws`` > 1) perturb it by ``cfg.perturb`` times ``cfg.init_jitter_scale``.
     The body diameter (the targets' unit) is the initial body's, as at inference."""

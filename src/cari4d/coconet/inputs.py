@@ -2,7 +2,7 @@
 
 Channels of each (8, S, S) branch: RGB in [0, 1] (3), xyz centred on the human translation and
 scaled by 2 / body diameter (3), human mask, object mask. The crop is the square box around the
-human and object masks enlarged by ``margin`` (METHOD.md: 1.1).
+human and object masks enlarged by ``margin`` (docs/method.md §4: 1.1).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """CoCoNet: render-and-compare refinement of human and object poses plus hand-contact prediction.
 
-Per frame the network sees two branches, cropped around human + object (METHOD.md section 4):
+Per frame the network sees two branches, cropped around human + object (docs/method.md §4):
 
 - observed: RGB with the background masked out (3), xyz from depth (3), human and object masks (2);
 - rendered at the current poses: part-coloured RGB (3), xyz (3), human and object masks (2).
@@ -51,7 +51,8 @@ class CoCoNetConfig:
     num_body_joints: int = 24  # P bones of the body model's body_pose
     num_shape: int = 10
     dropout: float = 0.0
-    # Output scaling (METHOD.md): rotation deltas are bounded, translations in body-diameter units.
+    # Output scaling (reference, docs/method.md §4): rotation deltas are bounded, translations in
+    # body-diameter units.
     obj_rot_scale: float = 0.349
     body_rot_scale: float = 0.349
 

@@ -4,7 +4,7 @@ CoCoNet trained on perturbed ground truth alone met errors 2-5 times larger insi
 (docs/coconet.md, "Real initialisations"), so these sequences are initialised like a test sequence:
 each is generated (640 x 480 as synth-bench, synth-bench families and interactions, seeds disjoint
 from synth-bench and the held-out 200-201), its monocular depth estimate is aligned to the true
-depth (median/MAD over the human and object pixels; METHOD.md 4: aligned before initialising, not
+depth (median/MAD over the human and object pixels; docs/method.md §4: aligned before initialising, not
 at test time), and the stages before `refine` run with the fast preset. Samples are then built by
 `cari4d.coconet.data.build_samples_from_init` from the stage cache.
 """

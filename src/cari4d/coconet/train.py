@@ -23,7 +23,7 @@ from cari4d.pipeline.cache import atomic_write_bytes
 
 @dataclass
 class LossWeights:
-    """METHOD.md 4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1.
+    """docs/method.md §4 (reference): rotation 0.8, body joints 2, body translation 1, shape 0.1, contact 0.1.
 
     Contact is 1.0 here: with 0.1 and a few hundred CPU steps the contact head stayed at chance
     (held-out F1 0.75 vs 0.90 with 1.0, docs/coconet.md). With normalised pose terms

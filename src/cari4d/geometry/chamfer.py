@@ -20,6 +20,6 @@ def nearest_distances(query: np.ndarray, ref: np.ndarray, workers: int = 1) -> n
 def chamfer(a: np.ndarray, b: np.ndarray, workers: int = 1) -> tuple[float, float]:
     """(N, 3), (M, 3) -> (mean_a_to_b, mean_b_to_a): mean unsquared L2 nearest-neighbour distances.
 
-    The method's chamfer distance (METHOD.md sections 1 and 6) is the sum of the two.
+    The method's chamfer distance (docs/method.md §1 and §6) is the sum of the two.
     """
     return float(nearest_distances(a, b, workers).mean()), float(nearest_distances(b, a, workers).mean())

@@ -34,7 +34,7 @@ import numpy as np
 from cari4d.errors import InputError
 from cari4d.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
 
-CONTACT_DISTANCE_M = 0.015  # METHOD.md 6: a hand touches when within 1.5 cm of the object surface
+CONTACT_DISTANCE_M = 0.015  # docs/method.md §6: a hand touches when within 1.5 cm of the object surface
 
 # Fingertip vertices (thumb, index, middle, ring, pinky) of the SMPL(-H) and SMPL-X topologies,
 # from smplx's vertex_ids; they define the ground-truth hand contacts when no joints are available.

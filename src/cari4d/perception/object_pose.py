@@ -4,7 +4,7 @@ A :class:`PoseHypothesisGenerator` returns K ranked ``(pose, score)`` hypotheses
 one observation, either from scratch (``register``) or around a previous pose (``track``). Both
 work in RGB-D mode (``obs.depth`` set) and RGB-only mode (``obs.depth is None``).
 
-The builtin generator (FoundationPose-style, no learned parts, METHOD.md section 2):
+The builtin generator (FoundationPose-style, no learned parts, docs/method.md §2):
 
 1. rotations: ``n_views`` view directions x ``n_inplane`` spins (40 x 6 = 240), clustered at 30 deg;
 2. translation: ray through the mask centre at the median masked depth (RGB-D) or at the distance
@@ -217,11 +217,11 @@ def filter_depth(depth: np.ndarray, mask: np.ndarray, radius: int = 2, sigma_ran
 
 @dataclass
 class BuiltinPoseConfig:
-    n_views: int = 40  # icosphere / Fibonacci view directions (METHOD.md 2: >= 40)
+    n_views: int = 40  # icosphere / Fibonacci view directions (docs/method.md §2: >= 40)
     n_inplane: int = 6  # in-plane spins (60 degree steps)
     grid_cluster_deg: float = 30.0  # the rotation grid is clustered at this angle
     num_output: int = 16  # K hypotheses returned
-    output_cluster_deg: float = 10.0  # METHOD.md 2: cluster (10 deg, 0.1 m)
+    output_cluster_deg: float = 10.0  # docs/method.md §2: cluster (10 deg, 0.1 m)
     output_cluster_dist: float = 0.1
     roi_size: int = 64  # render-and-compare crop side in px
     roi_margin: float = 1.5  # crop = mask bbox x this
@@ -242,10 +242,10 @@ class BuiltinPoseConfig:
     w_depth: float = 1.0
     w_color: float = 1.0
     depth_clip: float = 0.03  # metres; per-pixel depth residual is clipped here, then normalised
-    depth_radius: int = 2  # bilateral filter radius (METHOD.md 1)
+    depth_radius: int = 2  # bilateral filter radius (docs/method.md §1)
     depth_sigma: float = 0.02
     erode_px_at_1m: float = 2.0
-    max_depth: float = 3.8  # METHOD.md 2 far plane (8 m in the wild)
+    max_depth: float = 3.8  # docs/method.md §2: far plane (8 m in the wild)
     min_mask_px: int = 10  # fewer observed pixels than this: no registration possible
     track_perturbations: int = 7
     track_rot_deg: float = 8.0

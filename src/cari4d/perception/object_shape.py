@@ -3,7 +3,7 @@
 Backends (``ObjectShapeConfig.backend``):
 
 - ``template``: the user's mesh (obj / ply / glb through trimesh). A normalised mesh has its longest
-  axis within [-1, 1] (METHOD.md section 1) and touches it: a longest bounding-box half-extent within
+  axis within [-1, 1] (docs/method.md §1) and touches it: a longest bounding-box half-extent within
   ``normalized_half_extent_tolerance`` of 1 is treated as normalised and needs
   :func:`cari4d.pipeline.scale_search.search_scale`; any other mesh is taken as metric. ``metric``
   (True / False) overrides the guess. (A metric object exactly 2 m long would be mistaken for a
@@ -60,10 +60,10 @@ class ObjectMesh:
 class ObjectShapeConfig:
     backend: str = "template"  # "template" | "rgbd"
     metric: bool | None = None  # None: decide from the extent; True/False: the user says so
-    normalized_half_extent_tolerance: float = 0.05  # METHOD.md 1: normalised = longest axis spans [-1, 1]
+    normalized_half_extent_tolerance: float = 0.05  # docs/method.md §1: normalised = longest axis spans [-1, 1]
     # rgbd backend
     grid_cells: int = 48  # the mask's longer bbox side is split into this many grid cells
-    max_depth: float = 3.8  # far plane (METHOD.md 2: 3.8 m lab, 8 m otherwise)
+    max_depth: float = 3.8  # far plane (docs/method.md §2: 3.8 m lab, 8 m otherwise)
     thickness_ratio: float = 1.0  # assumed depth extent, x the smaller lateral extent (at least)
     depth_jump: float = 0.05  # metres; grid neighbours further apart in depth are not one surface
     erode_px_at_1m: float = 2.0  # boundary erosion radius in px at 1 m; scales as 1/depth (small objects survive)

@@ -1,4 +1,4 @@
-"""Align the fitted body to the metric depth (METHOD.md section 3).
+"""Align the fitted body to the metric depth (paper Sec. 3.2; docs/method.md §3).
 
 Per frame with depth and a human mask:
   1. sample ~8 000 body surface points (optionally only those visible from the camera: a z-buffer
@@ -41,11 +41,11 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class HumanAlignmentConfig:
-    n_points: int = 8000  # METHOD.md: ~8 000 body surface points
+    n_points: int = 8000  # docs/method.md §3: ~8 000 body surface points
     visible_only: bool = True  # keep body points visible from the camera (z-buffer test)
     visibility_tol: float = 0.02  # metres, z-buffer tolerance
-    voxel: float = 0.01  # METHOD.md: voxel 1 cm
-    icp_iterations: tuple[int, ...] = (25, 10, 5)  # METHOD.md
+    voxel: float = 0.01  # docs/method.md §3: voxel 1 cm
+    icp_iterations: tuple[int, ...] = (25, 10, 5)  # docs/method.md §3
     icp_max_dist: tuple[float, ...] = (0.30, 0.10, 0.04)  # correspondence distance per level, metres
     # Speed (measured in docs/human_track.md): ICP on a random subset of the voxelised observed
     # points, stopped when a step moves less than icp_tol; visibility from a render at
@@ -53,7 +53,7 @@ class HumanAlignmentConfig:
     icp_points: int = 500
     icp_tol: float = 1e-4  # metres
     visibility_downscale: int = 2
-    min_mean_depth: float = 1.0  # METHOD.md: below this the alignment is implausible
+    min_mean_depth: float = 1.0  # docs/method.md §3: below this the alignment is implausible
     scale_range: tuple[float, float] = (0.5, 2.0)
     min_points: int = 200  # depth points needed to align a frame
     min_frames_frac: float = 0.2  # fraction of frames that must align, else fall back
@@ -75,8 +75,9 @@ class HumanAlignmentConfig:
     # is 10-40 px off in the frames where the fit is worst, and the depth then knows better.
     refit_w_2d: float = 0.001
     refit_w_joints: float = 10.0  # weak pull to the scaled fitted joints (m^2)
-    # Joint acceleration: 0 by default, the fit already smooths. With METHOD.md's 1e4 a refit
-    # started at the true pose of a fast 30-frame synthetic motion drifted 14 cm away from it.
+    # Joint acceleration: 0 by default, the fit already smooths. With the reference's 1e4
+    # (docs/method.md §3) a refit started at the true pose of a fast 30-frame synthetic motion
+    # drifted 14 cm away from it.
     refit_w_acc: float = 0.0
     refit_w_limit: float = 10.0  # knee/elbow limits (as the fit)
     refit_global_lr_scale: float = 4.0  # learning rate of global_orient and transl relative to refit_lr

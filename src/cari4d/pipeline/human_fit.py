@@ -1,4 +1,4 @@
-"""Whole-sequence fit of a body model to human observations (METHOD.md section 3).
+"""Whole-sequence fit of a body model to human observations (docs/method.md §3).
 
 One shared shape, per-frame pose / orientation / translation, optimised with Adam in torch over
 all frames at once on the body model's joints-only path (no skinning inside the loop):
@@ -10,10 +10,11 @@ all frames at once on the body model's joints-only path (no skinning inside the 
       + w_pose * mean |body_pose|^2 + w_limit * hinge(knees, elbows) + w_shape * |shape - shape0|^2
       + hands (when the model has finger bones and the hand landmarks are confident)
 
-Weights from METHOD.md: 2D weight 0.01 on keypoints with confidence >= 0.4, acceleration weight
-1e4, 1 000 Adam steps at lr 1e-3 with a cosine schedule. The reference starts those steps from a
-network estimate (NLF); ours starts from the rest pose, so a first stage (``init_iters`` at
-``init_lr``, shape held) brings the pose near the landmarks before the METHOD.md refinement.
+Weights of the reference (docs/method.md §3): 2D weight 0.01 on keypoints with confidence >= 0.4,
+acceleration weight 1e4, 1 000 Adam steps at lr 1e-3 with a cosine schedule. The reference starts
+those steps from a network estimate (NLF); ours starts from the rest pose, so a first stage
+(``init_iters`` at ``init_lr``, shape held) brings the pose near the landmarks before the reference's
+refinement.
 
 Shape: starts at an average adult (``shape_init``) inside ``shape_bounds``; stage 1 holds it (the
 body model then caches its rest data), stage 2 and the depth alignment adjust it.
@@ -59,11 +60,12 @@ _TORSO = (MP_LEFT_SHOULDER, MP_RIGHT_SHOULDER, MP_LEFT_HIP, MP_RIGHT_HIP)
 
 @dataclass
 class HumanFitConfig:
-    """Whole-sequence body fitting (defaults from METHOD.md section 3 where it gives them)."""
+    """Whole-sequence body fitting (the reference's defaults, docs/method.md §3, where it gives them)."""
 
-    # METHOD.md: 1 000 Adam steps at lr 1e-3, cosine. One step costs ~3 ms per frame here (anny
-    # joints-only forward + backward on 2 CPU cores), so 1 000 steps would be ~3 s per frame; the
-    # default refinement is shorter (docs/human_track.md), set steps=1000 for the reference setting.
+    # Reference (docs/method.md §3): 1 000 Adam steps at lr 1e-3, cosine. One step costs ~3 ms per
+    # frame here (anny joints-only forward + backward on 2 CPU cores), so 1 000 steps would be ~3 s
+    # per frame; the default refinement is shorter (docs/human_track.md), set steps=1000 for the
+    # reference setting.
     steps: int = 100
     lr: float = 1e-3
     # Ours: the reference refines a network estimate; we start from the rest pose, so a first
@@ -72,11 +74,11 @@ class HumanFitConfig:
     init_lr: float = 0.05
     init_acc_scale: float = 0.0  # frames first reach their own landmarks (smoothness from the start traps them near rest)
     shape_lr_scale: float = 0.2  # shape learning rate relative to the pose's in stage 1
-    w_2d: float = 0.01  # METHOD.md: 2D joint weight (px^2)
-    conf_2d: float = 0.4  # METHOD.md: keypoints with confidence >= 0.4
+    w_2d: float = 0.01  # docs/method.md §3: 2D joint weight (px^2)
+    conf_2d: float = 0.4  # docs/method.md §3: keypoints with confidence >= 0.4
     conf_3d: float = 0.4
     w_3d: float = 100.0  # ours: 1 cm root-relative error costs as much as 1 px
-    w_acc: float = 1e4  # METHOD.md: joint acceleration weight
+    w_acc: float = 1e4  # docs/method.md §3: joint acceleration weight
     w_pose: float = 1e-3  # L2 pose prior (radians^2)
     w_limit: float = 10.0  # hinge joint limits (radians^2)
     limit_margin: float = 0.05  # radians of allowed hyperextension
@@ -372,7 +374,7 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     _run_adam(groups, cfg.init_iters, lambda: closure(cfg.init_acc_scale, fast), cfg, "init", body_model, params,
               bounds)
     cfg.timings["init_opt"] = time.perf_counter() - t1
-    # Stage 2 (METHOD.md): everything, small learning rate, cosine schedule.
+    # Stage 2 (the reference's, docs/method.md §3): everything, small learning rate, cosine schedule.
     params.shape.requires_grad_(bool(shape_leaves))
     groups = [{"params": pose_leaves + shape_leaves, "lr": cfg.lr}]
     _run_adam(groups, cfg.steps, closure, cfg, "refine", body_model, params, bounds)

@@ -1,4 +1,4 @@
-"""Object pose hypothesis selection through occlusions (CARI4D, METHOD.md section 2).
+"""Object pose hypothesis selection through occlusions (CARI4D, paper Sec. 3.2; docs/method.md §2).
 
 Per frame i the generator's pooled candidates (RGB-D and RGB-only registrations, interleaved by
 rank and clustered at 10 deg / 0.1 m) are filtered by

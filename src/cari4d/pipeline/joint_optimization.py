@@ -1,4 +1,4 @@
-"""Contact-aware joint optimisation of the human and the object over the sequence (METHOD.md 5).
+"""Contact-aware joint optimisation of the human and the object over the sequence (docs/method.md §5).
 
     L = 200 L_contact + 0.03 L_j2d + 0.002 L_mask + 2.0 L_pen (last 40 % of steps)
         + 1000 L_acc(body joints) + 1000 L_acc(object points) + 100 L_transl_prior
@@ -33,7 +33,7 @@ from cari4d.types import Camera, HumanTrack, ObjectTrack
 
 @dataclass
 class JointOptConfig:
-    """Every number of METHOD.md section 5, plus the implementation's own knobs."""
+    """Every number of docs/method.md §5, plus the implementation's own knobs."""
 
     # weights
     w_contact: float = 200.0

@@ -1,8 +1,8 @@
-"""Loss terms of the contact-aware joint optimisation (METHOD.md section 5), on plain tensors.
+"""Loss terms of the contact-aware joint optimisation (docs/method.md §5), on plain tensors.
 
 Every term returns a scalar that is a *mean over frames* of a per-frame quantity, so that the
 balance between terms does not depend on the window length. Units are stated per term: the
-weights of METHOD.md (contact 200, j2d 0.03, mask 0.002, pen 2.0, acc 1000, translation prior 100)
+weights of docs/method.md §5 (contact 200, j2d 0.03, mask 0.002, pen 2.0, acc 1000, translation prior 100)
 multiply these values, except the mask term's, whose unit differs from the reference's
 (`JointOptConfig.w_mask`). Only torch is imported here; this module is imported by heavy code only.
 

@@ -1,4 +1,4 @@
-"""Metric scale of a normalised object mesh by coarse-to-fine search (METHOD.md section 1).
+"""Metric scale of a normalised object mesh by coarse-to-fine search (paper Sec. 3.1; docs/method.md §1).
 
 At each candidate scale s the mesh ``s * vertices`` is registered in frame 0 (the generator's
 top-1 pose) and scored by

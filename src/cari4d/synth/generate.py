@@ -1,6 +1,6 @@
 """Synthetic sequence generator: object + scripted interaction + camera -> sequence folder with GT.
 
-Writes the ARCHITECTURE.md folder layout via ``cari4d.io.sequence.write_sequence``: rgb/, depth/
+Writes the sequence folder layout of docs/formats.md via ``cari4d.io.sequence.write_sequence``: rgb/, depth/
 (the simulated monocular estimate by default, or the true depth), masks/object, masks/human,
 object_mesh.ply, camera.json, and gt/gt.npz (result schema, per-frame visibility under the schema key
 ``object_visibility`` from ``ObjectTrack.visibility``; extras:

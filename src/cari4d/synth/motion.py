@@ -40,7 +40,7 @@ IK_BONES = ("spine05", "spine03", "shoulder01.L", "upperarm01.L", "lowerarm01.L"
 
 @dataclass
 class MotionConfig:
-    contact_threshold: float = 0.015  # metres, hand point to object surface (METHOD.md)
+    contact_threshold: float = 0.015  # metres, hand point to object surface (docs/method.md §6)
     palm_offset: float = 0.004  # palm keypoint this far outside the surface at the grasp
     ik_iters: int = 7
     ik_keyframe_step: int = 2  # solve IK every n-th frame of a contact/reach phase, interpolate between
