@@ -104,8 +104,8 @@ class StaleCache(Exception):
 
 
 def _write_npz(f: IO[bytes], meta: dict, arrays: dict[str, np.ndarray]) -> None:
-    # Uncompressed: the arrays are mostly masks and floats that compress poorly, and stored
-    # members can be read straight into numpy (see _read_stored_array).
+    # Uncompressed: deflating a long run's person masks (~90 MB) would cost seconds per save, and
+    # stored members can be read straight into numpy (see _read_stored_array).
     with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
         zf.writestr("meta.json", json.dumps(meta))
         for name, arr in arrays.items():
@@ -116,9 +116,10 @@ def _write_npz(f: IO[bytes], meta: dict, arrays: dict[str, np.ndarray]) -> None:
 def _read_stored_array(f: IO[bytes], info: zipfile.ZipInfo) -> np.ndarray:
     """The array of a stored (uncompressed) ``.npy`` member, read directly from the file.
 
-    Reading through zipfile copies in small chunks and checks a CRC, ~4x slower than unpickling
-    the same masks; here the header is parsed with numpy's own safe parser and the data read
-    with one ``np.fromfile``, after checking that the header's shape matches the member's size
+    Reading through zipfile (``np.load``) copies in small chunks and checks a CRC: up to 1.2x the
+    time of unpickling the same masks, the most a resume may cost (benchmarks/bench_cache.py). Here
+    the header is parsed with numpy's own safe parser and the data read with one ``np.fromfile``
+    (0.4x pickle), after checking that the header's shape matches the member's size
     (so a forged header cannot make us allocate more than the file holds)."""
     f.seek(info.header_offset)
     local = f.read(30)
