@@ -29,7 +29,7 @@ from pathlib import Path
 def _overrides() -> dict:
     """The batch machinery, not the method, is measured: the light settings tests/distributed uses.
     Imported lazily so that every mode runs the frozen copy of the package."""
-    from cari4d.config import smoke_overrides
+    from cari4d.run.config import smoke_overrides
 
     return smoke_overrides()
 
@@ -50,7 +50,7 @@ def run_mode(mode: str, seqs: list[str], out: str) -> dict:
     """One batch in this process: mode is 'local', 'ray1' or 'ray2'."""
     from rich.console import Console
 
-    from cari4d.distributed.batch import BatchConfig, _init_ray, run_batch
+    from cari4d.apps.batch import BatchConfig, _init_ray, run_batch
 
     engine = "local" if mode == "local" else "ray"
     workers = 1 if mode != "ray2" else 2

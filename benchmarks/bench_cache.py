@@ -32,10 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from cari4d.perception.human_pose import HumanObservations  # noqa: E402
 from cari4d.perception.object_shape import ObjectMesh  # noqa: E402
-from cari4d.pipeline.cache import StageCache, atomic_write_bytes  # noqa: E402
-from cari4d.pipeline.hypothesis_selection import SelectionResult  # noqa: E402
-from cari4d.pipeline.runner import STAGES  # noqa: E402
-from cari4d.pipeline.stages import HumanOutput, JointOutput, RefineOutput, ScaleOutput  # noqa: E402
+from cari4d.core.files import atomic_write_bytes  # noqa: E402
+from cari4d.run.cache import StageCache  # noqa: E402
+from cari4d.object.selection import SelectionResult  # noqa: E402
+from cari4d.run.runner import STAGES  # noqa: E402
+from cari4d.run.stages import HumanOutput, JointOutput, RefineOutput, ScaleOutput  # noqa: E402
 
 LOSS_TERMS = ("contact", "hand_pen", "j2d", "mask", "pen", "acc_body", "acc_object", "transl_prior",
               "body_prior", "total", "step", "lr")

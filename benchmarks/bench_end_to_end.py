@@ -24,8 +24,8 @@ def main() -> None:
     ap.add_argument("--fast", action="store_true", help="the demo's reduced optimisation steps")
     args = ap.parse_args()
 
-    from cari4d.config import load_config
-    from cari4d.pipeline.runner import run_sequence
+    from cari4d.run.config import load_config
+    from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 
     seq = args.work / f"seq_{args.seed}_{args.frames}"

@@ -109,8 +109,8 @@ def _load_sequence(seed: int, frames: int, width: int, height: int, workdir: Pat
 
 
 def _fit_and_align(obs, cam, body, run_cfg, seq, seq_true, gt, mp_idx, T: int) -> dict:
-    from cari4d.pipeline.human_alignment import align_to_depth
-    from cari4d.pipeline.human_fit import fit_body_to_observations
+    from cari4d.human.alignment import align_to_depth
+    from cari4d.human.fit import fit_body_to_observations
 
     with Clock() as c:
         params, track = fit_body_to_observations(obs, cam, body, replace(run_cfg.human_fit, timings={}))
@@ -127,8 +127,9 @@ def _fit_and_align(obs, cam, body, run_cfg, seq, seq_true, gt, mp_idx, T: int) -
 
 
 def run_seed(seed: int, frames: int, width: int, height: int, preset: str, synthetic: bool, workdir: Path) -> dict:
-    from cari4d.config import load_config
-    from cari4d.perception.human_pose import make_human_estimator, observations_from_joints
+    from cari4d.run.config import load_config
+    from cari4d.perception.factory import make_human_estimator
+    from cari4d.perception.human_pose import observations_from_joints
     from cari4d.synth.generate import _body_model
 
     with Clock() as c:

@@ -29,8 +29,8 @@ def make_scene(bm, T: int, device: str, seed: int = 0):
     import trimesh
     from scipy.spatial import Delaunay
 
-    from cari4d.pipeline.joint_optimization import Keypoints2D
-    from cari4d.types import Camera, ObjectTrack
+    from cari4d.joint.optimization import Keypoints2D
+    from cari4d.core.types import Camera, ObjectTrack
 
     rng = np.random.default_rng(seed)
     cam = Camera.from_fov(640, 480, 60.0)
@@ -142,8 +142,8 @@ def main() -> None:
 
     import torch
 
-    from cari4d.body.base import load_body_model
-    from cari4d.pipeline.joint_optimization import JointOptConfig, optimize_joint
+    from cari4d.body import load_body_model
+    from cari4d.joint.optimization import JointOptConfig, optimize_joint
 
     t0 = time.perf_counter()
     bm = load_body_model("anny", device=args.device)

@@ -56,8 +56,8 @@ GT_CONTACT_DISTANCE = 0.015  # metres: the synthetic ground truth's contact labe
 
 def load_cache(cache: Path) -> dict | None:
     """Stage outputs of one cached run (read only), None if a needed stage is missing or stale."""
-    from cari4d.errors import InputError
-    from cari4d.pipeline.cache import StageCache
+    from cari4d.core.errors import InputError
+    from cari4d.run.cache import StageCache
 
     try:
         return {stage: StageCache(cache).read(stage) for stage in NEEDED}
@@ -75,13 +75,13 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     """Optimise one cached initialisation with ``over`` and evaluate it."""
     import torch
 
-    from cari4d.config import load_config
+    from cari4d.run.config import load_config
     from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
     from cari4d.io.sequence import open_sequence
-    from cari4d.pipeline import stages
-    from cari4d.pipeline.contacts import hand_object_distance
-    from cari4d.pipeline.runner import RunContext
+    from cari4d.run import stages
+    from cari4d.joint.contacts import hand_object_distance
+    from cari4d.run.runner import RunContext
 
     cfg = load_config(fast=True)
     cfg = replace(cfg, joint_opt=replace(cfg.joint_opt, **over))

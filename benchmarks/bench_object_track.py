@@ -48,14 +48,10 @@ from cari4d.geometry.chamfer import chamfer  # noqa: E402
 from cari4d.geometry.render import MeshInstance, render  # noqa: E402
 from cari4d.geometry.rotations import geodesic_angle  # noqa: E402
 from cari4d.geometry.sampling import sample_surface  # noqa: E402
-from cari4d.perception.object_pose import (  # noqa: E402
-    BuiltinPoseConfig,
-    BuiltinPoseGenerator,
-    PoseObservation,
-    rotvec_to_matrix,
-)
-from cari4d.pipeline.hypothesis_selection import SelectionConfig, select_object_track  # noqa: E402
-from cari4d.types import Camera, Frame  # noqa: E402
+from cari4d.perception.builtin_pose import BuiltinPoseConfig, BuiltinPoseGenerator  # noqa: E402
+from cari4d.perception.object_pose import PoseObservation, rotvec_to_matrix  # noqa: E402
+from cari4d.object.selection import SelectionConfig, select_object_track  # noqa: E402
+from cari4d.core.types import Camera, Frame  # noqa: E402
 
 
 class CachedGenerator:
@@ -230,7 +226,7 @@ def run_scale(args) -> dict:
     from cari4d.geometry.render import render_object_poses
     from cari4d.geometry.rotations import random_rotation
     from cari4d.perception.object_shape import ObjectMesh
-    from cari4d.pipeline.scale_search import ScaleSearchConfig, search_scale
+    from cari4d.object.scale_search import ScaleSearchConfig, search_scale
     from cari4d.synth.objects import FAMILIES, make_object
     from cari4d.synth.render import DepthNoise, DepthNoiseConfig, estimate_depth
 

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from cari4d.geometry.render import MeshInstance, render, render_object_poses  # noqa: E402
 from cari4d.geometry.rotations import view_rotations  # noqa: E402
-from cari4d.types import Camera  # noqa: E402
+from cari4d.core.types import Camera  # noqa: E402
 
 # anny is z-up and faces -y; the camera frame is y-down and the body should face the camera (-z).
 ANNY_TO_CAMERA = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from cari4d.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
 
 
 def tiny_camera(w=32, h=24) -> Camera:

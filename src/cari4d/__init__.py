@@ -5,6 +5,6 @@ Importing the package is cheap; heavy dependencies (torch, anny, mediapipe) load
 
 __version__ = "0.1.0"
 
-from cari4d.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack  # noqa: E402
+from cari4d.core.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack  # noqa: E402
 
 __all__ = ["Camera", "Frame", "HOITrack", "HumanTrack", "ObjectTrack", "__version__"]

@@ -10,7 +10,7 @@ from typing import List, Optional
 
 import typer
 
-from cari4d.errors import Cari4dError
+from cari4d.core.errors import Cari4dError
 
 # mediapipe's C++ logging (glog/absl) floods the console with per-graph notices.
 os.environ.setdefault("GLOG_minloglevel", "2")
@@ -64,7 +64,7 @@ def run(
     outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html"),
 ) -> None:
     """Reconstruct one sequence."""
-    run_cli = _entry("cari4d.pipeline.runner", "run_cli", "run")
+    run_cli = _entry("cari4d.apps.run", "run_cli", "run")
     run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast,
             outputs=outputs)
 
@@ -77,7 +77,7 @@ def demo(
     seed: int = typer.Option(0, help="seed of the synthetic sequence"),
 ) -> None:
     """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""
-    run_demo = _entry("cari4d.pipeline.demo", "run_demo", "demo")
+    run_demo = _entry("cari4d.apps.demo", "run_demo", "demo")
     run_demo(out, frames=frames, seed=seed)
 
 
@@ -128,7 +128,7 @@ def benchmark(
     fast: bool = typer.Option(False, "--fast", help="the demo's reduced optimisation steps"),
 ) -> None:
     """Run the pipeline on every sequence of a split and tabulate every metric."""
-    run_benchmark_cli = _entry("cari4d.eval.run_benchmark", "run_benchmark_cli", "benchmark")
+    run_benchmark_cli = _entry("cari4d.apps.benchmark", "run_benchmark_cli", "benchmark")
     run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only)
 
 
@@ -148,7 +148,7 @@ def export(
     format: str = typer.Option("ply", help="ply | glb | smpl"),
 ) -> None:
     """Export a result to per-frame PLY, an animated GLB, or SMPL-style parameters."""
-    export_cli = _entry("cari4d.io.export", "export_cli", "export")
+    export_cli = _entry("cari4d.apps.export", "export_cli", "export")
     export_cli(result, out, format)
 
 
@@ -170,7 +170,7 @@ def batch(
     outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html per sequence"),
 ) -> None:
     """Reconstruct many sequences on Ray (or sequentially with --engine local)."""
-    run_batch_cli = _entry("cari4d.distributed.batch", "run_batch_cli", "batch")
+    run_batch_cli = _entry("cari4d.apps.batch", "run_batch_cli", "batch")
     run_batch_cli(inputs, out, engine=engine, address=address, workers=workers, retries=retries,
                   num_cpus=num_cpus, num_gpus=num_gpus, memory_gb=memory_gb, config=config, fast=fast,
                   device=device, outputs=outputs)
@@ -187,7 +187,7 @@ def train(
     normalise_targets: bool = typer.Option(True, help="divide each pose loss by its target's mean size (shipped)"),
 ) -> None:
     """Train the CoCoNet refinement and contact network on synthetic data."""
-    train_cli = _entry("cari4d.coconet.train", "train_cli", "train")
+    train_cli = _entry("cari4d.apps.train", "train_cli", "train")
     train_cli(out, data=data, steps=steps, resume=resume, init=init, normalise_targets=normalise_targets)
 
 

@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("anny")
 
-from cari4d.body.base import (  # noqa: E402
+from cari4d.body import (  # noqa: E402
     MEDIAPIPE_HAND_NAMES,
     MEDIAPIPE_POSE_NAMES,
     BodyModel,
@@ -16,7 +16,7 @@ from cari4d.body.base import (  # noqa: E402
     load_body_model,
     mediapipe_landmarks,
 )
-from cari4d.types import Camera  # noqa: E402
+from cari4d.core.types import Camera  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from cari4d.body.base import BodyModel, default_smplh_path, load_body_model, mediapipe_landmarks  # noqa: E402
+from cari4d.body import BodyModel, default_smplh_path, load_body_model, mediapipe_landmarks  # noqa: E402
 from cari4d.body.smplh_model import R_CANON, SMPLH_JOINT_NAMES, SMPLHBody  # noqa: E402
-from cari4d.errors import BackendUnavailable  # noqa: E402
+from cari4d.core.errors import BackendUnavailable  # noqa: E402
 
 # SMPL-H kinematic tree (parents of the 52 joints).
 PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,

@@ -234,8 +234,8 @@ def test_samples_from_a_real_initialisation_target_its_known_error(tmp_path):
 
 
 def test_missing_initialisation_cache_is_one_clear_error(tmp_path):
-    from cari4d.coconet.data import load_init_from_cache
-    from cari4d.errors import InputError
+    from cari4d.apps.real_init import load_init_from_cache
+    from cari4d.core.errors import InputError
 
     with pytest.raises(InputError, match="stages before `refine`"):
         load_init_from_cache(tmp_path, reader=None)
@@ -270,7 +270,7 @@ class _RunsCode:
 
 def test_a_checkpoint_that_would_run_code_is_refused_unrun(tmp_path):
     from cari4d.coconet.refine import PACKAGED_CHECKPOINT, load_coconet
-    from cari4d.errors import BackendUnavailable
+    from cari4d.core.errors import BackendUnavailable
 
     _RunsCode.marker = tmp_path / "CODE_RAN"
     net = CoCoNet(SMALL)

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from cari4d.eval import metrics as M
 from cari4d.eval.surface import draw_samples, sample_posed_surfaces
-from cari4d.types import HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.types import HOITrack, HumanTrack, ObjectTrack
 
 JOINTS = ["pelvis", "left_wrist", "right_wrist", "head", "left_knee"]
 

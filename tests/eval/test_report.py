@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.eval.benchmark import aggregate
 from cari4d.eval.metrics import EvalConfig
 from cari4d.eval.report import evaluate_files, run_eval_cli

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from cari4d.geometry.render import MeshInstance, render, render_frames, render_object_poses
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 CAM = Camera(fx=100.0, fy=110.0, cx=39.5, cy=29.5, width=80, height=60)
 

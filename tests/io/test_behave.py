@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io import behave as B
 from cari4d.io.results import load_result
 from cari4d.io.sequence import open_sequence

@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from cari4d.errors import InputError
-from cari4d.io.export import export_cli, smpl_params
+from cari4d.core.errors import InputError
+from cari4d.apps.export import export_cli
+from cari4d.io.export import smpl_params
 from cari4d.io.results import save_result
-from cari4d.types import HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.types import HOITrack, HumanTrack, ObjectTrack
 
 
 def _rot(axis_angle):

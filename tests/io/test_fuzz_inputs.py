@@ -23,11 +23,11 @@ import pytest
 from typer.testing import CliRunner
 
 from cari4d.cli import app
-from cari4d.config import smoke_overrides
+from cari4d.run.config import smoke_overrides
 from cari4d.io.images import write_depth, write_mask, write_png
 from cari4d.io.results import SCHEMA_VERSION, load_result, save_result, track_to_arrays
-from cari4d.pipeline.cache import CACHE_FORMAT, StageCache
-from cari4d.pipeline.output_folder import LOCK_NAME, claim_output_folder
+from cari4d.run.cache import CACHE_FORMAT, StageCache
+from cari4d.run.output_folder import LOCK_NAME, claim_output_folder
 
 from fixtures_io import tiny_track
 
@@ -284,10 +284,10 @@ def test_a_damaged_run_folder_is_recomputed_with_one_warning(run_copy, config, t
     corrupt, warning = RUN_FOLDER_CASES[name]
     marker = tmp_path / "CODE_RAN"
     corrupt(out, marker)
-    with caplog.at_level(logging.WARNING, logger="cari4d.pipeline.cache"):
+    with caplog.at_level(logging.WARNING, logger="cari4d.run.cache"):
         code, output = _rerun(seq, out, config)
     assert code == 0, output
-    cache_warnings = [r.getMessage() for r in caplog.records if r.name == "cari4d.pipeline.cache"]
+    cache_warnings = [r.getMessage() for r in caplog.records if r.name == "cari4d.run.cache"]
     assert len(cache_warnings) == 1 and warning in cache_warnings[0], cache_warnings
     assert _recomputed(out) == ["joint_opt"]
     assert not marker.exists()
@@ -307,7 +307,7 @@ def test_the_lock_of_a_killed_run_is_taken_over(run_copy, config, caplog):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     (out / LOCK_NAME).write_text(json.dumps({"host": "h", "pid": dead.pid, "started": "before"}))
-    with caplog.at_level(logging.WARNING, logger="cari4d.pipeline.output_folder"):
+    with caplog.at_level(logging.WARNING, logger="cari4d.run.output_folder"):
         code, output = _rerun(seq, out, config)
     assert code == 0, output
     assert any(f"pid {dead.pid} on h" in m and "taking it over" in m for m in caplog.messages), caplog.messages

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io import intercap as I
 from cari4d.io.behave import FINGERTIP_VERTICES
 from cari4d.io.results import load_result

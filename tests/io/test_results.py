@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io.results import SCHEMA_VERSION, load_result, save_result, track_to_arrays
 
 from fixtures_io import tiny_track

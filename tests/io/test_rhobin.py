@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io import rhobin as RH
 from cari4d.io.results import load_result
 from cari4d.io.sequence import open_sequence

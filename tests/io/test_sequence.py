@@ -4,10 +4,10 @@ import shutil
 import numpy as np
 import pytest
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io.images import write_depth, write_png
 from cari4d.io.sequence import MissingCameraWarning, open_sequence, write_sequence
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 from fixtures_io import tiny_camera, tiny_frames, tiny_track
 

@@ -4,9 +4,9 @@ import types
 import numpy as np
 import pytest
 
-from cari4d.errors import BackendUnavailable, InputError
+from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.perception.depth import DepthConfig, make_depth_backend, require_depth
-from cari4d.types import Camera, Frame
+from cari4d.core.types import Camera, Frame
 
 CAM = Camera(20.0, 20.0, 7.5, 5.5, 16, 12)
 

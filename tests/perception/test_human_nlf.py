@@ -5,10 +5,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from cari4d.errors import BackendUnavailable  # noqa: E402
-from cari4d.perception.human_pose import make_human_estimator  # noqa: E402
+from cari4d.core.errors import BackendUnavailable  # noqa: E402
+from cari4d.perception.factory import make_human_estimator  # noqa: E402
 from cari4d.perception.nlf import SMPL_TO_MEDIAPIPE, NLFConfig, NLFHumanEstimator  # noqa: E402
-from cari4d.types import Camera, Frame  # noqa: E402
+from cari4d.core.types import Camera, Frame  # noqa: E402
 
 CAM = Camera.from_fov(160, 120, 60.0)
 

@@ -5,11 +5,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cari4d.perception.human_pose import (
-    HumanObservations, MediapipeConfig, _assign_hands, fill_gaps, make_human_estimator,
-    observations_from_joints,
-)
-from cari4d.types import Camera, Frame
+from cari4d.perception.factory import make_human_estimator
+from cari4d.perception.human_pose import HumanObservations, fill_gaps, observations_from_joints
+from cari4d.perception.mediapipe_pose import MediapipeConfig, _assign_hands
+from cari4d.core.types import Camera, Frame
 
 
 def _obs_with_gaps(T, missing):
@@ -93,7 +92,7 @@ def test_unknown_backend_name():
 @pytest.fixture(scope="module")
 def rendered_person():
     torch = pytest.importorskip("torch")
-    from cari4d.body.base import load_body_model
+    from cari4d.body import load_body_model
     from cari4d.geometry.render import MeshInstance, render
 
     body = load_body_model("anny")

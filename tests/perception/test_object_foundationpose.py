@@ -6,11 +6,12 @@ import types
 import numpy as np
 import pytest
 
-from cari4d.errors import BackendUnavailable
+from cari4d.core.errors import BackendUnavailable
 from cari4d.perception.foundationpose import FoundationPoseConfig, FoundationPoseGenerator
-from cari4d.perception.object_pose import PoseObservation, make_pose_generator
+from cari4d.perception.factory import make_pose_generator
+from cari4d.perception.object_pose import PoseObservation
 from cari4d.perception.object_shape import ObjectMesh
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 
 def make_standin():

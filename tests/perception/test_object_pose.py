@@ -5,18 +5,18 @@ import pytest
 
 from cari4d.geometry.render import render_object_poses
 from cari4d.geometry.rotations import geodesic_angle, random_rotation
+from cari4d.perception.builtin_pose import BuiltinPoseGenerator
+from cari4d.perception.factory import make_pose_generator
 from cari4d.perception.object_pose import (
-    BuiltinPoseGenerator,
     PoseHypotheses,
     PoseObservation,
     cluster_poses,
     filter_depth,
-    make_pose_generator,
     mask_roi,
     sample_into_roi,
 )
 from cari4d.perception.object_shape import ObjectMesh
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 
 def textured_box(ext=(0.3, 0.2, 0.12)) -> ObjectMesh:
@@ -142,7 +142,7 @@ def test_hypotheses_container():
 
 
 def test_masked_median_and_batched_solver_by_hand():
-    from cari4d.perception.object_pose import _masked_median, _solve_spd
+    from cari4d.perception.builtin_pose import _masked_median, _solve_spd
 
     v = np.array([[[5.0, 1.0], [3.0, 9.0]], [[2.0, 8.0], [4.0, 6.0]], [[1.0, 1.0], [1.0, 1.0]]])
     m = np.array([[[1, 1], [1, 0]], [[1, 1], [1, 1]], [[0, 0], [0, 0]]], bool)

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.geometry.render import render_object_poses
 from cari4d.perception.object_shape import ObjectShapeConfig, build_object_mesh, load_template
-from cari4d.types import Camera, Frame
+from cari4d.core.types import Camera, Frame
 
 
 @pytest.mark.parametrize("ext", ["obj", "ply", "glb"])

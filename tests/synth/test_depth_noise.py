@@ -4,7 +4,7 @@ import numpy as np
 
 from cari4d.synth.render import (DepthNoise, DepthNoiseConfig, MaskNoiseConfig, estimate_depth, look_at,
                                  perturb_mask)
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 
 def _scene(H=72, W=96):

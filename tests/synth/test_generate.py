@@ -46,7 +46,7 @@ def test_gt_pose_reprojects_onto_masks(seq):
 
 
 def test_gt_contacts_match_mesh_distances(seq):
-    from cari4d.body.base import load_body_model
+    from cari4d.body import load_body_model
     from cari4d.geometry.mesh_query import closest_points
 
     out, reader, gt = seq

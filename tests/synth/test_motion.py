@@ -10,7 +10,7 @@ from cari4d.synth.objects import make_object
 
 @pytest.fixture(scope="module")
 def body():
-    from cari4d.body.base import load_body_model
+    from cari4d.body import load_body_model
 
     return load_body_model("anny")
 
@@ -87,7 +87,7 @@ def test_very_short_sequences_are_scripted(body, interaction, frames):
 
 
 def test_too_few_frames_is_a_clear_error(body):
-    from cari4d.errors import InputError
+    from cari4d.core.errors import InputError
 
     with pytest.raises(InputError, match="at least 3 frames"):
         animate(make_object("box", 1), body, "lift_carry", 2, seed=5)

@@ -3,7 +3,7 @@ import sys
 import numpy as np
 import pytest
 
-from cari4d.errors import BackendUnavailable
+from cari4d.core.errors import BackendUnavailable
 from cari4d.io.results import save_result
 from cari4d.viz import rerun_log
 

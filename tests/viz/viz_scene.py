@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from cari4d.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
 
 JOINT_NAMES = ["pelvis", "wrist.L", "wrist.R", "kp_palm.L", "kp_palm.R"]
 

@@ -19,8 +19,6 @@ import numpy as np
 import torch
 
 from cari4d.body.base import (
-    MEDIAPIPE_HAND_NAMES,
-    MEDIAPIPE_POSE_NAMES,
     PART_NAMES,
     PART_PALETTE,
     BodyOutput,
@@ -31,6 +29,7 @@ from cari4d.body.base import (
     params_to_numpy,
     side_suffix,
 )
+from cari4d.body.landmarks import MEDIAPIPE_HAND_NAMES, MEDIAPIPE_POSE_NAMES
 
 # Anny frame -> camera frame at zero global_orient: (x, y, z) -> (x, -z, y) = Rot_x(+90 deg).
 R_CANON = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -102,7 +101,7 @@ class AnnyBody:
 
     def __init__(self, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
                  skinning: str = "auto") -> None:
-        from cari4d.errors import BackendUnavailable
+        from cari4d.core.errors import BackendUnavailable
 
         _quiet_warp()
         try:

@@ -1,5 +1,8 @@
 """Body-model interface shared by every stage: parameters, output and the ``BodyModel`` protocol.
 
+The backends (`anny_model`, `smplh_model`) implement it, `factory.load_body_model` picks one, and
+`landmarks` maps a posed body to the mediapipe landmarks.
+
 Frame convention (every backend, see docs/body.md):
     Model outputs are in the OpenCV camera frame (metres; x right, y down, z forward). With zero
     ``global_orient`` the body stands upright facing the camera: head towards -y, its front towards
@@ -14,9 +17,7 @@ Only numpy is imported at module level; torch is imported lazily so that ``impor
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, fields, replace
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -25,23 +26,6 @@ if TYPE_CHECKING:
     import torch
 
 Side = Literal["left", "right"]
-
-# The 33 mediapipe pose landmarks, in mediapipe's order (mp.solutions.pose.PoseLandmark).
-MEDIAPIPE_POSE_NAMES: tuple[str, ...] = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
-    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
-    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip", "right_hip",
-    "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel", "right_heel",
-    "left_foot_index", "right_foot_index",
-)
-
-# The 21 mediapipe hand landmarks, in mediapipe's order (mp.solutions.hands.HandLandmark).
-MEDIAPIPE_HAND_NAMES: tuple[str, ...] = (
-    "wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip", "index_mcp", "index_pip",
-    "index_dip", "index_tip", "middle_mcp", "middle_pip", "middle_dip", "middle_tip", "ring_mcp",
-    "ring_pip", "ring_dip", "ring_tip", "pinky_mcp", "pinky_pip", "pinky_dip", "pinky_tip",
-)
 
 # The ~14 body parts of ``vertex_part_labels`` (".L"/".R" = the body's left/right), shared by the backends.
 PART_NAMES: tuple[str, ...] = (
@@ -199,33 +183,6 @@ def _as_index(vertices) -> np.ndarray:
     return np.asarray(vertices, dtype=np.int64).reshape(-1)
 
 
-def _gather_joints(joints, idx: np.ndarray):
-    """(T, J, 3) -> (T, K, 3) for ``idx`` (K,), NaN where ``idx`` is -1 (numpy or torch)."""
-    idx = np.asarray(idx)
-    safe = np.where(idx < 0, 0, idx)
-    if isinstance(joints, np.ndarray):
-        out = joints[:, safe].astype(np.float64 if joints.dtype == np.float64 else np.float32)
-        out[:, idx < 0] = np.nan
-        return out
-    import torch
-
-    out = joints[:, torch.as_tensor(safe, device=joints.device)]
-    if (idx < 0).any():
-        mask = torch.as_tensor(idx < 0, device=joints.device)[None, :, None]
-        out = torch.where(mask, torch.full_like(out, float("nan")), out)
-    return out
-
-
-def mediapipe_landmarks(model: BodyModel, output: BodyOutput):
-    """(T, 33, 3) the mediapipe pose landmarks of a posed body (NaN where the model has none)."""
-    return _gather_joints(output.joints, model.mediapipe_pose_indices())
-
-
-def mediapipe_hand_landmarks(model: BodyModel, output: BodyOutput, side: Side):
-    """(T, 21, 3) the mediapipe hand landmarks of one hand."""
-    return _gather_joints(output.joints, model.mediapipe_hand_indices(side))
-
-
 def params_to_numpy(params: BodyParams) -> dict[str, np.ndarray]:
     """Generic ``BodyParams`` -> float32 arrays by field name (hand_pose omitted when None)."""
     return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in params.tensors().items()}
@@ -239,40 +196,9 @@ def params_from_numpy(d: dict[str, Any], device="cpu", dtype=None) -> BodyParams
     clean = {k.removeprefix("body_params_"): v for k, v in d.items()}
     missing = {"global_orient", "body_pose", "shape", "transl"} - set(clean)
     if missing:
-        from cari4d.errors import InputError
+        from cari4d.core.errors import InputError
 
         raise InputError(f"Body parameters are missing the arrays {sorted(missing)}.")
     kw = {f.name: torch.as_tensor(np.asarray(clean[f.name]), dtype=dtype, device=device)
           for f in fields(BodyParams) if f.name in clean and clean[f.name] is not None}
     return BodyParams(**kw)
-
-
-def default_smplh_path() -> Path:
-    """Where the smplh backend looks for its model file: ``$CARI4D_SMPLH_DIR/SMPLH_NEUTRAL.npz``
-    (or the file itself if the variable names a file), else ``~/.cache/cari4d/smplh/SMPLH_NEUTRAL.npz``."""
-    env = os.environ.get("CARI4D_SMPLH_DIR")
-    if env:
-        p = Path(env).expanduser()
-        return p if p.suffix in (".npz", ".pkl") else p / "SMPLH_NEUTRAL.npz"
-    return Path("~/.cache/cari4d/smplh/SMPLH_NEUTRAL.npz").expanduser()
-
-
-BODY_BACKENDS = ("anny", "smplh")
-
-
-def load_body_model(name: str = "anny", device: str = "cpu", **kwargs) -> BodyModel:
-    """The body model backend ``name`` (``"anny"`` or ``"smplh"``) on ``device``.
-
-    Raises:
-        BackendUnavailable: the backend's package or model file is missing.
-        ValueError: unknown backend name.
-    """
-    if name == "anny":
-        from cari4d.body.anny_model import AnnyBody
-
-        return AnnyBody(device=device, **kwargs)
-    if name == "smplh":
-        from cari4d.body.smplh_model import SMPLHBody
-
-        return SMPLHBody(device=device, **kwargs)
-    raise ValueError(f"Unknown body model {name!r}; available: {', '.join(BODY_BACKENDS)}.")

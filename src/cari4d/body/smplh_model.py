@@ -18,19 +18,18 @@ import numpy as np
 import torch
 
 from cari4d.body.base import (
-    MEDIAPIPE_HAND_NAMES,
-    MEDIAPIPE_POSE_NAMES,
     PART_NAMES,
     PART_PALETTE,
     BodyOutput,
     BodyParams,
     Side,
     _as_index,
-    default_smplh_path,
     params_from_numpy,
     params_to_numpy,
     side_suffix,
 )
+from cari4d.body.assets import default_smplh_path
+from cari4d.body.landmarks import MEDIAPIPE_HAND_NAMES, MEDIAPIPE_POSE_NAMES
 
 R_CANON = np.diag([1.0, -1.0, -1.0])
 
@@ -80,7 +79,7 @@ class SMPLHBody:
 
     Args:
         device: torch device.
-        path: the model file; default ``cari4d.body.base.default_smplh_path()``.
+        path: the model file; default ``cari4d.body.assets.default_smplh_path()``.
         num_betas: shape parameters used (<= the file's).
         dtype: float dtype.
     """
@@ -89,7 +88,7 @@ class SMPLHBody:
 
     def __init__(self, device: str | torch.device = "cpu", path: str | Path | None = None,
                  num_betas: int = 10, dtype: torch.dtype = torch.float32) -> None:
-        from cari4d.errors import BackendUnavailable
+        from cari4d.core.errors import BackendUnavailable
 
         path = Path(path).expanduser() if path is not None else default_smplh_path()
         if not path.is_file():
@@ -290,7 +289,7 @@ class SMPLHBody:
         return np.array([self._index(table[n]) for n in MEDIAPIPE_HAND_NAMES])
 
     def mediapipe_landmarks(self, output: BodyOutput) -> torch.Tensor:
-        from cari4d.body.base import mediapipe_landmarks
+        from cari4d.body.landmarks import mediapipe_landmarks
 
         return mediapipe_landmarks(self, output)
 

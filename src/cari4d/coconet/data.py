@@ -103,28 +103,6 @@ class InitTrack:
     human_masks: list
 
 
-def load_init_from_cache(run_dir: str | Path, reader) -> InitTrack:
-    """`InitTrack` from a `cari4d run` output folder's stage cache (cache/<stage>.npz)."""
-    from cari4d.errors import InputError
-    from cari4d.pipeline.cache import StageCache
-
-    cache = StageCache(Path(run_dir) / "cache")
-    outs = {}
-    for stage in ("human_observe", "scale", "object_track", "human_align"):
-        if not cache.path(stage).is_file():
-            raise InputError(f"{cache.path(stage)} is missing: run the stages before `refine` on this sequence first.")
-        outs[stage] = cache.read(stage)
-    T = len(reader)
-    if len(outs["object_track"].poses) != T:
-        raise InputError(f"The cache in {run_dir} has {len(outs['object_track'].poses)} frames, the sequence {T}.")
-    masks = ([reader.human_mask(t) for t in range(T)] if reader.has_human_masks
-             else [None if outs["human_observe"].person_mask is None else outs["human_observe"].person_mask[t]
-                   for t in range(T)])
-    mesh = outs["scale"].mesh
-    return InitTrack(np.asarray(outs["object_track"].poses), dict(outs["human_align"].params),
-                     np.asarray(mesh.vertices), np.asarray(mesh.faces), masks)
-
-
 def _window_sample(cam, frames, masks, idx, body_model, poses, body, obj_vertices, obj_faces, gt, gt_win,
                    diameter: float, crop: int) -> dict[str, np.ndarray]:
     """Inputs rendered at the initial ``poses`` / ``body`` of window ``idx`` and the targets that take

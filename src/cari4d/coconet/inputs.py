@@ -11,7 +11,7 @@ import numpy as np
 
 from cari4d.geometry.render import MeshInstance, render
 from cari4d.perception.object_pose import sample_into_roi
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 
 def square_roi(masks: list[np.ndarray | None], margin: float = 1.1, min_side: float = 32.0):

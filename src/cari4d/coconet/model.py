@@ -101,7 +101,7 @@ class DinoV2Encoder(nn.Module):
             self.rgb = torch.hub.load("facebookresearch/dinov2", "dinov2_vitb14", trust_repo=True)
             self.geo = torch.hub.load("facebookresearch/dinov2", "dinov2_vits14", trust_repo=True)
         except Exception as exc:
-            from cari4d.errors import BackendUnavailable
+            from cari4d.core.errors import BackendUnavailable
 
             raise BackendUnavailable("The 'dinov2' CoCoNet encoder needs the DINOv2 weights in the torch hub "
                                      f"cache ({type(exc).__name__}); use the default 'cnn' encoder.") from None

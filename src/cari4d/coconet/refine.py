@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import BackendUnavailable
+from cari4d.core.errors import BackendUnavailable
 
 PACKAGED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data" / "coconet.pt"
 

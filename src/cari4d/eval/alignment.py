@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from cari4d.types import HOITrack
+from cari4d.core.types import HOITrack
 
 Alignment = Literal["first_frame", "window", "none"]
 Procrustes = Literal["reference", "umeyama"]

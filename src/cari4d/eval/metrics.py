@@ -33,7 +33,7 @@ from cari4d.eval.measures import (acceleration, acceleration_error, binary_score
                                   joint_errors_cm, parse_symmetry, penetration_cm,
                                   relative_rotation_error_deg, rotation_error_deg)
 from cari4d.eval.surface import M_TO_CM, TrackSamples, chamfer_views, draw_samples, moved_samples
-from cari4d.types import HOITrack
+from cari4d.core.types import HOITrack
 
 # Units of every metric, for tables and JSON.
 UNITS: dict[str, str] = {

@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.eval.metrics import UNITS, EvalConfig, evaluate
 
 # Display order and names of the metrics in tables (paper names first).

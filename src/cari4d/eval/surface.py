@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cari4d.eval.alignment import Similarity, apply_per_frame
-from cari4d.types import HOITrack
+from cari4d.core.types import HOITrack
 
 M_TO_CM = 100.0
 CHUNK = 16  # frames sampled per batch

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 GREY = (180, 180, 180)
 

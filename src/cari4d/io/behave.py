@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
-from cari4d.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.errors import InputError
+from cari4d.core.types import Camera, Frame, HOITrack, HumanTrack, ObjectTrack
 
 CONTACT_DISTANCE_M = 0.015  # docs/method.md §6: a hand touches when within 1.5 cm of the object surface
 

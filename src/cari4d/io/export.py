@@ -1,4 +1,4 @@
-"""`cari4d export`: a result file to per-frame PLY meshes, an animated GLB, or SMPL-style parameters.
+"""The export formats of `cari4d export` (`cari4d.apps.export`): per-frame PLY meshes, SMPL-style parameters.
 
 - ``ply``: ``OUT/body/NNNNNN.ply`` and ``OUT/object/NNNNNN.ply`` per frame (NNNNNN = frame index),
   camera-frame vertices (OpenCV axes, metres), binary PLY through trimesh.
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
-from cari4d.types import HOITrack
+from cari4d.core.errors import InputError
+from cari4d.core.types import HOITrack
 
 FORMATS = ("ply", "glb", "smpl")
 _C = np.diag([1.0, -1.0, -1.0])  # SMPL canonical axes -> cari4d canonical axes (180 degrees about x)
@@ -108,7 +108,7 @@ def smpl_params(track: HOITrack, model_file: str | Path | None = None) -> dict[s
         raise InputError(f"The result has no body parameters {sorted(missing)}; it cannot be exported to SMPL "
                          "(rerun `cari4d run` to regenerate it).")
     if model_file is None:
-        from cari4d.body.base import default_smplh_path
+        from cari4d.body.assets import default_smplh_path
 
         model_file = default_smplh_path()
     if not Path(model_file).is_file():
@@ -129,32 +129,3 @@ def smpl_params(track: HOITrack, model_file: str | Path | None = None) -> dict[s
         hp = np.asarray(p["hand_pose"], np.float64).reshape(T, 2, -1, 3) @ _C  # C a == a @ C (C diagonal)
         out["left_hand_pose"], out["right_hand_pose"] = hp[:, 0].reshape(T, -1), hp[:, 1].reshape(T, -1)
     return {k: np.asarray(v, np.float32) if k != "frames" else v for k, v in out.items()}
-
-
-def _target(out: Path, suffix: str, default_name: str) -> Path:
-    return out if out.suffix == suffix else out / default_name
-
-
-def export_cli(result_path: str | Path, out: str | Path, format: str = "ply", fps: float = 30.0) -> list[Path]:
-    """`cari4d export RESULT --out OUT --format ply|glb|smpl`; returns the written files."""
-    from cari4d.io.results import load_result
-
-    fmt = format.lower()
-    if fmt not in FORMATS:
-        raise InputError(f"Unknown export format {format!r}; choose one of {', '.join(FORMATS)}.")
-    track = load_result(result_path)
-    out = Path(out)
-    if fmt == "ply":
-        written = export_ply(track, out)
-    elif fmt == "glb":
-        from cari4d.viz.glb import write_animated_glb
-
-        written = [write_animated_glb(track, _target(out, ".glb", "scene.glb"), fps=float(track.extras.get("fps", fps)))]
-    else:
-        params = smpl_params(track)
-        path = _target(out, ".npz", "smpl_params.npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, **params)
-        written = [path]
-    print(f"exported {len(written)} file(s) to {out}")
-    return written

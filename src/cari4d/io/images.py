@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # A depth map whose valid pixels have a median below this many millimetres is almost surely

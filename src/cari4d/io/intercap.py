@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io.behave import (
     first_existing, gt_track, load_joint_regressor, pose_from_vertices, read_json, read_mesh, render_masks,
     rigid, rotvec_to_matrix, to_camera, write_converted,
 )
-from cari4d.types import Camera, Frame
+from cari4d.core.types import Camera, Frame
 
 INTERCAP_FPS = 30.0
 

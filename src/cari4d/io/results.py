@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
-from cari4d.types import HOITrack, HumanTrack, ObjectTrack
+from cari4d.core.errors import InputError
+from cari4d.core.types import HOITrack, HumanTrack, ObjectTrack
 
 SCHEMA_VERSION = 1
 
@@ -107,7 +107,7 @@ def save_result(path: str | Path, track: HOITrack) -> Path:
     path = Path(path)
     arrays = track_to_arrays(track)
     validate_arrays(arrays, str(path))
-    from cari4d.pipeline.cache import atomic_writer
+    from cari4d.core.files import atomic_writer
 
     with atomic_writer(path) as f:
         np.savez_compressed(f, **arrays)

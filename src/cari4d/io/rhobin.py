@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io.behave import gt_track, load_pickle, read_json, read_mesh, rigid, smplh_meshes, write_converted
-from cari4d.types import Camera, Frame
+from cari4d.core.types import Camera, Frame
 
 
 def read_metadata(path: Path) -> dict:

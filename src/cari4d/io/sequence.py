@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.io.images import (
     check_depth_header, list_images, probe_image, read_depth, read_mask, read_rgb, write_depth, write_mask,
     write_png,
 )
-from cari4d.types import Camera, Frame, HOITrack
+from cari4d.core.types import Camera, Frame, HOITrack
 
 DEFAULT_HFOV_DEG = 60.0
 VIDEO_NAMES = ("rgb.mp4", "rgb.mov", "rgb.avi", "rgb.mkv")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 
 
 def _open(path: Path):

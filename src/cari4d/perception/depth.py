@@ -14,8 +14,8 @@ from typing import Protocol
 
 import numpy as np
 
-from cari4d.errors import BackendUnavailable, InputError
-from cari4d.types import Camera, Frame
+from cari4d.core.errors import BackendUnavailable, InputError
+from cari4d.core.types import Camera, Frame
 
 
 class DepthBackend(Protocol):

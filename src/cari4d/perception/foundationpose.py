@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cari4d.errors import BackendUnavailable
+from cari4d.core.errors import BackendUnavailable
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation
 
 

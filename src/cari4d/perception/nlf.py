@@ -26,9 +26,9 @@ from typing import Sequence
 
 import numpy as np
 
-from cari4d.errors import BackendUnavailable
+from cari4d.core.errors import BackendUnavailable
 from cari4d.perception.human_pose import HumanObservations, fill_gaps
-from cari4d.types import Camera, Frame
+from cari4d.core.types import Camera, Frame
 
 # SMPL joint index for each mediapipe pose landmark (-1: no counterpart).
 SMPL_TO_MEDIAPIPE = np.full(33, -1, int)

@@ -5,7 +5,7 @@ Backends (``ObjectShapeConfig.backend``):
 - ``template``: the user's mesh (obj / ply / glb through trimesh). A normalised mesh has its longest
   axis within [-1, 1] (docs/method.md §1) and touches it: a longest bounding-box half-extent within
   ``normalized_half_extent_tolerance`` of 1 is treated as normalised and needs
-  :func:`cari4d.pipeline.scale_search.search_scale`; any other mesh is taken as metric. ``metric``
+  :func:`cari4d.object.scale_search.search_scale`; any other mesh is taken as metric. ``metric``
   (True / False) overrides the guess. (A metric object exactly 2 m long would be mistaken for a
   normalised one: say ``metric=True`` for it.)
 - ``rgbd``: no template. Frame 0's masked depth is back-projected into a front height field; the
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import InputError
-from cari4d.types import Camera, Frame
+from cari4d.core.errors import InputError
+from cari4d.core.types import Camera, Frame
 
 
 @dataclass

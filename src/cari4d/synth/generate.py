@@ -33,7 +33,7 @@ _BODY = {}
 
 
 def _body_model():
-    from cari4d.body.base import load_body_model
+    from cari4d.body import load_body_model
 
     if "anny" not in _BODY:
         _BODY["anny"] = load_body_model("anny")
@@ -115,7 +115,7 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     from cari4d.io.results import save_result
     from cari4d.io.sequence import write_sequence
     from cari4d.synth.render import DepthNoise, estimate_depth, perturb_mask
-    from cari4d.types import Frame, HOITrack, HumanTrack, ObjectTrack
+    from cari4d.core.types import Frame, HOITrack, HumanTrack, ObjectTrack
 
     if depth not in ("estimate", "true"):
         raise ValueError(f"depth must be 'estimate' or 'true', got {depth!r}")

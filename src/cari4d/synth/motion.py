@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cari4d.errors import InputError
+from cari4d.core.errors import InputError
 from cari4d.synth.objects import SynthObject
 
 INTERACTIONS = ("lift_carry", "one_hand", "push", "rotate")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cari4d.types import Camera
+from cari4d.core.types import Camera
 
 
 @dataclass

@@ -6,7 +6,7 @@ import re
 
 import numpy as np
 
-from cari4d.types import HOITrack
+from cari4d.core.types import HOITrack
 
 HUMAN_COLOR = (80, 150, 235)  # blue
 OBJECT_COLOR = (245, 130, 40)  # orange

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.pipeline.cache import atomic_write_bytes
-from cari4d.types import HOITrack
+from cari4d.core.files import atomic_write_bytes
+from cari4d.core.types import HOITrack
 from cari4d.viz._common import HUMAN_COLOR, frame_times, object_colors
 
 _FLOAT, _UINT, _UBYTE = 5126, 5125, 5121

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.types import Camera, Frame, HOITrack
+from cari4d.core.types import Camera, Frame, HOITrack
 from cari4d.viz._common import (
     CONTACT_COLOR, HUMAN_COLOR, hand_positions, object_colors, pad_even, solid_colors,
 )

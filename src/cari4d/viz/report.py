@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.pipeline.cache import atomic_write_bytes
-from cari4d.types import HOITrack
+from cari4d.core.files import atomic_write_bytes
+from cari4d.core.types import HOITrack
 
 SECTIONS = ("Run", "Overlay", "Per-stage timings", "Scale search", "Hypothesis selection",
             "Optimisation losses", "Contact timeline", "Metrics")

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cari4d.errors import BackendUnavailable, InputError
-from cari4d.types import HOITrack
+from cari4d.core.errors import BackendUnavailable, InputError
+from cari4d.core.types import HOITrack
 from cari4d.viz._common import (
     CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, object_colors,
 )

@@ -1,0 +1,438 @@
+"""Object pose hypothesis selection through occlusions (CARI4D, paper Sec. 3.2; docs/method.md §2).
+
+Per frame i the generator's pooled candidates (RGB-D and RGB-only registrations, interleaved by
+rank and clustered at 10 deg / 0.1 m) are filtered by
+
+- occlusion-aware IoU: ``|Mj & ~Mh & Mo & ~Mh| / |(Mj & ~Mh) | (Mo & ~Mh)| >= iou_threshold``;
+- temporal smoothness: ``angle(Rj, R_prev) < rot_base_deg + elapsed * angular_velocity_deg``, applied
+  only while the previous pose is reliable (its visibility >= ``reliable_visibility`` or the last
+  visible frame is at most ``reliable_recent_frames`` back);
+
+and the first survivor is taken. Nothing left: registration is re-run up to ``reregister_attempts``
+times, alternating RGB-only and RGB-D, with the IoU threshold relaxed linearly towards
+``relaxed_iou_min``. Still nothing: jump ``jump_frames`` (S) frames forward until a frame has a
+candidate with IoU >= ``jump_iou_threshold`` and visibility >= ``jump_visibility`` (jumps chain for long
+occlusions), take it, track backwards to the gap (filtering tracked hypotheses only where some pass),
+then continue forwards from the jump target.
+
+Speed (default, not in the paper): a frame following a reliable one is first tracked from it (the
+generator's cheap ``track``) and the tracked candidates go through the same filters (IoU threshold
+``track_iou_threshold``); the full registration above runs only when none passes, at jump targets, and
+at least every ``register_interval`` frames. ``register_every_frame=True`` is the paper's algorithm.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
+from cari4d.core.types import Camera, Frame
+
+
+@dataclass
+class SelectionConfig:
+    iou_threshold: float = 0.5  # delta_m
+    jump_iou_threshold: float = 0.5  # forward-jump target (demo: 0.3)
+    jump_visibility: float = 0.7
+    rot_base_deg: float = 13.0  # delta_R = rot_base + elapsed frames x angular velocity
+    angular_velocity_deg: float = 2.5  # per frame at 30 fps (demo: 0.1)
+    reliable_visibility: float = 0.7  # demo: 0.5
+    reliable_recent_frames: int = 15  # demo: 30
+    reregister_attempts: int = 5
+    relaxed_iou_min: float = 0.08
+    jump_frames: int = 30  # S
+    pool_rgb_only: bool = True  # pool RGB-only registrations with the RGB-D ones
+    pool_cluster_deg: float = 10.0
+    pool_cluster_dist: float = 0.1
+    include_tracked: bool = False  # also offer the pose tracked from the previous frame (not in the paper)
+    backward_filter: bool = True
+    iou_max_side: int = 160  # masks are compared at this resolution (longer side, px)
+    # Not in the paper: unreliable frames where the object is (almost) hidden get the pose
+    # interpolated between the reliable frames around them (slerp + linear), instead of whatever the
+    # tracker held without seeing anything.
+    interpolate_hidden: bool = True
+    hidden_visibility: float = 0.1
+    # Speed (not in the paper, which registers every frame: ``register_every_frame=True``). By default a
+    # frame whose previous frame is reliable is first tracked from that pose (the generator's cheap
+    # ``track``: previous pose + perturbations); its candidates go through the same IoU + temporal
+    # filters, with IoU >= ``track_iou_threshold`` (stricter than delta_m, so a drifting track falls
+    # back early). Only when none passes does the frame get the paper's full registration. Every
+    # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
+    register_every_frame: bool = False
+    track_iou_threshold: float = 0.6
+    # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
+    # by more than this fraction (median over the pixels where both see the object, the human's
+    # excluded) gets IoU 0. Mask IoU alone accepted a box 2.4x too far away on a 300-frame sequence,
+    # and RGB-only candidates, placed by their silhouette, sit off the depth by the scale search's
+    # error (-7 % on the demo: 21 cm at 2.8 m). The mesh scale and the RGB-D candidates are fitted to
+    # this same depth map, so its global error cancels; what is left is its local warp (<= 3 % in
+    # the synthetic estimate) and edge blur, which the median ignores. 0 disables.
+    depth_gate_rel: float = 0.05
+    register_interval: int = 30
+
+
+@dataclass
+class SelectionResult:
+    poses: np.ndarray  # (T, 4, 4) object -> camera
+    visibility: np.ndarray  # (T,) fraction of the rendered object not covered by the human mask
+    reliable: np.ndarray  # (T,) bool: the pose passed the filters (False: tracked/held/top-1 fallback)
+    chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
+    jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
+    iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
+    source: np.ndarray | None = None  # (T,) str: track / register / reregister:N / jump / backward / forward-track / top1 / interpolated
+
+
+def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
+    """rendered (K, H, W) bool, observed (H, W) bool, human (H, W) bool | None -> (K,) IoU with the human
+    pixels removed from both masks (0 where both are empty)."""
+    free = np.ones(observed.shape, bool) if human is None else ~human
+    mj = rendered & free[None]
+    mo = (observed & free)[None]
+    inter = (mj & mo).sum((1, 2))
+    union = (mj | mo).sum((1, 2))
+    return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+
+
+def visibility_of(rendered: np.ndarray, human: np.ndarray | None) -> np.ndarray:
+    """(K, H, W) rendered masks -> (K,) fraction not covered by the human mask (0 when nothing renders)."""
+    area = rendered.sum((1, 2))
+    if human is None:
+        return (area > 0).astype(np.float64)
+    free = (rendered & ~human[None]).sum((1, 2))
+    return np.where(area > 0, free / np.maximum(area, 1), 0.0)
+
+
+def _downsample_mask(m: np.ndarray, f: int, h: int, w: int) -> np.ndarray:
+    if f == 1:
+        return m[:h, :w].astype(bool)
+    return m[: h * f, : w * f].reshape(h, f, w, f).mean((1, 3)) >= 0.5
+
+
+def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
+    """Merge ranked lists by rank (scores of different modes are not comparable)."""
+    lists = [h for h in lists if len(h)]
+    if not lists:
+        return PoseHypotheses.empty()
+    order = []
+    for r in range(max(len(h) for h in lists)):
+        order += [(li, r) for li, h in enumerate(lists) if r < len(h)]
+    return PoseHypotheses(np.stack([lists[li].poses[r] for li, r in order]),
+                          np.array([lists[li].scores[r] for li, r in order]),
+                          np.array([lists[li].mode[r] for li, r in order], dtype=object))
+
+
+class _Selector:
+    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress):
+        self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
+        self.human_masks = human_masks
+        self.progress = progress
+        T = len(frames)
+        self.T = T
+        self.poses = np.tile(np.eye(4), (T, 1, 1))
+        self.vis = np.zeros(T)
+        self.iou = np.zeros(T)
+        self.reliable = np.zeros(T, bool)
+        self.chosen = -np.ones(T, np.int64)
+        self.source = np.array([""] * T, dtype=object)
+        self.done = np.zeros(T, bool)
+        self.jumps: list[dict] = []
+        self.last_visible: int | None = None
+        self.last_registered = -(10**9)
+        f = max(1, int(np.ceil(max(camera.width, camera.height) / cfg.iou_max_side)))
+        self.f, self.h, self.w = f, camera.height // f, camera.width // f
+        self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
+        self._frame_cache: dict[int, tuple] = {}
+
+    # ---- observations
+    def _frame(self, t: int):
+        hit = self._frame_cache.get(t)
+        if hit is not None:
+            return hit
+        fr: Frame = self.frames[t]
+        hm = None
+        if self.human_masks is not None:
+            hm = np.asarray(self.human_masks[t], bool)
+        elif fr.human_mask is not None:
+            hm = np.asarray(fr.human_mask, bool)
+        obs = PoseObservation.from_frame(fr, self.camera, use_depth=True, human_mask=hm)
+        om = _downsample_mask(obs.mask, self.f, self.h, self.w)
+        hs = None if hm is None else _downsample_mask(hm, self.f, self.h, self.w)
+        self._frame_cache = {t: (obs, om, hs)}  # frames are visited near-sequentially: keep one
+        return obs, om, hs
+
+    def evaluate(self, t: int, hyps: PoseHypotheses) -> tuple[np.ndarray, np.ndarray]:
+        """(iou (K,), visibility (K,)) of the hypotheses against frame t's masks."""
+        if len(hyps) == 0:
+            return np.zeros(0), np.zeros(0)
+        from cari4d.geometry.render import render_object_poses
+
+        obs, om, hs = self._frame(t)
+        gate = self.cfg.depth_gate_rel > 0 and obs.depth is not None
+        maps = ("instance", "depth") if gate else ("instance",)
+        out = render_object_poses(self.small_cam, self.mesh.vertices, self.mesh.faces, hyps.poses, maps=maps)
+        rend = out.instance >= 0
+        iou = occlusion_aware_iou(rend, om, hs)
+        if gate:
+            iou = np.where(self._depth_consistent(obs, om, hs, out.depth, rend), iou, 0.0)
+        return iou, visibility_of(rend, hs)
+
+    def _depth_consistent(self, obs, om, hs, depth, rend) -> np.ndarray:
+        """(K,) bool: the candidate's rendered depth matches the observed depth where both see the object."""
+        f = self.f
+        d_obs = obs.depth[: self.h * f : f, : self.w * f : f][: self.h, : self.w]
+        visible = om & (d_obs > 0) if hs is None else om & ~hs & (d_obs > 0)
+        if visible.sum() < 5:
+            return np.ones(len(depth), bool)
+        both = rend & visible[None] & (depth > 0)
+        rel = np.where(both, np.abs(depth - d_obs[None]) / np.where(d_obs > 0, d_obs, 1.0)[None], np.nan)
+        with warnings.catch_warnings():  # a candidate that overlaps nothing is an all-NaN row
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(rel.reshape(len(depth), -1), axis=1)
+        return ~(med > self.cfg.depth_gate_rel)  # NaN (no overlap) passes; its IoU is 0 then
+
+    def candidates(self, t: int) -> PoseHypotheses:
+        obs, _, _ = self._frame(t)
+        lists = []
+        if obs.depth is not None:
+            lists.append(self.gen.register(obs, self.mesh))
+        if obs.depth is None or self.cfg.pool_rgb_only:
+            lists.append(self.gen.register(obs.rgb_only(), self.mesh))
+        pool = interleave(lists)
+        if self.cfg.include_tracked and t > 0 and self.done[t - 1]:
+            tr = self.gen.track(obs, self.mesh, self.poses[t - 1]).top(1)
+            pool = interleave([tr, pool])
+        keep = cluster_poses(pool.poses, None, self.cfg.pool_cluster_deg, self.cfg.pool_cluster_dist)
+        return PoseHypotheses(pool.poses[keep], pool.scores[keep], pool.mode[keep])
+
+    # ---- filters
+    def last_done(self, t: int, direction: int = -1) -> int | None:
+        idx = np.nonzero(self.done[:t])[0] if direction < 0 else None
+        return int(idx[-1]) if idx is not None and len(idx) else None
+
+    def temporal_gate(self, t: int, prev: int | None) -> bool:
+        if prev is None:
+            return False
+        recent = self.last_visible is not None and (t - self.last_visible) <= self.cfg.reliable_recent_frames
+        return bool(self.vis[prev] >= self.cfg.reliable_visibility or recent)
+
+    def pick(self, hyps, iou, vis, iou_thr, prev_R, elapsed, vis_thr=None) -> int | None:
+        ok = iou >= iou_thr
+        if vis_thr is not None:
+            ok &= vis >= vis_thr
+        if prev_R is not None and len(hyps):
+            from cari4d.geometry.rotations import geodesic_angle
+
+            thr = np.radians(self.cfg.rot_base_deg + elapsed * self.cfg.angular_velocity_deg)
+            ok &= geodesic_angle(hyps.poses[:, :3, :3], prev_R[None]) < thr
+        idx = np.nonzero(ok)[0]
+        return int(idx[0]) if len(idx) else None
+
+    def record(self, t, pose, iou, vis, reliable, chosen, source):
+        self.poses[t] = pose
+        self.iou[t], self.vis[t] = iou, vis
+        self.reliable[t], self.chosen[t], self.source[t] = reliable, chosen, source
+        self.done[t] = True
+        if vis >= self.cfg.reliable_visibility and reliable:
+            self.last_visible = t if self.last_visible is None else max(self.last_visible, t)
+        if self.progress is not None:
+            self.progress(int(self.done.sum()), self.T)
+
+    # ---- steps
+    def try_track(self, t: int, prev: int | None) -> bool:
+        """The cheap path: candidates tracked from the previous frame's reliable pose."""
+        cfg = self.cfg
+        if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
+            return False
+        if cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
+            return False
+        obs, _, _ = self._frame(t)
+        h = self.gen.track(obs, self.mesh, self.poses[prev])
+        iou, vis = self.evaluate(t, h)
+        gate = self.temporal_gate(t, prev)
+        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold),
+                      self.poses[prev, :3, :3] if gate else None, 1)
+        if j is None:
+            return False
+        self.record(t, h.poses[j], iou[j], vis[j], True, -1, "track")
+        return True
+
+    def try_frame(self, t: int) -> bool:
+        cfg = self.cfg
+        prev = self.last_done(t)
+        if self.try_track(t, prev):
+            return True
+        self.last_registered = t
+        gate = self.temporal_gate(t, prev)
+        prev_R = self.poses[prev, :3, :3] if gate else None
+        elapsed = t - prev if prev is not None else 0
+        hyps = self.candidates(t)
+        iou, vis = self.evaluate(t, hyps)
+        j = self.pick(hyps, iou, vis, cfg.iou_threshold, prev_R, elapsed)
+        if j is not None:
+            self.record(t, hyps.poses[j], iou[j], vis[j], True, j, "register")
+            return True
+        obs, _, _ = self._frame(t)
+        for a in range(1, cfg.reregister_attempts + 1):
+            rgb_only = (a % 2 == 1) or obs.depth is None
+            o = obs.rgb_only() if rgb_only else obs
+            thr = cfg.iou_threshold + (cfg.relaxed_iou_min - cfg.iou_threshold) * a / cfg.reregister_attempts
+            h = self.gen.register(o, self.mesh, seed=a)
+            hi, hv = self.evaluate(t, h)
+            j = self.pick(h, hi, hv, thr, prev_R, elapsed)
+            if j is not None:
+                self.record(t, h.poses[j], hi[j], hv[j], True, j, f"reregister:{a}")
+                return True
+        self._fallback = (hyps, iou, vis)
+        return False
+
+    def jump(self, gap: int) -> int | None:
+        """Forward jumps from the gap start; returns the target frame (recorded) or None."""
+        cfg = self.cfg
+        prev = self.last_done(gap)
+        gate = self.temporal_gate(gap, prev)
+        k, chain = gap, 0
+        tried_last = False
+        while True:
+            k += cfg.jump_frames
+            if k >= self.T:
+                if tried_last or self.T - 1 <= gap:
+                    return None
+                k, tried_last = self.T - 1, True
+            chain += 1
+            hyps = self.candidates(k)
+            iou, vis = self.evaluate(k, hyps)
+            prev_R = self.poses[prev, :3, :3] if gate else None
+            elapsed = k - prev if prev is not None else 0
+            j = self.pick(hyps, iou, vis, cfg.jump_iou_threshold, prev_R, elapsed, vis_thr=cfg.jump_visibility)
+            if j is not None:
+                self.record(k, hyps.poses[j], iou[j], vis[j], True, j, "jump")
+                self.last_registered = k
+                self.jumps.append({"gap_start": int(gap), "target": int(k), "chain": int(chain),
+                                   "backward_frames": int(k - gap), "iou": float(iou[j]), "visibility": float(vis[j])})
+                return k
+            if tried_last:
+                return None
+
+    def track_backward(self, start: int, stop: int):
+        """Track from frame ``start`` (done) back to ``stop`` (inclusive)."""
+        cfg = self.cfg
+        passed = 0
+        for i in range(start - 1, stop - 1, -1):
+            obs, _, _ = self._frame(i)
+            h = self.gen.track(obs, self.mesh, self.poses[i + 1])
+            iou, vis = self.evaluate(i, h)
+            j = None
+            if cfg.backward_filter:
+                j = self.pick(h, iou, vis, cfg.iou_threshold, self.poses[i + 1, :3, :3], 1)
+            ok = j is not None
+            if not ok:  # nothing passes (few pixels seen): the candidate nearest the pose tracked from
+                from cari4d.geometry.rotations import geodesic_angle
+
+                j = int(np.argmin(geodesic_angle(h.poses[:, :3, :3], self.poses[i + 1, :3, :3][None])))
+            passed += ok
+            self.record(i, h.poses[j], iou[j], vis[j], ok, -1, "backward")
+        if self.jumps:
+            self.jumps[-1]["backward_passed"] = int(passed)
+
+    def track_forward_to_end(self, start: int):
+        """No usable future frame: track forwards from the last pose (or hold top-1) to the end."""
+        prev = self.last_done(start)
+        for i in range(start, self.T):
+            obs, _, _ = self._frame(i)
+            if prev is None:
+                h = self.candidates(i)
+                src = "top1"
+            else:
+                h = self.gen.track(obs, self.mesh, self.poses[prev])
+                src = "forward-track"
+            if len(h) == 0:
+                continue
+            iou, vis = self.evaluate(i, h)
+            self.record(i, h.poses[0], iou[0], vis[0], False, 0 if src == "top1" else -1, src)
+            prev = i
+        self.jumps.append({"gap_start": int(start), "target": None, "chain": 0, "backward_frames": 0})
+
+    def interpolate_hidden(self):
+        """Slerp / lerp over runs of unreliable, hidden frames bounded by reliable frames on both sides."""
+        import roma
+        import torch
+
+        hidden = ~self.reliable & (self.vis < self.cfg.hidden_visibility) & self.done
+        good = np.nonzero(self.reliable)[0]
+        t = 0
+        while t < self.T:
+            if not hidden[t]:
+                t += 1
+                continue
+            end = t
+            while end + 1 < self.T and hidden[end + 1]:
+                end += 1
+            before, after = good[good < t], good[good > end]
+            if len(before) and len(after):
+                a, b = int(before[-1]), int(after[0])
+                w = (np.arange(t, end + 1) - a) / (b - a)
+                q = roma.rotmat_to_unitquat(torch.from_numpy(self.poses[[a, b], :3, :3]))
+                qs = roma.utils.unitquat_slerp(q[0:1], q[1:2], torch.from_numpy(w))[:, 0]
+                self.poses[t : end + 1, :3, :3] = roma.unitquat_to_rotmat(qs).numpy()
+                self.poses[t : end + 1, :3, 3] = (1 - w)[:, None] * self.poses[a, :3, 3] + w[:, None] * self.poses[b, :3, 3]
+                self.source[t : end + 1] = "interpolated"
+            t = end + 1
+
+    def run(self) -> SelectionResult:
+        t = 0
+        while t < self.T:
+            if self.try_frame(t):
+                t += 1
+                continue
+            k = self.jump(t)
+            if k is None:
+                self.track_forward_to_end(t)
+                break
+            self.track_backward(k, t)
+            t = k + 1
+        if not self.done.all():  # nothing could ever be registered (e.g. the object is never seen)
+            missing = ~self.done
+            self.reliable[missing] = False
+        if self.cfg.interpolate_hidden:
+            self.interpolate_hidden()
+        return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source)
+
+
+def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,
+                        human_masks=None, progress: Callable[[int, int], None] | None = None) -> SelectionResult:
+    """Per-frame object poses by hypothesis selection with forward jumps and backward tracking.
+
+    frames: T frames (``object_mask`` required where the object is visible, ``depth`` optional);
+    mesh: metric mesh (``vertices (V, 3)``, ``faces``, ``vertex_colors``); generator: a
+    :class:`~cari4d.perception.object_pose.PoseHypothesisGenerator`; human_masks: (T, H, W) bool or
+    None (then ``frame.human_mask``); progress(done, total) is called after each frame is decided.
+    """
+    return _Selector(frames, camera, mesh, generator, cfg or SelectionConfig(), human_masks, progress).run()
+
+
+def plain_tracking(frames: Sequence[Frame], camera: Camera, mesh, generator, human_masks=None) -> np.ndarray:
+    """Baseline: register frame 0 (top-1), then track every frame from the previous one. -> (T, 4, 4)."""
+    T = len(frames)
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    for t in range(T):
+        hm = None if human_masks is None else human_masks[t]
+        obs = PoseObservation.from_frame(frames[t], camera, human_mask=hm)
+        h = generator.register(obs, mesh) if t == 0 else generator.track(obs, mesh, poses[t - 1])
+        poses[t] = h.poses[0] if len(h) else (poses[t - 1] if t else poses[t])
+    return poses
+
+
+def top1_per_frame(frames: Sequence[Frame], camera: Camera, mesh, generator, human_masks=None) -> np.ndarray:
+    """Baseline: the generator's best RGB-D registration in every frame (held when none). -> (T, 4, 4)."""
+    T = len(frames)
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    for t in range(T):
+        hm = None if human_masks is None else human_masks[t]
+        h = generator.register(PoseObservation.from_frame(frames[t], camera, human_mask=hm), mesh)
+        poses[t] = h.poses[0] if len(h) else (poses[t - 1] if t else poses[t])
+    return poses

@@ -1,0 +1,309 @@
+"""Stage wrappers of the runner: each reads `ctx` (sequence, config, earlier outputs) and calls
+the pure stage function. Outputs are cached: their types must be ones `cache_codec` encodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from cari4d.core.errors import InputError
+from cari4d.core.types import Frame, HOITrack, ObjectTrack
+
+MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
+
+
+class DepthFrames:
+    """The sequence with each frame's depth taken from the configured depth backend."""
+
+    def __init__(self, reader, backend):
+        self.reader, self.backend = reader, backend
+
+    def __len__(self):
+        return len(self.reader)
+
+    def __getitem__(self, t: int) -> Frame:
+        f = self.reader[t]
+        if self.backend.name != "sensor":
+            f.depth = self.backend.depth(f, self.reader.camera)
+        return f
+
+
+class HumanMaskedFrames(DepthFrames):
+    """Frames whose missing human masks are filled from the human estimator's person masks."""
+
+    def __init__(self, reader, backend, person_masks):
+        super().__init__(reader, backend)
+        self.person_masks = person_masks
+
+    def __getitem__(self, t: int) -> Frame:
+        f = super().__getitem__(t)
+        if f.human_mask is None and self.person_masks is not None:
+            f.human_mask = self.person_masks[t]
+        return f
+
+
+def _frames(ctx, with_person_masks: bool = True):
+    from cari4d.perception.depth import make_depth_backend
+
+    backend = make_depth_backend(ctx.cfg.depth)
+    if not with_person_masks or "human_observe" not in ctx.outputs:
+        return DepthFrames(ctx.reader, backend)
+    return HumanMaskedFrames(ctx.reader, backend, ctx.outputs["human_observe"].person_mask)
+
+
+def human_masks(ctx) -> list:
+    """Per-frame (H, W) bool human masks (the sequence's own, else the estimator's), None if unknown."""
+    if ctx.reader.has_human_masks:
+        return [ctx.reader.human_mask(t) for t in range(len(ctx.reader))]
+    masks = ctx.outputs["human_observe"].person_mask
+    return [None if masks is None else masks[t] for t in range(len(ctx.reader))]
+
+
+def check_inputs(reader, cfg) -> None:
+    """Start-up checks that would otherwise fail minutes into the run."""
+    from cari4d.perception.depth import require_depth
+
+    require_depth(reader.has_depth, cfg.depth)
+    if cfg.body_model != "anny":
+        from cari4d.body import load_body_model
+
+        load_body_model(cfg.body_model)  # raises BackendUnavailable with the expected path
+
+
+# --------------------------------------------------------------------------------------- stages
+def human_observe(ctx):
+    from cari4d.perception.factory import make_human_estimator
+
+    est = make_human_estimator(ctx.cfg.human_backend, ctx.cfg.human if ctx.cfg.human_backend == "mediapipe" else None)
+    obs = est.estimate(_frames(ctx, with_person_masks=False), ctx.camera, progress=ctx.progress)
+    if not obs.detected.any():
+        raise InputError(f"No person was found in any frame of {ctx.reader.path}; the method needs a visible "
+                         "person interacting with the object (check the video, or add masks/human/).")
+    return obs
+
+
+def template_path(ctx) -> Path | None:
+    if ctx.cfg.object_template:
+        p = Path(ctx.cfg.object_template)
+        if not p.is_file():
+            raise InputError(f"Object template {p} does not exist; fix object_template or remove it to "
+                             "reconstruct the object from the first frame's depth.")
+        return p
+    return next((ctx.reader.path / n for n in MESH_NAMES if (ctx.reader.path / n).is_file()), None)
+
+
+def object_shape(ctx):
+    from cari4d.perception.object_shape import build_object_mesh
+
+    template = template_path(ctx)
+    cfg = ctx.cfg.object_shape if template is not None else replace(ctx.cfg.object_shape, backend="rgbd")
+    ctx.progress(0, 1)
+    mesh = build_object_mesh(_frames(ctx, False)[0], ctx.camera, template, cfg)
+    ctx.progress(1, 1)
+    return mesh
+
+
+def _generator(ctx):
+    from cari4d.perception.factory import make_pose_generator
+
+    return make_pose_generator(ctx.cfg.pose_backend, ctx.cfg.pose)
+
+
+@dataclass
+class ScaleOutput:
+    mesh: object  # ObjectMesh, metric
+    scale: float
+    curve: list
+    searched: bool
+
+
+def scale(ctx) -> ScaleOutput:
+    from cari4d.object.scale_search import search_scale
+
+    mesh = ctx.outputs["object_shape"]
+    if not mesh.normalized:
+        return ScaleOutput(mesh, 1.0, [], False)
+    ctx.progress(0, 1)
+    res = search_scale(_frames(ctx, False)[0], ctx.camera, mesh, _generator(ctx), ctx.cfg.scale)
+    ctx.progress(1, 1)
+    return ScaleOutput(mesh.scaled(res.scale), float(res.scale), list(res.curve), True)
+
+
+def object_track(ctx):
+    from cari4d.object.selection import select_object_track
+
+    mesh = ctx.outputs["scale"].mesh
+    return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
+                               human_masks=human_masks(ctx), progress=ctx.progress)
+
+
+@dataclass
+class HumanOutput:
+    params: dict  # body_model.params_to_numpy
+    detected: np.ndarray
+    info: dict
+
+
+def human_fit(ctx) -> HumanOutput:
+    from cari4d.human.fit import fit_body_to_observations
+
+    obs = ctx.outputs["human_observe"]
+    ctx.progress(0, 1)
+    params, _track = fit_body_to_observations(obs, ctx.camera, ctx.body, ctx.cfg.human_fit)
+    ctx.progress(1, 1)
+    return HumanOutput(ctx.body.params_to_numpy(params.detach()), np.asarray(obs.detected), {})
+
+
+def human_align(ctx) -> HumanOutput:
+    from cari4d.human.alignment import align_to_depth
+
+    fit = ctx.outputs["human_fit"]
+    params = ctx.body.params_from_numpy(fit.params)
+    ctx.progress(0, 1)
+    res = align_to_depth(params, ctx.body, _frames(ctx), ctx.camera, ctx.cfg.alignment)
+    ctx.progress(1, 1)
+    info = {"offset_mean": np.asarray(res.offset).reshape(-1, 3).mean(0).tolist(), "scale": float(res.scale),
+            "fell_back": bool(res.fell_back), "reason": res.reason}
+    return HumanOutput(ctx.body.params_to_numpy(res.params.detach()), fit.detected, info)
+
+
+@dataclass
+class RefineOutput:
+    params: dict
+    object_pose: np.ndarray
+    contacts: np.ndarray | None
+    applied: bool
+    checkpoint: str | None
+
+
+def refine(ctx) -> RefineOutput:
+    from cari4d.coconet.refine import SequenceState, load_coconet, refine_sequence, resolve_checkpoint
+
+    human = ctx.outputs["human_align"]
+    sel = ctx.outputs["object_track"]
+    ckpt = resolve_checkpoint(ctx.cfg.refine) if ctx.cfg.refine.enabled else None
+    if ckpt is None:
+        return RefineOutput(human.params, sel.poses, None, False, None)
+    model, _ = load_coconet(ckpt, ctx.cfg.device)
+    mesh = ctx.outputs["scale"].mesh
+    res = refine_sequence(model, _frames(ctx), ctx.camera, ctx.body, SequenceState(human.params, sel.poses),
+                          mesh.vertices, mesh.faces, human_masks(ctx), ctx.cfg.refine, progress=ctx.progress)
+    return RefineOutput(res.state.body_params, res.state.object_pose,
+                        res.contacts if ctx.cfg.refine.use_contacts else None, True, str(ckpt))
+
+
+def _object_track(ctx, poses: np.ndarray) -> ObjectTrack:
+    mesh = ctx.outputs["scale"].mesh
+    sel = ctx.outputs["object_track"]
+    return ObjectTrack(vertices=mesh.vertices, faces=mesh.faces, pose=poses, visibility=sel.visibility,
+                       reliable=sel.reliable, vertex_colors=mesh.vertex_colors)
+
+
+def _human_track(ctx, params_np: dict):
+    from cari4d.human.fit import make_track
+
+    return make_track(ctx.body.params_from_numpy(params_np), ctx.body,
+                      detected=ctx.outputs["human_fit"].detected)
+
+
+def contacts(ctx) -> np.ndarray:
+    from cari4d.joint.contacts import estimate_contacts
+
+    ref = ctx.outputs["refine"]
+    cfg = ctx.cfg.contacts
+    if ref.contacts is not None:
+        cfg = replace(cfg, backend="coconet")
+    human = _human_track(ctx, ref.params)
+    return estimate_contacts(human, _object_track(ctx, ref.object_pose), ctx.body, cfg, predicted=ref.contacts)
+
+
+@dataclass
+class JointOutput:
+    params: dict
+    object_pose: np.ndarray
+    loss_log: dict
+    timings: dict
+    steps_run: int
+
+
+def joint_opt(ctx) -> JointOutput:
+    from cari4d.joint.optimization import optimize_joint
+
+    ref = ctx.outputs["refine"]
+    if ctx.cfg.joint_opt.n_steps <= 0:
+        return JointOutput(ref.params, ref.object_pose, {}, {}, 0)
+    obj_masks = [ctx.reader.object_mask(t) for t in range(len(ctx.reader))]
+    res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
+                         ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
+                         object_masks=obj_masks, human_masks=human_masks(ctx), cfg=ctx.cfg.joint_opt,
+                         progress=ctx.progress)
+    return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
+                       res.timings, res.steps_run)
+
+
+# --------------------------------------------------------------------------------------- result
+def assemble_result(ctx) -> HOITrack:
+    final = ctx.outputs["joint_opt"]
+    human = _human_track(ctx, final.params)
+    obj = _object_track(ctx, final.object_pose)
+    T = len(ctx.reader)
+    extras = {"object_scale": np.asarray(ctx.outputs["scale"].scale)}
+    sel = ctx.outputs["object_track"]
+    if getattr(sel, "iou", None) is not None:
+        extras["object_iou"] = np.asarray(sel.iou)
+    return HOITrack(frames=np.arange(T), object=obj, human=human, contacts=np.asarray(ctx.outputs["contacts"]),
+                    extras=extras)
+
+
+def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
+    """Metrics against SEQ/gt/gt.npz when it exists (written into run.json and the report)."""
+    gt_path = ctx.reader.ground_truth_path()
+    if gt_path is None:
+        return None
+    from cari4d.eval.metrics import evaluate
+    from cari4d.io.results import load_result
+
+    gt = load_result(gt_path)
+    # `camera_frame` beside the aligned `summary`: the paper's first-frame alignment moves the whole
+    # scene by the frame-0 human's error, so an object placed well in the camera can score badly.
+    d = evaluate(track, gt, ctx.cfg.eval).to_dict(per_frame=False)
+    return {"summary": d.pop("means"), **d}
+
+
+def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
+    """object.obj, scene.glb, overlay.mp4, recording.rrd (when rerun is installed), report.html."""
+    from cari4d.core.errors import BackendUnavailable
+    from cari4d.core.files import atomic_writer
+    from cari4d.viz.glb import write_animated_glb
+    from cari4d.viz.overlay import write_overlay_video
+    from cari4d.viz.report import write_report
+
+    out = ctx.out
+    obj = ctx.outputs["scale"].mesh
+    with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
+        obj.to_trimesh().export(f, file_type="obj")
+    steps = 4
+    ctx.progress(0, steps)
+    write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
+    ctx.progress(1, steps)
+    write_overlay_video(track, ctx.reader, out / "overlay.mp4", stride=ctx.cfg.overlay_stride)
+    ctx.progress(2, steps)
+    try:
+        from cari4d.viz.rerun_log import write_rerun_recording
+
+        write_rerun_recording(track, ctx.reader, out / "recording.rrd", stride=ctx.cfg.overlay_stride)
+    except BackendUnavailable as exc:
+        (out / "recording.rrd.txt").write_text(f"{exc}\n")
+    ctx.progress(3, steps)
+    extra = {"scale_curve": ctx.outputs["scale"].curve, "scale": ctx.outputs["scale"].scale,
+             "selection_jumps": ctx.outputs["object_track"].jumps, "loss_log": ctx.outputs["joint_opt"].loss_log,
+             "overlay_video": out / "overlay.mp4"}
+    gt_path = ctx.reader.ground_truth_path()
+    if gt_path is not None:
+        from cari4d.io.results import load_result
+
+        extra["gt_contacts"] = load_result(gt_path).contacts
+    write_report(out, track, run_info, metrics, extra)
+    ctx.progress(4, steps)

@@ -1,0 +1,159 @@
+"""The runner on a tiny synthetic sequence: outputs, caching, resuming, --from, start-up errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from cari4d.run.config import load_config
+from cari4d.core.errors import InputError
+from cari4d.io.results import load_result
+from cari4d.run import stages
+from cari4d.run.runner import STAGES, run_sequence
+
+TINY = {
+    "human_fit": {"steps": 20, "init_iters": 30},
+    "joint_opt": {"n_steps": 10},
+    "refine": {"enabled": False},
+}
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    from cari4d.synth import generate_sequence
+
+    return generate_sequence(tmp_path_factory.mktemp("seq") / "tiny", frames=6, seed=4, width=320, height=240,
+                             template="metric")  # a metric template: no scale search in this test
+
+
+@pytest.fixture(scope="module")
+def first_run(seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    run_sequence(seq, out, load_config(overrides=TINY), show_progress=False, outputs=False)
+    return out
+
+
+def _stages(out):
+    return json.loads((out / "run.json").read_text())["stages"]
+
+
+def test_run_writes_a_valid_result_and_run_json(first_run, seq):
+    track = load_result(first_run / "result.npz")
+    assert track.num_frames == 6
+    assert track.human.vertices.shape[1:] == (13718, 3)
+    assert np.isfinite(track.object.pose).all() and np.isfinite(track.human.joints).all()
+    info = json.loads((first_run / "run.json").read_text())
+    assert set(STAGES) <= set(info["stages"])
+    assert all(info["stages"][s]["seconds"] >= 0 and not info["stages"][s]["cached"] for s in STAGES)
+    assert all(info["stages"][s]["cpu_seconds"] >= 0 for s in STAGES)
+    assert sum(info["stages"][s]["cpu_seconds"] for s in STAGES) > 0
+    assert info["metrics"]["summary"]["cd_c"] > 0  # ground truth exists, so metrics are computed
+    camera = info["metrics"]["camera_frame"]  # the same metrics without the first-frame alignment
+    assert camera["cd_c"] > 0 and camera["cd_h"] != info["metrics"]["summary"]["cd_h"]
+    assert info["config"]["joint_opt"]["n_steps"] == 10
+    # the object is where the ground truth is, to within the tiny run's accuracy
+    gt = load_result(seq / "gt" / "gt.npz")
+    err = np.linalg.norm(track.object.pose[:, :3, 3] - gt.object.pose[:, :3, 3], axis=-1)
+    assert np.median(err) < 0.5
+
+
+def test_rerun_is_served_from_the_cache(first_run, seq, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(first_run, out)
+    before = load_result(out / "result.npz")
+    run_sequence(seq, out, load_config(overrides=TINY), show_progress=False, outputs=False)
+    st = _stages(out)
+    assert all(st[s]["cached"] for s in STAGES)
+    assert all("computed_seconds" in st[s] for s in STAGES)
+    np.testing.assert_array_equal(load_result(out / "result.npz").human.vertices, before.human.vertices)
+
+
+def test_changed_setting_recomputes_only_dependent_stages(first_run, seq, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(first_run, out)
+    run_sequence(seq, out, load_config(overrides={**TINY, "joint_opt": {"n_steps": 5}}), show_progress=False,
+                 outputs=False)
+    st = _stages(out)
+    assert [s for s in STAGES if not st[s]["cached"]] == ["joint_opt"]
+
+
+def test_from_stage_recomputes_that_stage_and_later(first_run, seq, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(first_run, out)
+    run_sequence(seq, out, load_config(overrides=TINY), from_stage="refine", show_progress=False, outputs=False)
+    st = _stages(out)
+    assert [s for s in STAGES if not st[s]["cached"]] == ["refine", "contacts", "joint_opt"]
+    with pytest.raises(InputError, match="not a stage"):
+        run_sequence(seq, out, load_config(overrides=TINY), from_stage="nope", show_progress=False)
+
+
+def test_interrupted_run_resumes_without_redoing_finished_stages(first_run, seq, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    shutil.copytree(first_run, out)
+    (out / "result.npz").unlink()
+
+    def crash(ctx):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stages, "contacts", crash)
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(seq, out, load_config(overrides={**TINY, "refine": {"enabled": False, "window": 8}}),
+                     show_progress=False, outputs=False)
+    assert not (out / "result.npz").exists()  # never a half-written result
+    monkeypatch.undo()
+    run_sequence(seq, out, load_config(overrides={**TINY, "refine": {"enabled": False, "window": 8}}),
+                 show_progress=False, outputs=False)
+    st = _stages(out)
+    # refine finished before the interruption (new setting), so only contacts and later reran
+    assert [s for s in STAGES if not st[s]["cached"]] == ["contacts", "joint_opt"]
+    assert (out / "result.npz").is_file()
+
+
+def test_missing_depth_fails_at_start_with_the_fix(seq, tmp_path):
+    s = tmp_path / "nodepth"
+    shutil.copytree(seq, s)
+    shutil.rmtree(s / "depth")
+    with pytest.raises(InputError, match="no depth/ folder"):
+        run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
+
+
+def test_no_person_is_one_clear_sentence(seq, tmp_path):
+    s = tmp_path / "empty"
+    shutil.copytree(seq, s)
+    from cari4d.io.images import write_png
+
+    for p in (s / "rgb").iterdir():
+        write_png(p, np.full((240, 320, 3), 90, np.uint8))
+    shutil.rmtree(s / "masks" / "human")
+    with pytest.raises(InputError, match="No person was found"):
+        run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
+
+
+def test_refine_cache_key_follows_the_checkpoint_contents(tmp_path):
+    from cari4d.run.cache import stage_key
+
+    ckpt = tmp_path / "coconet.pt"
+    ckpt.write_bytes(b"weights v1")
+    cfg = load_config(None, overrides={"refine": {"checkpoint": str(ckpt)}})
+    first = stage_key("refine", cfg.stage_config("refine"), [], "fp")
+    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") == first
+    ckpt.write_bytes(b"weights v2, retrained")  # same path, new contents
+    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") != first
+    off = load_config(None, overrides={"refine": {"enabled": False}})
+    assert off.stage_config("refine")["weights"] is None
+    packaged = load_config(None).stage_config("refine")["weights"]
+    assert packaged is not None and len(packaged) == 16  # the shipped model is hashed too
+
+
+def test_cpu_runs_use_the_configured_torch_threads_and_restore_them():
+    import torch
+
+    from cari4d.run.runner import _torch_threads
+
+    before = torch.get_num_threads()
+    with _torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with _torch_threads(None):
+        assert torch.get_num_threads() == before
