@@ -31,6 +31,8 @@ import numpy as np
 # run.json entries that describe how the run went (its machine, its folders, its clock), not what
 # it computed: they differ between two runs of the same code.
 RUN_KEYS_NOT_COMPARED = ("sequence", "versions", "stages", "total_seconds")
+# ... and nested ones: the human fit writes its phases' seconds into its config (HumanFitConfig.timings)
+RUN_PATHS_NOT_COMPARED = (("config", "human_fit", "timings"),)
 
 
 def compare_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict:
@@ -73,7 +75,14 @@ def load_cache_arrays(folder: Path) -> dict[str, np.ndarray]:
 
 
 def _without_run_keys(info: dict) -> dict:
-    return {k: v for k, v in info.items() if k not in RUN_KEYS_NOT_COMPARED}
+    out = {k: v for k, v in info.items() if k not in RUN_KEYS_NOT_COMPARED}
+    for *parents, leaf in RUN_PATHS_NOT_COMPARED:
+        node = out
+        for key in parents:
+            node = node.get(key, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return out
 
 
 def compare_run_json(a: Path, b: Path) -> list[str]:
@@ -104,12 +113,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {key:<40} {verdict}")
     if args.run_json:
         differing = compare_run_json(args.before.with_name("run.json"), args.after.with_name("run.json"))
-        report.update(run_json_differing=differing, run_json_not_compared=list(RUN_KEYS_NOT_COMPARED))
+        report.update(run_json_differing=differing, run_json_not_compared=[
+            *RUN_KEYS_NOT_COMPARED, *(".".join(p) for p in RUN_PATHS_NOT_COMPARED)])
         report["equal"] = report["equal"] and not differing
     for key, verdict in arrays.items():
         print(f"{key:<28} {verdict}")
     if args.run_json:
-        print(f"run.json differing keys: {differing or 'none'} (not compared: {', '.join(RUN_KEYS_NOT_COMPARED)})")
+        print(f"run.json differing keys: {differing or 'none'} (not compared: "
+              f"{', '.join(report['run_json_not_compared'])})")
     print("SAME bit for bit" if report["equal"] else "DIFFERENT")
     if args.out:
         args.out.write_text(json.dumps(report, indent=2) + "\n")
