@@ -29,9 +29,9 @@ from pathlib import Path
 def _overrides() -> dict:
     """The batch machinery, not the method, is measured: the light settings tests/distributed uses.
     Imported lazily so that every mode runs the frozen copy of the package."""
-    from cari4d.run.config import smoke_overrides
+    from cari4d.run.recipes import recipe_overrides
 
-    return smoke_overrides()
+    return recipe_overrides("smoke")
 
 
 def make_sequences(work: Path, n: int, frames: int, width: int, height: int) -> list[Path]:

@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("--fast", action="store_true", help="the demo's reduced optimisation steps")
     args = ap.parse_args()
 
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 

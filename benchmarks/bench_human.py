@@ -127,7 +127,7 @@ def _fit_and_align(obs, cam, body, run_cfg, seq, seq_true, gt, mp_idx, T: int) -
 
 
 def run_seed(seed: int, frames: int, width: int, height: int, preset: str, synthetic: bool, workdir: Path) -> dict:
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.perception.factory import make_human_estimator
     from cari4d.perception.human_pose import observations_from_joints
     from cari4d.synth.generate import _body_model

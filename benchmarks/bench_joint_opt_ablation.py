@@ -75,7 +75,7 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     """Optimise one cached initialisation with ``over`` and evaluate it."""
     import torch
 
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
     from cari4d.io.sequence import open_sequence

@@ -11,6 +11,7 @@ from typing import List, Optional
 import typer
 
 from cari4d.core.errors import Cari4dError
+from cari4d.run.registry import NAMES as STAGE_NAMES
 
 # mediapipe's C++ logging (glog/absl) floods the console with per-graph notices.
 os.environ.setdefault("GLOG_minloglevel", "2")
@@ -57,7 +58,7 @@ def _entry(module: str, attr: str, command: str):
 def run(
     seq: Path = typer.Argument(..., help="sequence folder (rgb.mp4 or rgb/, camera.json, masks/object/...)"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder (result.npz, cache/, run.json, ...)"),
-    from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on"),
+    from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on: " + ", ".join(STAGE_NAMES)),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
     fast: bool = typer.Option(False, help="fewer optimisation steps (for quick looks)"),
@@ -181,10 +182,12 @@ def batch(
 def train(
     out: Path = typer.Option(Path("out/coconet"), "--out", "-o"),
     data: Optional[Path] = typer.Option(None, help="folder of synthetic sequences (default: generate)"),
-    steps: int = typer.Option(1200, help="training steps (the shipped model: 1200)"),
+    steps: Optional[int] = typer.Option(None, help="training steps (default: TrainConfig's, 1200: the shipped model)"),
     resume: bool = typer.Option(True),
     init: str = typer.Option("real", help="initial poses: real (the pipeline's stages, shipped), perturbed (GT) or mix"),
-    normalise_targets: bool = typer.Option(True, help="divide each pose loss by its target's mean size (shipped)"),
+    normalise_targets: Optional[bool] = typer.Option(None, "--normalise-targets/--no-normalise-targets",
+                                                     help="divide each pose loss by its target's mean size "
+                                                          "(default: TrainConfig's, on: the shipped model)"),
 ) -> None:
     """Train the CoCoNet refinement and contact network on synthetic data."""
     train_cli = _entry("cari4d.apps.train", "train_cli", "train")

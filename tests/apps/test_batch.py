@@ -22,12 +22,12 @@ import pytest
 
 from cari4d.apps.batch import (BatchConfig, BatchItem, is_finished, parse_inputs, run_batch, run_batch_cli,
                                       run_key)
-from cari4d.run.config import smoke_overrides
+from cari4d.run.recipes import recipe_overrides
 from cari4d.core.errors import InputError
 
 # Light settings (about 25 s of stages for the 8-frame sequence on one thread): the reference and
 # every batch run share them.
-OV = smoke_overrides()
+OV = recipe_overrides("smoke")
 
 
 def _cfg(**kw) -> BatchConfig:
@@ -98,7 +98,7 @@ def _assert_same_result(a: Path, b: Path) -> None:
 def seqs(tmp_path_factory):
     import torch
 
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.io.images import write_mask
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
@@ -265,7 +265,7 @@ def test_second_invocation_does_no_work(seqs, ray_batch, tmp_path):
 def test_local_engine_matches_run_sequence(seqs, tmp_path):
     # Everything but the last stage comes from the reference's cache: the local engine computes
     # joint_opt (which makes the poses and meshes of result.npz) in this process.
-    from cari4d.run.runner import STAGES
+    from cari4d.run.registry import NAMES as STAGES
 
     _seed_cache(seqs["ref_out"], tmp_path / "out" / "seq_a", STAGES[:-1])
     manifest = tmp_path / "one.txt"

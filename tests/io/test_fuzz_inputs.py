@@ -23,7 +23,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cari4d.cli import app
-from cari4d.run.config import smoke_overrides
+from cari4d.run.recipes import recipe_overrides
 from cari4d.io.images import write_depth, write_mask, write_png
 from cari4d.io.results import SCHEMA_VERSION, load_result, save_result, track_to_arrays
 from cari4d.run.cache import CACHE_FORMAT, StageCache
@@ -67,7 +67,7 @@ def assert_one_sentence(code: int, output: str, pattern: str) -> str:
 @pytest.fixture(scope="module")
 def config(tmp_path_factory) -> Path:
     """The cheapest settings that run every stage (the machinery, not the method's accuracy)."""
-    cfg = {**smoke_overrides(), "joint_opt": {**smoke_overrides()["joint_opt"], "n_steps": 5}}
+    cfg = {**recipe_overrides("smoke"), "joint_opt": {**recipe_overrides("smoke")["joint_opt"], "n_steps": 5}}
     path = tmp_path_factory.mktemp("cfg") / "smoke.json"
     path.write_text(json.dumps(cfg))
     return path

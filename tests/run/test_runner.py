@@ -6,11 +6,13 @@ import shutil
 import numpy as np
 import pytest
 
-from cari4d.run.config import load_config
+from cari4d.run.recipes import load_config
 from cari4d.core.errors import InputError
 from cari4d.io.results import load_result
-from cari4d.run import stages
-from cari4d.run.runner import STAGES, run_sequence
+from dataclasses import replace
+from cari4d.run import registry
+from cari4d.run.registry import NAMES as STAGES
+from cari4d.run.runner import run_sequence
 
 TINY = {
     "human_fit": {"steps": 20, "init_iters": 30},
@@ -96,7 +98,8 @@ def test_interrupted_run_resumes_without_redoing_finished_stages(first_run, seq,
     def crash(ctx):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(stages, "contacts", crash)
+    monkeypatch.setattr(registry, "STAGES", tuple(replace(s, run=crash) if s.name == "contacts" else s
+                                                  for s in registry.STAGES))
     with pytest.raises(KeyboardInterrupt):
         run_sequence(seq, out, load_config(overrides={**TINY, "refine": {"enabled": False, "window": 8}}),
                      show_progress=False, outputs=False)
@@ -136,24 +139,24 @@ def test_refine_cache_key_follows_the_checkpoint_contents(tmp_path):
     ckpt = tmp_path / "coconet.pt"
     ckpt.write_bytes(b"weights v1")
     cfg = load_config(None, overrides={"refine": {"checkpoint": str(ckpt)}})
-    first = stage_key("refine", cfg.stage_config("refine"), [], "fp")
-    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") == first
+    first = stage_key("refine", registry.settings(cfg, "refine"), [], "fp")
+    assert stage_key("refine", registry.settings(cfg, "refine"), [], "fp") == first
     ckpt.write_bytes(b"weights v2, retrained")  # same path, new contents
-    assert stage_key("refine", cfg.stage_config("refine"), [], "fp") != first
+    assert stage_key("refine", registry.settings(cfg, "refine"), [], "fp") != first
     off = load_config(None, overrides={"refine": {"enabled": False}})
-    assert off.stage_config("refine")["weights"] is None
-    packaged = load_config(None).stage_config("refine")["weights"]
+    assert registry.settings(off, "refine")["weights"] is None
+    packaged = registry.settings(load_config(None), "refine")["weights"]
     assert packaged is not None and len(packaged) == 16  # the shipped model is hashed too
 
 
 def test_cpu_runs_use_the_configured_torch_threads_and_restore_them():
     import torch
 
-    from cari4d.run.runner import _torch_threads
+    from cari4d.core.threads import torch_threads
 
     before = torch.get_num_threads()
-    with _torch_threads(1):
+    with torch_threads(1):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
-    with _torch_threads(None):
+    with torch_threads(None):
         assert torch.get_num_threads() == before

@@ -137,7 +137,8 @@ def parse_inputs(inputs: list[str]) -> list[BatchItem]:
 # ------------------------------------------------------------------------------ one sequence
 def run_config(item: BatchItem, cfg: BatchConfig):
     """The RunConfig of one sequence: defaults, --fast, the config file, batch overrides, line overrides."""
-    from cari4d.run.config import apply_overrides, load_config
+    from cari4d.run.config import apply_overrides
+    from cari4d.run.recipes import load_config
 
     run_cfg = load_config(cfg.config, device=cfg.device, fast=cfg.fast, overrides=cfg.overrides or None)
     if item.overrides:
@@ -206,14 +207,10 @@ def process_item(item: BatchItem, out_root: str, cfg: BatchConfig) -> dict:
     run_cfg = run_config(item, cfg)
     key = run_key(item, cfg)
     open_sequence(item.path)  # a broken input fails here, in a second, before torch is imported
-    import torch
+    from cari4d.core.threads import torch_threads
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(cfg.num_cpus)))
-    try:
+    with torch_threads(max(1, int(cfg.num_cpus))):
         run_sequence(item.path, out_dir, run_cfg, show_progress=False, outputs=cfg.outputs)
-    finally:
-        torch.set_num_threads(threads)
     atomic_write_bytes(out_dir / DONE_FILE, json.dumps({"key": key, "finished": time.time()}).encode())
     (out_dir / ERROR_FILE).unlink(missing_ok=True)
     return summary_row(item, out_dir, "done", time.perf_counter() - t0)
@@ -352,7 +349,7 @@ class BatchProgress:
     def poll(self) -> None:
         """Look at the earliest unfinished sequences: started ones get a bar with their stage."""
         from cari4d.run.cache import StageCache
-        from cari4d.run.runner import STAGES
+        from cari4d.run.registry import NAMES as STAGES
 
         with self._lock:
             names = self._pending[:_POLL_MAX]
@@ -546,7 +543,7 @@ def write_summary(out: Path, rows: list[dict]) -> None:
     from cari4d.eval.benchmark import TABLE_COLUMNS
     from cari4d.eval.metrics import UNITS
     from cari4d.eval.report import DISPLAY
-    from cari4d.run.runner import STAGES
+    from cari4d.run.registry import NAMES as STAGES
 
     atomic_write_bytes(out / "batch.json", json.dumps({"sequences": rows}, indent=2, default=str).encode())
     # The paper's metrics (batch.json has them all).

@@ -63,7 +63,7 @@ def _row_metrics(metrics: dict | None) -> dict | None:
 def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
                   fast: bool = False, console=None, only: list[str] | None = None) -> dict[str, dict]:
     """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}."""
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.eval.benchmark import aggregate
     from cari4d.run.runner import run_sequence
 

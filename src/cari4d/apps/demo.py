@@ -9,7 +9,7 @@ def run_demo(out: Path, frames: int = 60, seed: int = 0, fast: bool = True) -> d
     """Generate (or reuse) ``out/sequence``, reconstruct it into ``out/result`` and print metrics."""
     from rich.console import Console
 
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 

@@ -60,7 +60,7 @@ def prepare_sequence(spec, root: Path, frames: int = 64, console=None) -> tuple[
 
     Returns (sequence, run folder), or None when the initialisation rejects the sequence (e.g. the
     object beyond the scale search's depth range), which is reported and skipped."""
-    from cari4d.run.config import load_config
+    from cari4d.run.recipes import load_config
     from cari4d.core.errors import InputError
     from cari4d.run.cache import StageCache
     from cari4d.run.runner import run_sequence

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cari4d.run.config import load_config
+from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
 
 

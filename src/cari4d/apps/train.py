@@ -4,9 +4,10 @@ training run of `cari4d.coconet.train`, with the shipped recipe's settings (docs
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
+from typing import Literal
 
-from cari4d.coconet.data import DataConfig
 from cari4d.coconet.train import TrainConfig, build_dataset, export_checkpoint, load_samples, train
 
 
@@ -26,14 +27,16 @@ def default_training_sequences(root: Path, count: int = 8, frames: int = 64, fir
     return seqs
 
 
-def train_cli(out: Path, data: Path | None = None, steps: int = 1200, resume: bool = True,
-              align_depth: bool = True, init: str = "real", normalise_targets: bool = True) -> None:
+def train_cli(out: Path, data: Path | None = None, steps: int | None = None, resume: bool = True,
+              align_depth: bool = True, init: Literal["real", "perturbed", "mix"] = "real",
+              normalise_targets: bool | None = None) -> None:
     """``init``: where the training inputs' initial poses come from -- ``"real"`` (the shipped model):
     the pipeline's own initialisation stages run on synthetic sequences generated, depth-aligned and
     initialised under OUT/real_init (`cari4d.apps.real_init`, cached); ``"perturbed"``: ground
     truth perturbed by `PerturbConfig` on the sequences in ``data`` (default: generated seeds 100-107);
-    ``"mix"``: both. The shipped model (m5) is the default: real initialisations, 1 200 steps,
-    normalised pose targets (docs/coconet.md)."""
+    ``"mix"``: both. The shipped model (m5) is the default: real initialisations and `TrainConfig`'s
+    defaults (1 200 steps, normalised pose targets; docs/coconet.md); ``steps`` and
+    ``normalise_targets`` left None keep those."""
     from rich.console import Console
 
     from cari4d.body import load_body_model
@@ -44,8 +47,10 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 1200, resume: bo
     console = Console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = TrainConfig(steps=steps, normalise_targets=normalise_targets,
-                      data=DataConfig(window=16, stride=8, draws=3, align_depth=align_depth))
+    cfg = TrainConfig()
+    cfg = replace(cfg, steps=cfg.steps if steps is None else steps,
+                  normalise_targets=cfg.normalise_targets if normalise_targets is None else normalise_targets,
+                  data=replace(cfg.data, align_depth=align_depth))
     body = load_body_model("anny")
     parts: list = []  # None stands for the perturbed-ground-truth samples
     perturbed = None
@@ -63,7 +68,7 @@ def train_cli(out: Path, data: Path | None = None, steps: int = 1200, resume: bo
         parts += files
         console.print(f"{len(files)} real-initialisation sequences")
     samples = load_samples(parts, first=perturbed)
-    console.print(f"{len(samples['observed'])} windows of {cfg.data.window} frames; training {steps} steps")
+    console.print(f"{len(samples['observed'])} windows of {cfg.data.window} frames; training {cfg.steps} steps")
     curve = train(samples, out, cfg, console, resume=resume)
     export_checkpoint(out / "checkpoint.pt", out / "coconet.pt")
     console.print(f"final train loss {curve['train'][-1]:.4f}; val {curve['val'][-1] if curve['val'] else float('nan'):.4f}; "

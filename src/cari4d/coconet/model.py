@@ -24,6 +24,7 @@ for RGB + ViT-S/14 for xyz/masks, for users with DINOv2 weights; see `build_enco
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -42,11 +43,11 @@ class CoCoNetConfig:
     heads: int = 4
     ffn: int = 256  # reference: 512
     blocks: int = 2
-    encoder: str = "cnn"  # "cnn" | "dinov2"
+    encoder: Literal["cnn", "dinov2"] = "cnn"
     # Defaults = the shipped model's recipe. "early" (branches + difference, one encoder; cnn only)
     # and pool_norm=False made a per-frame translation probe learn, but the full multi-task
     # training with them did not beat this recipe on held-out data in our budget (docs/coconet.md).
-    fusion: str = "late"  # "late" | "early"
+    fusion: Literal["late", "early"] = "late"
     pool_norm: bool = True  # LayerNorm on the pooled tokens
     num_body_joints: int = 24  # P bones of the body model's body_pose
     num_shape: int = 10

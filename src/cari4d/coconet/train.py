@@ -42,9 +42,16 @@ class LossWeights:
     huber: float = 0.0
 
 
+def _shipped_data() -> DataConfig:
+    """The shipped model's samples: 16-frame windows every 8 frames, 3 draws each (docs/coconet.md)."""
+    return DataConfig(window=16, stride=8, draws=3)
+
+
 @dataclass
 class TrainConfig:
-    steps: int = 600
+    """The defaults are the shipped model's recipe (m5, `cari4d train`; docs/coconet.md)."""
+
+    steps: int = 1200
     batch: int = 4  # windows (clips) per step
     # Frames per training clip (None: whole windows). The pose error is mostly one offset per
     # window, so a batch of 4 whole windows holds only 4 independent errors; 16 clips of 4 frames
@@ -53,9 +60,9 @@ class TrainConfig:
     lr: float = 1e-3  # reference 1e-4 with batch 16 on 8 GPUs; a short from-scratch CPU run wants more
     weight_decay: float = 1e-4
     warmup: int = 50  # reference 200
-    # divide each L1 term by the target's mean size (`target_scales`); the shipped m5 recipe turns it on
-    # (`train_cli`), the unit tests and m3/m4 ran without it
-    normalise_targets: bool = False
+    # divide each L1 term by the target's mean size (`target_scales`); the shipped m5 recipe; m3/m4
+    # ran without it
+    normalise_targets: bool = True
     # Steps trained on the pose terms alone before the contact loss joins: the contact BCE is easy
     # to fit and otherwise dominates the trunk's gradient (docs/coconet.md).
     pose_first: int = 0
@@ -64,7 +71,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     weights: LossWeights = field(default_factory=LossWeights)
     model: CoCoNetConfig = field(default_factory=CoCoNetConfig)
-    data: DataConfig = field(default_factory=DataConfig)
+    data: DataConfig = field(default_factory=_shipped_data)
 
 
 TARGETS = ("obj_rot6d", "obj_transl", "body_rot6d", "body_transl", "contacts")

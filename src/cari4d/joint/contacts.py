@@ -10,6 +10,7 @@ of the ground-truth label, and a hysteresis (switch on below ``on_distance``, of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -20,7 +21,7 @@ CONTACT_BACKENDS = ("geometric", "coconet")
 
 @dataclass
 class ContactConfig:
-    backend: str = "geometric"  # "coconet": use the refine stage's predictions when given
+    backend: Literal["geometric", "coconet"] = "geometric"  # coconet: the refine stage's predictions, when given
     on_distance: float = 0.03  # metres: a free hand touches below this
     off_distance: float = 0.05  # metres: a touching hand lets go above this
     min_frames: int = 3  # contact runs shorter than this are dropped

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 
@@ -60,7 +61,7 @@ class JointOptConfig:
     # optimiser
     n_steps: int = 3000
     lr: float = 1e-3
-    lr_schedule: str = "linear"  # "linear" (paper) | "cosine" (reference code, with warm-up)
+    lr_schedule: Literal["linear", "cosine"] = "linear"  # linear: the paper; cosine: the reference code, with warm-up
     warmup_steps: int = 0
     lr_final_ratio: float = 0.0
     window: int = 192
@@ -79,14 +80,14 @@ class JointOptConfig:
     optimize_global_orient: bool = False
     optimize_transl: bool = False
     optimize_shape: bool = False
-    rotation_param: str = "rotvec"  # "rotvec": axis-angle delta left-multiplied; "6d": absolute 6D
+    rotation_param: Literal["rotvec", "6d"] = "rotvec"  # rotvec: axis-angle delta left-multiplied; 6d: absolute 6D
     # terms
     contact_threshold: float = 0.5  # contacts (T, 2) probabilities above this are active
     # metres: a contact whose hand is farther than this from the object at the initialisation is
     # ignored (None: all kept). Predicted contacts 40-60 cm away were pulled shut and dragged
     # body and object off (docs: synth-bench ablation).
     contact_gate: float | None = 0.10
-    contact_reduce: str = "min"  # per hand: "min" or "mean" over its contact points
+    contact_reduce: Literal["min", "mean"] = "min"  # per hand, over its contact points
     # Pull each hand point to its depth under the skin from the surface instead of onto it
     # (`hand_skin_depth`): a finger joint pulled onto the surface puts the finger inside the
     # object (measured on synth-bench: docs).
@@ -172,16 +173,13 @@ def optimize_joint(params, body_model, obj: ObjectTrack, contacts, camera: Camer
     """
     import torch
 
+    from cari4d.core.threads import torch_threads
+
     cfg = cfg or JointOptConfig()
     dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
-    saved = torch.get_num_threads()
-    if cfg.cpu_threads and dev.type == "cpu":
-        torch.set_num_threads(cfg.cpu_threads)
-    try:
+    with torch_threads(cfg.cpu_threads if dev.type == "cpu" else None):
         return _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
                          detected, progress)
-    finally:
-        torch.set_num_threads(saved)
 
 
 def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,

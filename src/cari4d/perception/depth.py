@@ -10,7 +10,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -27,7 +27,7 @@ class DepthBackend(Protocol):
 
 @dataclass
 class DepthConfig:
-    backend: str = "sensor"
+    backend: Literal["sensor", "unidepth"] = "sensor"
     unidepth_model: str = "lpiccinelli-eth/unidepth-v2-vitl14"
     device: str = "cpu"
 

@@ -20,6 +20,7 @@ Backends (``ObjectShapeConfig.backend``):
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +59,7 @@ class ObjectMesh:
 
 @dataclass
 class ObjectShapeConfig:
-    backend: str = "template"  # "template" | "rgbd"
+    backend: Literal["template", "rgbd"] = "template"
     metric: bool | None = None  # None: decide from the extent; True/False: the user says so
     normalized_half_extent_tolerance: float = 0.05  # docs/method.md §1: normalised = longest axis spans [-1, 1]
     # rgbd backend

@@ -1,7 +1,8 @@
 """Orchestrates the stages of one sequence: I/O, caching, resuming, progress and run.json.
 
 Stages are pure functions of typed inputs (see each stage module); this file is the only place
-that reads the sequence, the cache and the config. Order:
+that reads the sequence, the cache and the config. The stages, their order and their inputs are
+those of `cari4d.run.registry.STAGES`:
 
     human_observe -> object_shape -> scale -> object_track -> human_fit -> human_align
     -> refine (CoCoNet, when a checkpoint is available) -> contacts -> joint_opt -> result
@@ -13,7 +14,6 @@ import functools
 import json
 import platform
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -25,26 +25,12 @@ from cari4d.core.errors import InputError
 from cari4d.io.results import save_result
 from cari4d.io.sequence import SequenceReader, open_sequence
 from cari4d.core.files import atomic_write_bytes
+from cari4d.core.threads import torch_threads
 from cari4d.run.cache import StageCache, input_fingerprint, stage_key
+from cari4d.run import registry, stages
 from cari4d.run.output_folder import claim_output_folder, disk_full_is_reported
 from cari4d.run.resources import measure
 from cari4d.core.types import HOITrack
-
-STAGES = ("human_observe", "object_shape", "scale", "object_track", "human_fit", "human_align",
-          "refine", "contacts", "joint_opt")
-# Which earlier stages each stage reads (its cache key includes theirs).
-DEPENDS = {
-    "human_observe": (),
-    "object_shape": (),
-    "scale": ("object_shape",),
-    "object_track": ("scale", "human_observe"),
-    "human_fit": ("human_observe",),
-    "human_align": ("human_fit",),
-    "refine": ("object_track", "human_align", "human_observe"),
-    "contacts": ("refine",),
-    "joint_opt": ("refine", "contacts", "human_observe"),
-}
-
 
 @dataclass
 class RunContext:
@@ -132,28 +118,27 @@ def run_sequence(
 
     ``out`` is locked for the run: a second run on it raises an InputError (run/output_folder.py)."""
     cfg = cfg or RunConfig()
-    if from_stage is not None and from_stage not in STAGES:
-        raise InputError(f"--from {from_stage!r} is not a stage; choose one of {', '.join(STAGES)}.")
+    if from_stage is not None and from_stage not in registry.NAMES:
+        raise InputError(f"--from {from_stage!r} is not a stage; choose one of {', '.join(registry.NAMES)}.")
     with claim_output_folder(out) as out, disk_full_is_reported(out):
         return _run_claimed(seq, out, cfg, from_stage, show_progress, outputs)
 
 
 def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_progress: bool,
                  outputs: bool) -> HOITrack:
-    from cari4d.run import stages
-
     reader = open_sequence(seq)
     stages.check_inputs(reader, cfg)
     cache = StageCache(out / "cache")
     fingerprint = input_fingerprint(reader.path)
     keys: dict[str, str] = {}
     records: dict[str, dict] = {}
-    forced = set(STAGES[STAGES.index(from_stage):]) if from_stage else set()
+    forced = set(registry.NAMES[registry.NAMES.index(from_stage):]) if from_stage else set()
     t_start = time.perf_counter()
-    with ProgressDisplay(show_progress) as display, _torch_threads(cfg.cpu_threads if cfg.device == "cpu" else None):
+    with ProgressDisplay(show_progress) as display, torch_threads(cfg.cpu_threads if cfg.device == "cpu" else None):
         ctx = RunContext(reader, cfg, out, progress=lambda d, t: None)
-        for name in STAGES:
-            keys[name] = stage_key(name, cfg.stage_config(name), [keys[d] for d in DEPENDS[name]], fingerprint)
+        for entry in registry.STAGES:
+            name = entry.name
+            keys[name] = stage_key(name, registry.settings(cfg, name), [keys[d] for d in entry.inputs], fingerprint)
             record = records[name] = {"cached": False}
             value = None if name in forced else cache.load(name, keys[name])
             if value is not None:
@@ -163,7 +148,7 @@ def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_pr
             else:
                 ctx.progress = display.stage(name)
                 with measure(record):
-                    value = getattr(stages, name)(ctx)
+                    value = entry.run(ctx)
                 display.finish()
                 cache.save(name, keys[name], value)
                 cache.save_record(name, record)
@@ -181,22 +166,6 @@ def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_pr
             run_info["stages"]["outputs"] = records["outputs"]
             atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
     return track
-
-
-@contextmanager
-def _torch_threads(n: int | None):
-    """Run the block with ``n`` torch threads (None: unchanged), restoring the caller's setting."""
-    if n is None:
-        yield
-        return
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _json_default(o):

@@ -1,0 +1,64 @@
+"""The stages of a run, in order: one entry per stage, the only place a stage is named.
+
+Each `Stage` says what the stage runs (a wrapper of `cari4d.run.stages`), which earlier stages it
+reads, which sections of `RunConfig` determine its output and what it returns. The runner's order,
+the inputs of each cache key (docs/pipeline.md), `cari4d run --from` and docs/architecture.md's
+stage table are all read from `STAGES`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from cari4d.run import stages
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    run: Callable[[Any], Any]  # (RunContext) -> output, cached as cache/<name>.npz
+    inputs: tuple[str, ...]  # the earlier stages it reads (their cache keys are part of its own)
+    # the RunConfig fields that determine its output, besides the device and the body model
+    sections: tuple[str, ...]
+    output: str  # what it returns
+    summary: str  # one line, for the CLI and the docs
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("human_observe", stages.human_observe, (), ("human_backend", "human"),
+          "HumanObservations", "2D/3D body and hand landmarks and a person mask per frame"),
+    Stage("object_shape", stages.object_shape, (), ("object_template", "object_shape"),
+          "ObjectMesh", "the object template, or a mesh from frame 0's RGB-D"),
+    Stage("scale", stages.scale, ("object_shape",), ("pose_backend", "scale", "pose", "depth"),
+          "ScaleOutput", "metric scale of a normalised template"),
+    Stage("object_track", stages.object_track, ("scale", "human_observe"),
+          ("pose_backend", "pose", "selection", "depth"),
+          "SelectionResult", "object pose per frame, chosen among hypotheses through occlusions"),
+    Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit",),
+          "HumanOutput", "whole-sequence body fit to the landmarks"),
+    Stage("human_align", stages.human_align, ("human_fit",), ("alignment", "depth"),
+          "HumanOutput", "body aligned to the metric depth (offset and scale)"),
+    Stage("refine", stages.refine, ("object_track", "human_align", "human_observe"), ("refine",),
+          "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
+    Stage("contacts", stages.contacts, ("refine",), ("contacts",),
+          "ndarray (T, 2)", "hand contacts: CoCoNet's, else the geometric estimator's"),
+    Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe"), ("joint_opt",),
+          "JointOutput", "contact-aware joint optimisation of body and object"),
+)
+NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
+
+
+def stage(name: str) -> Stage:
+    return STAGES[NAMES.index(name)]
+
+
+def settings(cfg, name: str) -> dict:
+    """The settings that determine stage ``name``'s output (part of its cache key)."""
+    out = {"device": cfg.device, "body_model": cfg.body_model}
+    out.update({section: getattr(cfg, section) for section in stage(name).sections})
+    if name == "refine":  # the weights' hash only where it matters (it stats the checkpoint)
+        from cari4d.run.config import checkpoint_digest
+
+        out["weights"] = checkpoint_digest(cfg.refine)
+    return out
