@@ -4,7 +4,7 @@ on cached pipeline runs.
 For every ``RUNS/<sequence>/cache`` that holds the stages up to ``contacts`` (and whose sequence
 folder ``DATA/<sequence>`` has ``gt/gt.npz``), the cached initialisation (the ``refine`` stage's
 body parameters and object poses, the ``contacts`` stage's contacts) is optimised again with each
-variant's `JointOptConfig` overrides, exactly as `pipeline.stages.joint_opt` does, and evaluated
+variant's `JointOptConfig` overrides, exactly as `run.stages.joint_opt` does, and evaluated
 with `cari4d.eval.metrics.evaluate` against the ground truth. The cache is only read.
 
 Besides the evaluator's metrics it reports the contacts the optimisation was given against the

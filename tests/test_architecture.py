@@ -12,6 +12,7 @@ function is still an arrow of the graph (it only moves the cost of loading to th
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -21,10 +22,10 @@ PACKAGE = SRC / "cari4d"
 
 # Top to bottom. A module belongs to the first entry whose prefix names it or a package above it.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("apps", ("cari4d.apps", "cari4d.cli")),
+    ("applications", ("cari4d.apps", "cari4d.cli")),
     ("run", ("cari4d.run",)),
     ("method", ("cari4d.human", "cari4d.object", "cari4d.joint", "cari4d.coconet")),
-    ("outputs", ("cari4d.eval", "cari4d.viz", "cari4d.synth")),
+    ("results", ("cari4d.eval", "cari4d.viz", "cari4d.synth")),
     ("data", ("cari4d.perception", "cari4d.body", "cari4d.io")),
     ("geometry", ("cari4d.geometry",)),
     ("core", ("cari4d.core", "cari4d")),
@@ -34,24 +35,12 @@ MAX_FUNCTION_LINES = 80
 
 # Offenders still to split, each with its size when it was listed. Empty is the goal: remove an
 # entry when its file or function is split, never add one without a reason beside it.
-ALLOWED_LONG_FILES: dict[str, int] = {
-    "cari4d/apps/batch.py": 584,  # manifest parsing, Ray engine and local engine in one file
-    "cari4d/body/anny_model.py": 541,  # the anny backend with its joint / landmark tables
-    "cari4d/human/alignment.py": 625,  # depth offset, scale and the refit in one file
-    "cari4d/human/fit.py": 529,  # the fit, its initialisation and its priors
-    "cari4d/io/behave.py": 519,  # BEHAVE video and frame converters
-    "cari4d/joint/losses.py": 676,  # every loss kernel and the penetration proxy
-    "cari4d/synth/motion.py": 617,  # the interaction scripts and the animation
-}
+ALLOWED_LONG_FILES: dict[str, int] = {}
 ALLOWED_LONG_FUNCTIONS: dict[str, int] = {
-    "cari4d/human/alignment.py:align_to_depth": 94,
-    "cari4d/human/alignment.py:refit_to_depth": 87,
-    "cari4d/human/fit.py:fit_body_to_observations": 102,
-    "cari4d/io/behave.py:convert_behave_video": 91,
-    "cari4d/perception/object_shape.py:mesh_from_rgbd": 88,
-    "cari4d/synth/generate.py:generate_sequence": 103,
-    "cari4d/synth/motion.py:_script": 151,  # one table-like script per interaction
-    "cari4d/synth/motion.py:animate": 93,
+    # One timeline per interaction, each phase reading the ones before it and drawing from one
+    # random stream: a split must keep every draw in its place (the synthetic data, the demo's
+    # sequence included, must stay the same file by file), so it is left for its own change.
+    "cari4d/synth/script.py:script": 151,
 }
 
 
@@ -191,3 +180,44 @@ def test_sizes(found, allowed, limit):
     # an allow-list entry that no longer offends must go, so that the list only shrinks
     stale = sorted(set(allowed) - set(offenders))
     assert not stale, f"no longer over {limit} lines, remove from the allow-list: {stale}"
+
+
+# ---------------------------------------------------------------------------------------- docs
+DOCS = sorted((SRC.parent / "docs").glob("*.md")) + [SRC.parent / "README.md"]
+_DOTTED = re.compile(r"(?<![\w./])cari4d(?:\.[A-Za-z_]\w*)+")
+_PATH = re.compile(r"(?<![\w/.])(?:src/)?(cari4d/[\w/]+\.py)\b")
+_SHORT_PATH = re.compile(r"(?<![\w/.])((?:" + "|".join(
+    ("apps", "run", "human", "object", "joint", "coconet", "eval", "viz", "synth", "perception", "body", "io",
+     "geometry", "core")) + r")/\w+\.py)\b")
+
+
+def _top_level_names(path: Path) -> set[str]:
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                names |= {n.id for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names |= {(a.asname or a.name).split(".")[0] for a in node.names}
+    return names
+
+
+def _missing_reference(ref: str, modules: dict[str, Path]) -> bool:
+    """Whether dotted ``ref`` names no module and no top-level name of the longest module it starts with."""
+    parts = ref.split(".")
+    k = max(i for i in range(1, len(parts) + 1) if ".".join(parts[:i]) in modules)
+    return k < len(parts) and parts[k] not in _top_level_names(modules[".".join(parts[:k])])
+
+
+def test_docs_name_modules_that_exist():
+    modules = module_files()
+    bad = []
+    for doc in DOCS:
+        for lineno, line in enumerate(doc.read_text().splitlines(), 1):
+            refs = [r for r in _DOTTED.findall(line) if _missing_reference(r, modules)]
+            paths = [p for p in _PATH.findall(line) if not (SRC / p).is_file()]
+            paths += [p for p in _SHORT_PATH.findall(line) if not (PACKAGE / p).is_file()]
+            bad += [f"{doc.name}:{lineno}: {r}" for r in refs + paths]
+    assert not bad, "docs name code that is not there:\n" + "\n".join(bad)

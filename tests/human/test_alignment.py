@@ -156,16 +156,15 @@ def test_depth_refit_fixes_orientation_in_depth(body, scene):
 def test_projective_depth_term_measures_the_depth_error(body, scene):
     """On its own rendered depth the body's visible vertices have ~0 residual; pushed 10 cm
     back, each residual is 10 cm: GM = 0.1^2 / (0.1^2 + sigma^2)."""
-    from cari4d.human.alignment import (
-        _projective_loss, _projective_maps, _visible, surface_vertex_subset,
-    )
+    from cari4d.human.depth_points import visible
+    from cari4d.human.refit import _projective_loss, projective_maps, surface_vertex_subset
 
     p, track, frames = scene
     cfg = HumanAlignmentConfig(refit_map_downscale=1)
     vidx = surface_vertex_subset(body, 500)
-    vis = np.stack([_visible(track.vertices[t][vidx].astype(np.float64), track.vertices[t], track.faces, CAM, 0.02)
+    vis = np.stack([visible(track.vertices[t][vidx].astype(np.float64), track.vertices[t], track.faces, CAM, 0.02)
                     for t in range(2)])
-    maps = {k: torch.as_tensor(v) for k, v in _projective_maps(frames, CAM, cfg, 2).items() if k != "camera"}
+    maps = {k: torch.as_tensor(v) for k, v in projective_maps(frames, CAM, cfg, 2).items() if k != "camera"}
     maps["camera"] = CAM
     V = torch.as_tensor(track.vertices[:, vidx], dtype=torch.float64)
     maps["depth"] = maps["depth"].double()
@@ -179,7 +178,7 @@ def test_projective_depth_term_measures_the_depth_error(body, scene):
 
 def test_pelvis_turn_keeps_the_chest(body):
     """The pelvis-only turn moves the hips and legs and leaves the shoulders and head in place."""
-    from cari4d.human.alignment import _PelvisTurn
+    from cari4d.human.refit import _PelvisTurn
 
     p = body.zero_params(1)
     p.transl[:] = torch.tensor([0.0, 0.0, 3.0])
@@ -196,11 +195,11 @@ def test_pelvis_turn_keeps_the_chest(body):
 
 
 def test_voxel_down_is_the_centroid_per_voxel():
-    from cari4d.human.alignment import _voxel_down
+    from cari4d.human.depth_points import voxel_down
 
     pts = np.array([[0.001, 0.002, 3.001], [0.009, 0.008, 3.009],  # one voxel
                     [-0.005, 0.0, 3.0], [0.5, -0.2, 2.0]])
-    out = _voxel_down(pts, 0.01)
+    out = voxel_down(pts, 0.01)
     # Lexicographic voxel order: x = -0.005 first, then the two-point voxel, then x = 0.5.
     np.testing.assert_allclose(out, [[-0.005, 0.0, 3.0], [0.005, 0.005, 3.005], [0.5, -0.2, 2.0]], atol=1e-12)
 
@@ -208,24 +207,24 @@ def test_voxel_down_is_the_centroid_per_voxel():
 def test_points_and_normals_of_a_tilted_plane():
     """A plane z = 3 + 0.5 x seen by the camera: normals from the crop's finite differences
     equal the plane's normal, (0.5, 0, -1) / |.| towards the camera, on every pixel kept."""
-    from cari4d.human.alignment import _depth_points, _points_and_normals
+    from cari4d.human.depth_points import depth_points, points_and_normals
 
     rays = CAM.pixel_rays()
     z = 3.0 / (1.0 - 0.5 * rays[..., 0])  # ray r * z hits z = 3 + 0.5 x
     mask = np.zeros((120, 160), bool)
     mask[30:90, 50:120] = True
     frame = Frame(0, np.zeros((120, 160, 3), np.uint8), depth=np.where(mask, z, 0.0), human_mask=mask)
-    p, n = _points_and_normals(frame, CAM, 1, 2)
+    p, n = points_and_normals(frame, CAM, 1, 2)
     assert len(p) == (60 - 4) * (70 - 4)  # eroded by the 2 px step
     np.testing.assert_allclose(p[:, 2], 3.0 + 0.5 * p[:, 0], atol=1e-9)
     np.testing.assert_allclose(n, np.tile(np.array([0.5, 0.0, -1.0]) / np.sqrt(1.25), (len(n), 1)), atol=1e-6)
-    q = _depth_points(frame, CAM, 1)
+    q = depth_points(frame, CAM, 1)
     assert len(q) == 58 * 68
     np.testing.assert_allclose(q[:, 2], 3.0 + 0.5 * q[:, 0], atol=1e-9)
 
 
 def test_nearest_vertices_match_brute_force():
-    from cari4d.human.alignment import _nearest_vertices
+    from cari4d.human.refit import _nearest_vertices
 
     rng = np.random.default_rng(0)
     V = rng.normal(size=(3, 50, 3))

@@ -7,9 +7,9 @@ torch = pytest.importorskip("torch")
 
 from cari4d.core.errors import InputError  # noqa: E402
 from cari4d.perception.human_pose import fill_gaps, observations_from_joints  # noqa: E402
-from cari4d.human.fit import (  # noqa: E402
-    HumanFitConfig, fit_body_to_observations, hinge_axes, hinge_limit_loss, translation_init,
-)
+from cari4d.human.fit import HumanFitConfig, fit_body_to_observations  # noqa: E402
+from cari4d.human.fit_init import translation_init  # noqa: E402
+from cari4d.human.priors import hinge_axes, hinge_limit_loss  # noqa: E402
 from cari4d.core.types import Camera  # noqa: E402
 
 
@@ -123,7 +123,7 @@ def test_flip_to_2d_order_turns_a_back_facing_start():
     """A start facing away while the 2D left shoulder/hip lie on the image's right (a body facing
     the camera) is turned by 180 deg about the vertical; a consistent start is kept."""
     from cari4d.perception.human_pose import HumanObservations
-    from cari4d.human.fit import flip_to_2d_order
+    from cari4d.human.fit_init import flip_to_2d_order
 
     obs = HumanObservations.empty(2)
     hip = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
@@ -145,7 +145,7 @@ def test_flip_to_2d_order_turns_a_back_facing_start():
 
 
 def test_shape_prior_starts_adult_within_bounds(body):
-    from cari4d.human.fit import shape_prior
+    from cari4d.human.priors import shape_prior
 
     init, bounds = shape_prior(body, HumanFitConfig())
     age = body.shape_names.index("age")

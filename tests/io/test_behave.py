@@ -10,12 +10,13 @@ from scipy.spatial.transform import Rotation
 
 from cari4d.core.errors import InputError
 from cari4d.io import behave as B
+from cari4d.io.conversion import FINGERTIP_VERTICES, smplh_meshes
 from cari4d.io.results import load_result
 from cari4d.io.sequence import open_sequence
 
 W, H = 64, 48
 SEQ = "Date03_Sub03_boxsmall_hand"
-LEFT_TIPS, RIGHT_TIPS = B.FINGERTIP_VERTICES[6890]
+LEFT_TIPS, RIGHT_TIPS = FINGERTIP_VERTICES[6890]
 # Camera 0: local-to-world rotation Rz(90 deg) and translation (1, 0, 0) (camera 1 is the world).
 R0 = Rotation.from_euler("z", 90, degrees=True).as_matrix()
 T0 = np.array([1.0, 0.0, 0.0])
@@ -232,7 +233,7 @@ def test_smplh_meshes_follow_the_smpl_parameter_convention(tmp_path):
     poses = np.zeros((2, 156))
     poses[1, :3] = [0.3, -0.5, 0.2]
     trans = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, 2.0]])
-    verts, faces, J = B.smplh_meshes(tmp_path / "SMPLH_MALE.npz", poses, betas, trans)
+    verts, faces, J = smplh_meshes(tmp_path / "SMPLH_MALE.npz", poses, betas, trans)
     rest = v[None] + np.einsum("vdk,tk->tvd", shapedirs, betas)
     assert verts[0] == pytest.approx(rest[0], abs=1e-9)  # zero pose, zero trans: the shaped template
     J0 = reg[0] @ rest[1]

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from cari4d.core.errors import InputError
 from cari4d.io import intercap as I
-from cari4d.io.behave import FINGERTIP_VERTICES
+from cari4d.io.conversion import FINGERTIP_VERTICES
 from cari4d.io.results import load_result
 from cari4d.io.sequence import open_sequence
 

@@ -12,6 +12,7 @@ import torch
 import trimesh
 
 from cari4d.joint import losses as L
+from cari4d.joint import penetration as PN
 from cari4d.joint.body_proxy import hand_skin_depth, make_joint_function
 from cari4d.joint.optimization import JointOptConfig, Keypoints2D, keypoints_from_observations, optimize_joint
 from cari4d.joint.problem import is_closed
@@ -145,9 +146,9 @@ def test_mask_chamfer_zero_on_exact_cover_and_gradient_pulls_back():
 def test_segment_sdf_exact_for_cylinder_and_sphere_caps():
     a, b = torch.tensor([0.0, 0, 0]), torch.tensor([0.0, 0, 1.0])
     p = torch.tensor([[0.3, 0, 0.5], [0.0, 0, 1.5], [0.05, 0, 0.2]])
-    sdf = L.segment_sdf(p, a, b, torch.tensor(0.1), torch.tensor(0.1))
+    sdf = PN.segment_sdf(p, a, b, torch.tensor(0.1), torch.tensor(0.1))
     assert torch.allclose(sdf, torch.tensor([0.2, 0.4, -0.05]), atol=1e-6)
-    tap = L.segment_sdf(torch.tensor([0.3, 0, 0.5]), a, b, torch.tensor(0.1), torch.tensor(0.2))
+    tap = PN.segment_sdf(torch.tensor([0.3, 0, 0.5]), a, b, torch.tensor(0.1), torch.tensor(0.2))
     assert tap.item() == pytest.approx(0.15, abs=1e-6)
 
 
@@ -158,7 +159,7 @@ def test_fit_capsules_recovers_tapered_radii():
     r = 0.05 + 0.05 * s  # radius 5 cm -> 10 cm along a 1 m segment
     v = np.stack([r * np.cos(th), r * np.sin(th), s], -1)
     j = np.array([[0.0, 0, 0], [0.0, 0, 1.0]])
-    proxy = L.fit_capsules(v, j, np.array([0]), np.array([1]))
+    proxy = PN.fit_capsules(v, j, np.array([0]), np.array([1]))
     assert proxy.r0[0] == pytest.approx(0.05, abs=2e-3) and proxy.r1[0] == pytest.approx(0.10, abs=2e-3)
     assert proxy.fit_rmse < 3e-3
 
@@ -170,43 +171,43 @@ def test_penetration_pairs_match_dense_sdf():
     joints = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5], [0.1, 0.1, 0.1]]]).repeat(3, 1, 1)
     joints[2] += 0.05  # the body moves in the last frame
     # Two capsules and a sphere (start = end) of radius 0.12 m at joint 3.
-    proxy = L.CapsuleProxy(np.array([0, 1, 3]), np.array([1, 2, 3]), np.array([0.1, 0.08, 0.12]),
+    proxy = PN.CapsuleProxy(np.array([0, 1, 3]), np.array([1, 2, 3]), np.array([0.1, 0.08, 0.12]),
                            np.array([0.1, 0.06, 0.12]))
     local = (torch.rand(2000, 3, generator=g) - 0.5) * torch.tensor([0.5, 1.2, 1.4])
     R = roma.rotvec_to_rotmat(0.3 * torch.randn(3, 3, generator=g))
     tr = torch.tensor([[0.0, 0.2, 0.3], [0.02, 0.2, 0.3], [0.0, 0.15, 0.35]])
     pts = torch.einsum("tij,nj->tni", R, local) + tr[:, None]
-    dense = torch.relu(-L.capsule_sdf(pts, joints, proxy)).pow(2).sum(-1).mean()
-    dense2 = torch.relu(-L.capsule_sdf(pts[1:], joints[1:], proxy)).pow(2).sum(-1).mean()
+    dense = torch.relu(-PN.capsule_sdf(pts, joints, proxy)).pow(2).sum(-1).mean()
+    dense2 = torch.relu(-PN.capsule_sdf(pts[1:], joints[1:], proxy)).pow(2).sum(-1).mean()
     for slack in (None, 0.02):
-        pairs = L.PenetrationPairs(proxy, margin=0.05, slack=slack)
+        pairs = PN.PenetrationPairs(proxy, margin=0.05, slack=slack)
         assert pairs.refresh(local, R, tr, joints) > 0
         assert pairs.loss(pts, joints, 0).item() == pytest.approx(dense.item(), rel=1e-5)
         # A window of the last two frames sees only those frames' pairs; points posed on demand.
         fn = lambda t, n: pts[1:][t, n]  # noqa: E731
         assert pairs.loss(fn, joints[1:], 1).item() == pytest.approx(dense2.item(), rel=1e-5)
     # The sphere as an attached point (index 3 >= n_joints = 3) supplied by a function.
-    pairs = L.PenetrationPairs(proxy, margin=0.05, n_joints=3)
+    pairs = PN.PenetrationPairs(proxy, margin=0.05, n_joints=3)
     pairs.refresh(local, R, tr, joints)
     att = lambda t, a: joints[t, 3 + a]  # noqa: E731
     assert pairs.loss(pts, joints[:, :3], 0, att).item() == pytest.approx(dense.item(), rel=1e-5)
     # Dropping far candidates: fewer pairs with a slack, the same loss (checked above).
-    assert L.PenetrationPairs(proxy, 0.05, slack=0.0).refresh(local, R, tr, joints) < pairs.num_pairs
+    assert PN.PenetrationPairs(proxy, 0.05, slack=0.0).refresh(local, R, tr, joints) < pairs.num_pairs
 
 
 def test_penetration_pairs_gradient_equals_the_dense_one():
     """The loss differentiates only each penetrating point's nearest primitive: the gradient with
     respect to points and joints must still be the dense min's."""
     g = torch.Generator().manual_seed(1)
-    proxy = L.CapsuleProxy(np.array([0, 1]), np.array([1, 2]), np.array([0.1, 0.08]), np.array([0.1, 0.06]))
+    proxy = PN.CapsuleProxy(np.array([0, 1]), np.array([1, 2]), np.array([0.1, 0.08]), np.array([0.1, 0.06]))
     j0 = torch.tensor([[[0.0, 0, 0], [0.0, 0, 0.5], [0.0, 0.4, 0.5]]]).repeat(2, 1, 1)
     p0 = (torch.rand(2, 3000, 3, generator=g) - 0.5) * torch.tensor([0.4, 1.0, 1.2]) + torch.tensor([0, 0.1, 0.3])
-    pairs = L.PenetrationPairs(proxy, margin=0.05, slack=0.01)
+    pairs = PN.PenetrationPairs(proxy, margin=0.05, slack=0.01)
     pairs.refresh(p0[0], torch.eye(3).repeat(2, 1, 1), torch.zeros(2, 3), j0)  # both frames: same points
     grads = []
     for sparse in (True, False):
         j, p = j0.clone().requires_grad_(True), p0[:1].expand(2, -1, -1).clone().requires_grad_(True)
-        loss = pairs.loss(p, j, 0) if sparse else torch.relu(-L.capsule_sdf(p, j, proxy)).pow(2).sum(-1).mean()
+        loss = pairs.loss(p, j, 0) if sparse else torch.relu(-PN.capsule_sdf(p, j, proxy)).pow(2).sum(-1).mean()
         loss.backward()
         grads.append((loss.item(), j.grad, p.grad))
     (ls, gj, gp), (ld, gj_d, gp_d) = grads

@@ -18,7 +18,7 @@ from cari4d.run import cache as cache_mod
 from cari4d.run.cache import CACHE_FORMAT, StageCache
 from cari4d.run.cache_codec import CACHEABLE_DATACLASSES, UncacheableType, type_name
 from cari4d.object.selection import SelectionResult
-from cari4d.run.stages import HumanOutput, JointOutput, RefineOutput, ScaleOutput
+from cari4d.run.stages import DepthOutput, HumanOutput, JointOutput, RefineOutput, ScaleOutput
 
 
 def _same(a, b) -> bool:
@@ -61,6 +61,7 @@ def stage_outputs(T=7, H=12, W=16):
                           rng.integers(-1, 5, T), [{"gap_start": 2, "target": None, "chain": 0}], rng.random(T),
                           source)
     return {
+        "depth": DepthOutput(rng.random((T, H, W)).astype(np.float32), "unidepth"),
         "human_observe": obs,
         "object_shape": _mesh(rng),
         "scale": ScaleOutput(_mesh(rng), 0.43, [(np.float64(0.4), 0.81), (0.5, float("nan"))], True),

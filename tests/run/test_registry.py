@@ -23,7 +23,11 @@ def test_settings_hold_the_device_the_body_model_and_the_named_sections():
     cfg = RunConfig(device="cpu", body_model="smplh")
     s = registry.settings(cfg, "object_track")
     assert s == {"device": "cpu", "body_model": "smplh", "pose_backend": "builtin", "pose": cfg.pose,
-                 "selection": cfg.selection, "depth": cfg.depth}
+                 "selection": cfg.selection}
+    # the depth settings reach the stages that read depth through the depth stage's key
+    assert registry.settings(cfg, "depth")["depth"] == cfg.depth
+    assert all("depth" in registry.stage(n).inputs for n in ("object_shape", "scale", "object_track",
+                                                             "human_align", "refine"))
     # the scale search runs the pose generator too: changing its backend recomputes it
     assert "pose_backend" in registry.settings(cfg, "scale")
 
@@ -61,3 +65,18 @@ def test_coconet_training_defaults_are_the_shipped_recipe():
     cfg = TrainConfig()
     assert (cfg.steps, cfg.normalise_targets) == (1200, True)
     assert (cfg.data.window, cfg.data.stride, cfg.data.draws) == (16, 8, 3)
+
+
+def test_the_architecture_page_lists_the_registry():
+    """docs/architecture.md's stage table: the registry's stages, in order, with their inputs and sections."""
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[2] / "docs" / "architecture.md").read_text()
+    rows = []
+    for line in page.split("## Stages and data flow")[1].split("\n## ")[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and re.fullmatch(r"`\w+`", cells[0]):
+            rows.append((cells[0].strip("`"), tuple(re.findall(r"`(\w+)`", cells[1])),
+                         tuple(re.findall(r"`(\w+)`", cells[2]))))
+    assert rows == [(s.name, s.inputs, s.sections) for s in registry.STAGES]

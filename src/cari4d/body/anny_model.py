@@ -30,39 +30,19 @@ from cari4d.body.base import (
     side_suffix,
 )
 from cari4d.body.landmarks import MEDIAPIPE_HAND_NAMES, MEDIAPIPE_POSE_NAMES
+from cari4d.body.anny_names import (
+    BODY_POSE_BONES,
+    HAND_POSE_BONES,
+    KEYPOINT_NAMES,
+    MP_HAND_TO_ANNY,
+    MP_POSE_TO_ANNY,
+    PART_PREFIXES,
+    SHAPE_NAMES,
+)
 
 # Anny frame -> camera frame at zero global_orient: (x, y, z) -> (x, -z, y) = Rot_x(+90 deg).
 R_CANON = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
-# The bones of ``body_pose``, in order (21, as many as SMPL's body joints).
-BODY_POSE_BONES: tuple[str, ...] = (
-    "spine05", "spine03", "spine01", "neck01", "head",
-    "clavicle.L", "shoulder01.L", "upperarm01.L", "lowerarm01.L", "wrist.L",
-    "clavicle.R", "shoulder01.R", "upperarm01.R", "lowerarm01.R", "wrist.R",
-    "upperleg01.L", "lowerleg01.L", "foot.L",
-    "upperleg01.R", "lowerleg01.R", "foot.R",
-)
-
-# The bones of ``hand_pose`` per hand (suffix .L / .R added): 5 fingers x 3 phalanges, thumb first.
-HAND_POSE_BONES: tuple[str, ...] = tuple(f"finger{f}-{k}" for f in range(1, 6) for k in range(1, 4))
-
-# Shape = anny phenotype parameters, each in [0, 1] (clamped outside), 0.5 = anny's default body.
-SHAPE_NAMES: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
-
-# Surface keypoints appended after the bone heads in ``joint_names`` (".L"/".R" = the body's left/right).
-_SIDED_KEYPOINTS = ("eye_inner", "eye", "eye_outer", "ear", "mouth", "heel", "foot_index",
-                    "fingertip1", "fingertip2", "fingertip3", "fingertip4", "fingertip5", "palm")
-KEYPOINT_NAMES: tuple[str, ...] = ("kp_nose",) + tuple(
-    f"kp_{n}.{s}" for s in ("L", "R") for n in _SIDED_KEYPOINTS)
-
-# Bone-name prefixes of each part; a bone belongs to the first matching prefix.
-_PART_PREFIXES = (
-    ("head", ("neck", "head", "eye")),
-    ("torso", ("root", "pelvis", "spine", "clavicle", "shoulder")),
-    ("upperarm", ("upperarm",)), ("forearm", ("lowerarm",)),
-    ("hand", ("wrist", "metacarpal", "finger")),
-    ("thigh", ("upperleg",)), ("shin", ("lowerleg",)), ("foot", ("foot", "toe")),
-)
 # Below this many vertices the dense blend beats the warp kernel's per-call overhead.
 _WARP_MIN_VERTICES = 512
 
@@ -443,11 +423,11 @@ class AnnyBody:
         return self.joint_names.index(f"kp_palm.{side_suffix(side)}")
 
     def mediapipe_pose_indices(self) -> np.ndarray:
-        return np.array([self.joint_names.index(_MP_POSE_TO_ANNY[n]) for n in MEDIAPIPE_POSE_NAMES])
+        return np.array([self.joint_names.index(MP_POSE_TO_ANNY[n]) for n in MEDIAPIPE_POSE_NAMES])
 
     def mediapipe_hand_indices(self, side: Side) -> np.ndarray:
         s = side_suffix(side)
-        return np.array([self.joint_names.index(_MP_HAND_TO_ANNY[n].format(s=s)) for n in MEDIAPIPE_HAND_NAMES])
+        return np.array([self.joint_names.index(MP_HAND_TO_ANNY[n].format(s=s)) for n in MEDIAPIPE_HAND_NAMES])
 
     def mediapipe_landmarks(self, output: BodyOutput) -> torch.Tensor:
         """(T, 33, 3) mediapipe pose landmarks of a posed body (every path returns them)."""
@@ -467,7 +447,7 @@ class AnnyBody:
         labels = np.full(self.num_bones, -1)
         for i, n in enumerate(self.bone_names):
             base, _, s = n.partition(".")
-            for part, prefixes in _PART_PREFIXES:
+            for part, prefixes in PART_PREFIXES:
                 if base.startswith(prefixes):
                     labels[i] = PART_NAMES.index(part if part in ("head", "torso") else f"{part}.{s}")
                     break
@@ -514,28 +494,3 @@ class _RestData:
                 self._verts.pop(next(iter(self._verts)))
             self._verts[key] = v
         return v
-
-
-_MP_POSE_TO_ANNY = {
-    "nose": "kp_nose",
-    **{f"{side}_{n}": f"kp_{k}.{s}" for side, s in (("left", "L"), ("right", "R")) for n, k in (
-        ("eye_inner", "eye_inner"), ("eye", "eye"), ("eye_outer", "eye_outer"), ("ear", "ear"),
-        ("heel", "heel"), ("foot_index", "foot_index"))},
-    "mouth_left": "kp_mouth.L", "mouth_right": "kp_mouth.R",
-    # BlazePose: pinky and index = first knuckle (MCP), thumb = second knuckle (IP).
-    **{f"{side}_{n}": f"{b}.{s}" for side, s in (("left", "L"), ("right", "R")) for n, b in (
-        ("shoulder", "upperarm01"), ("elbow", "lowerarm01"), ("wrist", "wrist"), ("pinky", "finger5-1"),
-        ("index", "finger2-1"), ("thumb", "finger1-3"), ("hip", "upperleg01"), ("knee", "lowerleg01"),
-        ("ankle", "foot"))},
-}
-
-_MP_HAND_TO_ANNY = {
-    "wrist": "wrist.{s}",
-    "thumb_cmc": "finger1-1.{s}", "thumb_mcp": "finger1-2.{s}", "thumb_ip": "finger1-3.{s}",
-    "thumb_tip": "kp_fingertip1.{s}",
-    **{f"{name}_{j}": f"finger{f}-{k}.{{s}}" for f, name in ((2, "index"), (3, "middle"), (4, "ring"),
-                                                            (5, "pinky"))
-       for k, j in ((1, "mcp"), (2, "pip"), (3, "dip"))},
-    **{f"{name}_tip": f"kp_fingertip{f}.{{s}}" for f, name in ((2, "index"), (3, "middle"), (4, "ring"),
-                                                             (5, "pinky"))},
-}

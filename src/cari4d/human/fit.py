@@ -19,15 +19,8 @@ refinement.
 Shape: starts at an average adult (``shape_init``) inside ``shape_bounds``; stage 1 holds it (the
 body model then caches its rest data), stage 2 and the depth alignment adjust it.
 
-Initialisation: per-frame root orientation from a rigid registration of the model's torso
-landmarks to the 3D world landmarks, turned 180 deg where it contradicts the 2D left/right order; depth of the hip centre from the 2D size of the torso
-(z = f * torso_3d / torso_px), then refined by the linear least-squares translation that
-best reprojects all confident root-relative landmarks.
-
-Joint limits: ``body_pose`` rotations are expressed in the canonical axes (x: body's left,
-y: down, z: backwards). Knees may only flex so that the shank moves backwards, elbows so that
-the forearm moves forwards; the hinge axis is computed from the zero-pose joints, so it holds
-for any backend that follows the BodyModel frame convention.
+The initialisation is in `cari4d.human.fit_init`, the joint limits and the shape prior in
+`cari4d.human.priors`.
 """
 
 from __future__ import annotations
@@ -40,23 +33,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cari4d.core.errors import InputError
-from cari4d.perception.human_pose import (
-    MP_LEFT_HIP, MP_LEFT_SHOULDER, MP_RIGHT_HIP, MP_RIGHT_SHOULDER, HumanObservations,
-)
 from cari4d.core.types import Camera, HumanTrack
+from cari4d.human.fit_init import initial_params
+from cari4d.human.priors import hinge_axes, hinge_limit_loss, landmark_joints, mp_joint_index
+from cari4d.perception.human_pose import MP_LEFT_HIP, MP_RIGHT_HIP, HumanObservations
 
 log = logging.getLogger(__name__)
-
-# mediapipe landmarks of the hinge joints: (name, parent, hinge, child, bend direction in the
-# canonical frame: +z backwards for knees, -z forwards for elbows).
-_HINGES = (
-    ("left_knee", 23, 25, 27, (0.0, 0.0, 1.0)),
-    ("right_knee", 24, 26, 28, (0.0, 0.0, 1.0)),
-    ("left_elbow", 11, 13, 15, (0.0, 0.0, -1.0)),
-    ("right_elbow", 12, 14, 16, (0.0, 0.0, -1.0)),
-)
-_TORSO = (MP_LEFT_SHOULDER, MP_RIGHT_SHOULDER, MP_LEFT_HIP, MP_RIGHT_HIP)
-
 
 @dataclass
 class HumanFitConfig:
@@ -115,144 +97,8 @@ class HumanFitConfig:
     timings: dict = field(default_factory=dict)  # filled with seconds per phase (output)
 
 
-# --------------------------------------------------------------------------------------------
-# helpers usable by other stages (alignment refit)
-
-
-def _mp_joint_index(body_model) -> np.ndarray:
-    return np.asarray(body_model.mediapipe_pose_indices(), int)
-
-
-def landmark_joints(joints, mp_idx: np.ndarray):
-    """(T, J, 3) torch joints -> (T, 33, 3) at the mediapipe landmarks (zeros where none)."""
-    import torch
-
-    safe = torch.as_tensor(np.where(mp_idx < 0, 0, mp_idx), device=joints.device)
-    return joints[:, safe] * torch.as_tensor(mp_idx >= 0, dtype=joints.dtype, device=joints.device)[None, :, None]
-
-
 def cosine_lr(step: int, total: int, lr: float) -> float:
     return 0.5 * lr * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
-
-
-def hinge_limit_loss(body_pose, hinge_info, margin: float, w_abd: float, w_twist: float):
-    """Penalty on knee/elbow rotations that bend the wrong way or sideways.
-
-    body_pose (T, P, 3); hinge_info = list of (bone index, flex axis (3,), bone axis (3,), min_flex)
-    with min_flex <= 0 the flexion (radians, relative to the rest pose) of a straight limb.
-    """
-    import torch
-
-    loss = body_pose.new_zeros(())
-    for bone, flex_axis, bone_axis, min_flex in hinge_info:
-        r = body_pose[:, bone]  # (T, 3)
-        flex = r @ flex_axis
-        twist = r @ bone_axis
-        abd = r @ torch.linalg.cross(flex_axis, bone_axis)
-        loss = loss + (torch.relu(min_flex - margin - flex) ** 2).mean() + w_abd * (abd**2).mean() \
-            + w_twist * (twist**2).mean()
-    return loss
-
-
-def hinge_axes(body_model, zero_joints: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
-    """(bone index in body_pose, flexion axis, bone axis, min_flex) of knees and elbows, from the
-    zero pose; min_flex = -(rest bend angle), the flexion at which the limb is straight.
-
-    zero_joints (J, 3) at zero orientation. A hinge whose bone is not a ``pose_joint_names``
-    entry is skipped (logged).
-    """
-    mp_idx = _mp_joint_index(body_model)
-    names = list(body_model.joint_names)
-    pose_names = list(body_model.pose_joint_names)
-    out = []
-    for label, parent, hinge, child, bend in _HINGES:
-        jh, jc = mp_idx[hinge], mp_idx[child]
-        if jh < 0 or jc < 0 or names[jh] not in pose_names:
-            log.info("no hinge limit for %s (bone not optimisable in %s)", label, body_model.name)
-            continue
-        d = zero_joints[jc] - zero_joints[jh]
-        d = d / np.linalg.norm(d)
-        b = np.asarray(bend) - np.dot(bend, d) * d  # bend direction perpendicular to the bone
-        b /= np.linalg.norm(b)
-        # Rotating d about a = d x b moves it towards b.
-        a = np.cross(d, b)
-        up = zero_joints[jh] - zero_joints[mp_idx[parent]]
-        rest_bend = math.acos(float(np.clip(np.dot(up / np.linalg.norm(up), d), -1.0, 1.0)))
-        out.append((pose_names.index(names[jh]), a, d, -rest_bend))
-    return out
-
-
-def _root_orient_init(canon: np.ndarray, obs3d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) rotations taking canonical hip-centred landmarks (33, 3) onto obs3d (T, 33, 3)."""
-    import roma
-    import torch
-
-    sel = list(_TORSO)  # limb landmarks depend on the unknown limb pose
-    x = torch.as_tensor(canon[sel], dtype=torch.float64)[None].expand(obs3d.shape[0], -1, -1)
-    y = torch.as_tensor(obs3d[:, sel], dtype=torch.float64)
-    ww = torch.as_tensor(w[:, sel], dtype=torch.float64) + 1e-6
-    R, _ = roma.rigid_points_registration(x, y, weights=ww)
-    return R.numpy()
-
-
-def flip_to_2d_order(R: np.ndarray, hip: np.ndarray, obs: HumanObservations, camera: Camera,
-                     min_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Turn frames whose orientation contradicts the 2D left/right order by 180 deg about the body's
-    vertical axis.
-
-    R (T, 3, 3) initial orientations (canonical x = the body's left), hip (T, 3) hip-centre
-    positions. A body facing the camera shows its left shoulder and hip on the image's right
-    (+u); the sign of the 2D left-minus-right width (shoulders + hips, confident landmarks) must
-    match the sign of the projected body-left axis. Frames with a 2D width below ``min_px`` (side
-    views) are left alone. Returns (R, flipped (T,) bool).
-    """
-    p2, conf = obs.pose2d.astype(np.float64), obs.pose_conf
-    pairs = ((MP_LEFT_SHOULDER, MP_RIGHT_SHOULDER), (MP_LEFT_HIP, MP_RIGHT_HIP))
-    width = sum(np.where(np.minimum(conf[:, a], conf[:, b]) > 0.3, p2[:, a, 0] - p2[:, b, 0], 0.0) for a, b in pairs)
-    left = R[:, :, 0]  # (T, 3) the body's left in camera axes
-    uv = camera.project(np.stack([hip + 0.15 * left, hip - 0.15 * left], 1))
-    model_width = uv[:, 0, 0] - uv[:, 1, 0]
-    flip = (np.abs(width) >= min_px) & (np.sign(width) != np.sign(model_width)) & (np.abs(model_width) > 0.5)
-    Ry = np.diag([-1.0, 1.0, -1.0])  # 180 deg about the canonical vertical (y)
-    return np.where(flip[:, None, None], R @ Ry, R), flip
-
-
-def translation_init(obs: HumanObservations, camera: Camera, rel3d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(T, 3) camera-frame position of the hip centre.
-
-    First z = f * |torso_3d| / |torso_px| (torso = mid-shoulder to mid-hip), then the linear
-    least-squares position H minimising the reprojection of ``rel3d + H`` (rel3d (T, 33, 3)
-    hip-centred landmarks, w (T, 33) weights); the least-squares result is kept where it is
-    well conditioned and in front of the camera.
-    """
-    p2 = obs.pose2d.astype(np.float64)
-    mid = lambda a, i, j: 0.5 * (a[:, i] + a[:, j])  # noqa: E731
-    t3 = np.linalg.norm(mid(rel3d, 11, 12) - mid(rel3d, 23, 24), axis=-1)
-    t2 = np.linalg.norm(mid(p2, 11, 12) - mid(p2, 23, 24), axis=-1)
-    f = 0.5 * (camera.fx + camera.fy)
-    z = np.where(t2 > 1.0, f * t3 / np.maximum(t2, 1.0), 3.0)
-    hip_px = mid(p2, 23, 24)
-    H = np.stack([(hip_px[:, 0] - camera.cx) * z / camera.fx, (hip_px[:, 1] - camera.cy) * z / camera.fy, z], -1)
-    # Linear LS: fx (X + Hx) = (u - cx)(Z + Hz) and the same for v.
-    du, dv = p2[..., 0] - camera.cx, p2[..., 1] - camera.cy
-    X, Y, Z = rel3d[..., 0], rel3d[..., 1], rel3d[..., 2]
-    T = p2.shape[0]
-    A = np.zeros((T, 33, 2, 3))
-    A[:, :, 0, 0], A[:, :, 0, 2] = camera.fx, -du
-    A[:, :, 1, 1], A[:, :, 1, 2] = camera.fy, -dv
-    b = np.stack([du * Z - camera.fx * X, dv * Z - camera.fy * Y], -1)
-    sw = np.sqrt(w)[..., None]
-    A = (A * sw[..., None]).reshape(T, 66, 3)
-    b = (b * sw).reshape(T, 66)
-    AtA = A.transpose(0, 2, 1) @ A
-    Atb = np.einsum("tki,tk->ti", A, b)
-    ok = (w > 0).sum(-1) >= 4
-    ok &= np.linalg.cond(AtA + 1e-12 * np.eye(3)) < 1e8
-    H_ls = np.zeros_like(H)
-    if ok.any():
-        H_ls[ok] = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
-    ok &= H_ls[:, 2] > 0.1
-    return np.where(ok[:, None], H_ls, H)
 
 
 # --------------------------------------------------------------------------------------------
@@ -305,35 +151,11 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     torch.manual_seed(cfg.seed)
     dev = torch.device(cfg.device)
     T = obs.num_frames
-    mp_idx = _mp_joint_index(body_model)
+    mp_idx = mp_joint_index(body_model)
     valid = (mp_idx >= 0).astype(np.float64)
     w2, w3 = _weights(obs, valid, cfg)
 
-    params = body_model.zero_params(T).to(device=dev, dtype=torch.float32)
-    with torch.no_grad():
-        zero = body_model.forward(body_model.zero_params(1).to(device=dev), vertices=False).joints[0]
-        zero_lm = landmark_joints(zero[None], mp_idx)[0].cpu().numpy().astype(np.float64)
-    hip0 = 0.5 * (zero_lm[MP_LEFT_HIP] + zero_lm[MP_RIGHT_HIP])
-    canon = zero_lm - hip0
-    rel3d = obs.pose3d.astype(np.float64)
-    R0 = _root_orient_init(canon, rel3d, np.maximum(w3, 1e-3 * valid[None]))
-    H = translation_init(obs, camera, rel3d, np.maximum(w2, 1e-3 * valid[None]) * valid[None])
-    if cfg.flip_from_2d:
-        R0, flipped = flip_to_2d_order(R0, H, obs, camera, cfg.flip_min_px)
-        if flipped.any():
-            log.info("initial orientation turned to the 2D left/right order in %d frames", int(flipped.sum()))
-    w3 = w3 * _limb_scale(cfg.w_3d_limb_scale)[None]
-    shape_init, bounds = shape_prior(body_model, cfg)
-    params.shape = torch.as_tensor(shape_init, dtype=params.shape.dtype, device=dev)[None].clone()
-    import roma
-
-    with torch.no_grad():
-        Rt = torch.as_tensor(R0, dtype=torch.float32, device=dev)
-        params.global_orient.copy_(roma.rotmat_to_rotvec(Rt))
-        # X = R X_canonical + transl (root at the canonical origin), so hip = R hip0 + transl.
-        transl = torch.as_tensor(H, dtype=torch.float32, device=dev) - torch.einsum(
-            "tij,j->ti", Rt, torch.as_tensor(hip0, dtype=torch.float32, device=dev))
-        params.transl.copy_(transl)
+    params, zero, w3, bounds = initial_params(obs, camera, body_model, cfg, mp_idx, valid, w2, w3, dev)
     cfg.timings["init"] = time.perf_counter() - t0
 
     tg = _Targets(
@@ -393,30 +215,6 @@ def fixed_shape_joints(body_model, params):
     from cari4d.body.anny_fast import checked_fast_joints
 
     return checked_fast_joints(body_model, params)[0]
-
-
-def _limb_scale(scale: float) -> np.ndarray:
-    """(33,) 3D-landmark weight factors: 1 on the torso (shoulders, hips), ``scale`` elsewhere."""
-    f = np.full(33, scale)
-    f[list(_TORSO)] = 1.0
-    return f
-
-
-def shape_prior(body_model, cfg: HumanFitConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(S,) initial shape and (S, 2) bounds from ``cfg.shape_init`` / ``cfg.shape_bounds`` by name,
-    within the model's ``shape_bounds`` (no bounds: +-inf)."""
-    names = list(getattr(body_model, "shape_names", []))
-    init = body_model.zero_params(1).shape[0].detach().cpu().numpy().astype(np.float64)
-    S = init.shape[0]
-    own = getattr(body_model, "shape_bounds", None)
-    bounds = np.array(own, float) if own is not None else np.tile([-np.inf, np.inf], (S, 1))
-    for i, n in enumerate(names[:S]):
-        if n in cfg.shape_init:
-            init[i] = cfg.shape_init[n]
-        if n in cfg.shape_bounds:
-            lo, hi = cfg.shape_bounds[n]
-            bounds[i] = max(bounds[i, 0], lo), min(bounds[i, 1], hi)
-    return np.clip(init, bounds[:, 0], bounds[:, 1]), bounds
 
 
 def _run_adam(groups, steps: int, closure, cfg, label: str, body_model, params, bounds=None) -> None:

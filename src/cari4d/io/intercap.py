@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cari4d.core.errors import InputError
-from cari4d.io.behave import (
+from cari4d.io.conversion import (
     first_existing, gt_track, load_joint_regressor, pose_from_vertices, read_json, read_mesh, render_masks,
     rigid, rotvec_to_matrix, to_camera, write_converted,
 )

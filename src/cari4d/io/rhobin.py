@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from cari4d.core.errors import InputError
-from cari4d.io.behave import gt_track, load_pickle, read_json, read_mesh, rigid, smplh_meshes, write_converted
+from cari4d.io.conversion import gt_track, load_pickle, read_json, read_mesh, rigid, smplh_meshes, write_converted
 from cari4d.core.types import Camera, Frame
 
 

@@ -124,7 +124,7 @@ def fit_body_proxy(body_model, shape, fast=None, exclude_hands: bool = True, rad
     import trimesh
 
     from cari4d.geometry.mesh_query import signed_distance
-    from cari4d.joint.losses import CapsuleProxy, capsule_sdf, fit_capsules, skeleton_segments
+    from cari4d.joint.penetration import CapsuleProxy, capsule_sdf, fit_capsules, skeleton_segments
 
     V, J = rest_mesh(body_model, shape)
     parents = joint_parents(body_model)

@@ -310,13 +310,13 @@ def _setup_penetration(pb: JointProblem, body_model) -> None:
     """The body proxy and its candidate pairs, then the hand skin points (attached in that order)."""
     import torch
 
-    from cari4d.joint import losses as L
+    from cari4d.joint.penetration import PenetrationPairs
 
     cfg = pb.cfg
     if cfg.w_pen > 0 and cfg.pen_last_fraction > 0:
         pb.proxy = fit_body_proxy(body_model, pb.bp.shape, pb.fast if cfg.pen_spheres else None,
                                   cfg.pen_exclude_hands, cfg.capsule_radius_scale)
-        pb.pairs = L.PenetrationPairs(pb.proxy, cfg.pen_margin, clearance=cfg.pen_clearance,
+        pb.pairs = PenetrationPairs(pb.proxy, cfg.pen_margin, clearance=cfg.pen_clearance,
                                       slack=cfg.pen_pair_slack, n_joints=pb.nJ if pb.fast is not None else None)
     if pb.sdf is not None:
         hs = attach_hand_skin(body_model, pb.bp.shape, pb.fast, cfg.hand_skin_points)

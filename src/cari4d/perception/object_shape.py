@@ -164,6 +164,25 @@ def _remove_pinches(cells: np.ndarray) -> np.ndarray:
     return cells
 
 
+def _closed_shell(cells: np.ndarray, vid: np.ndarray, front: np.ndarray, back: np.ndarray):
+    """(vertices, faces) of the front height field's kept ``cells`` (two triangles each, corners
+    ``vid``), its mirrored back and the side walls joining them along the boundary."""
+    nv = len(front)
+    ci, cj = np.nonzero(cells)
+    a, b = vid[ci, cj], vid[ci, cj + 1]
+    c, d = vid[ci + 1, cj], vid[ci + 1, cj + 1]
+    tri_front = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    tri_back = tri_front[:, ::-1] + nv
+    # Side walls along the boundary: directed edges of the front that no other front face uses.
+    e = np.concatenate([tri_front[:, [0, 1]], tri_front[:, [1, 2]], tri_front[:, [2, 0]]])
+    key = np.minimum(e[:, 0], e[:, 1]) * (2 * nv) + np.maximum(e[:, 0], e[:, 1])
+    uniq, counts = np.unique(key, return_counts=True)
+    boundary = e[np.isin(key, uniq[counts == 1])]
+    i0, i1 = boundary[:, 0], boundary[:, 1]
+    walls = np.concatenate([np.stack([i1, i0, i0 + nv], 1), np.stack([i1, i0 + nv, i1 + nv], 1)])
+    return np.concatenate([front, back]), np.concatenate([tri_front, tri_back, walls])
+
+
 def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None = None) -> ObjectMesh:
     """Watertight mesh from frame 0's masked depth: front height field + mirrored back + side walls."""
     import trimesh
@@ -225,22 +244,7 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     # and make the back larger than the silhouette).
     axis = front.mean(0) / front.mean(0)[2]
     back = front + (z_back - z_front)[:, None] * axis
-    nv = len(front)
-
-    ci, cj = np.nonzero(cells)
-    a, b = vid[ci, cj], vid[ci, cj + 1]
-    c, d = vid[ci + 1, cj], vid[ci + 1, cj + 1]
-    tri_front = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-    tri_back = tri_front[:, ::-1] + nv
-    # Side walls along the boundary: directed edges of the front that no other front face uses.
-    e = np.concatenate([tri_front[:, [0, 1]], tri_front[:, [1, 2]], tri_front[:, [2, 0]]])
-    key = np.minimum(e[:, 0], e[:, 1]) * (2 * nv) + np.maximum(e[:, 0], e[:, 1])
-    uniq, counts = np.unique(key, return_counts=True)
-    boundary = e[np.isin(key, uniq[counts == 1])]
-    i0, i1 = boundary[:, 0], boundary[:, 1]
-    walls = np.concatenate([np.stack([i1, i0, i0 + nv], 1), np.stack([i1, i0 + nv, i1 + nv], 1)])
-    faces = np.concatenate([tri_front, tri_back, walls])
-    vertices = np.concatenate([front, back])
+    vertices, faces = _closed_shell(cells, vid, front, back)
 
     rgb = np.asarray(frame0.rgb)
     col = rgb[vv[used], uu[used]][:, :3].astype(np.uint8)

@@ -33,6 +33,7 @@ CACHEABLE_DATACLASSES = (
     "cari4d.perception.human_pose:HumanObservations",
     "cari4d.perception.object_shape:ObjectMesh",
     "cari4d.object.selection:SelectionResult",
+    "cari4d.run.stages:DepthOutput",
     "cari4d.run.stages:ScaleOutput",
     "cari4d.run.stages:HumanOutput",
     "cari4d.run.stages:RefineOutput",

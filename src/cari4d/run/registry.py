@@ -2,8 +2,8 @@
 
 Each `Stage` says what the stage runs (a wrapper of `cari4d.run.stages`), which earlier stages it
 reads, which sections of `RunConfig` determine its output and what it returns. The runner's order,
-the inputs of each cache key (docs/pipeline.md), `cari4d run --from` and docs/architecture.md's
-stage table are all read from `STAGES`.
+the inputs of each cache key (docs/pipeline.md) and the stages of `cari4d run --from` are read from
+`STAGES`; a test holds docs/architecture.md's stage table to it.
 """
 
 from __future__ import annotations
@@ -26,20 +26,22 @@ class Stage:
 
 
 STAGES: tuple[Stage, ...] = (
+    Stage("depth", stages.depth, (), ("depth",),
+          "DepthOutput", "metric depth per frame: the sequence's own, or a monocular estimate"),
     Stage("human_observe", stages.human_observe, (), ("human_backend", "human"),
           "HumanObservations", "2D/3D body and hand landmarks and a person mask per frame"),
-    Stage("object_shape", stages.object_shape, (), ("object_template", "object_shape"),
+    Stage("object_shape", stages.object_shape, ("depth",), ("object_template", "object_shape"),
           "ObjectMesh", "the object template, or a mesh from frame 0's RGB-D"),
-    Stage("scale", stages.scale, ("object_shape",), ("pose_backend", "scale", "pose", "depth"),
+    Stage("scale", stages.scale, ("object_shape", "depth"), ("pose_backend", "scale", "pose"),
           "ScaleOutput", "metric scale of a normalised template"),
-    Stage("object_track", stages.object_track, ("scale", "human_observe"),
-          ("pose_backend", "pose", "selection", "depth"),
+    Stage("object_track", stages.object_track, ("scale", "human_observe", "depth"),
+          ("pose_backend", "pose", "selection"),
           "SelectionResult", "object pose per frame, chosen among hypotheses through occlusions"),
     Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit",),
           "HumanOutput", "whole-sequence body fit to the landmarks"),
-    Stage("human_align", stages.human_align, ("human_fit",), ("alignment", "depth"),
+    Stage("human_align", stages.human_align, ("human_fit", "depth"), ("alignment",),
           "HumanOutput", "body aligned to the metric depth (offset and scale)"),
-    Stage("refine", stages.refine, ("object_track", "human_align", "human_observe"), ("refine",),
+    Stage("refine", stages.refine, ("object_track", "human_align", "human_observe", "depth"), ("refine",),
           "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
     Stage("contacts", stages.contacts, ("refine",), ("contacts",),
           "ndarray (T, 2)", "hand contacts: CoCoNet's, else the geometric estimator's"),
@@ -58,6 +60,8 @@ def settings(cfg, name: str) -> dict:
     out = {"device": cfg.device, "body_model": cfg.body_model}
     out.update({section: getattr(cfg, section) for section in stage(name).sections})
     if name == "refine":  # the weights' hash only where it matters (it stats the checkpoint)
+        # imported here: run.config imports every stage's config, torch among them, and the CLI
+        # reads this module for `cari4d run --help`
         from cari4d.run.config import checkpoint_digest
 
         out["weights"] = checkpoint_digest(cfg.refine)

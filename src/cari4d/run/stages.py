@@ -15,26 +15,27 @@ MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
 
 
 class DepthFrames:
-    """The sequence with each frame's depth taken from the configured depth backend."""
+    """The sequence with each frame's depth taken from the depth stage (its estimate when it made
+    one; the sequence's own depth/ otherwise)."""
 
-    def __init__(self, reader, backend):
-        self.reader, self.backend = reader, backend
+    def __init__(self, reader, maps):
+        self.reader, self.maps = reader, maps
 
     def __len__(self):
         return len(self.reader)
 
     def __getitem__(self, t: int) -> Frame:
         f = self.reader[t]
-        if self.backend.name != "sensor":
-            f.depth = self.backend.depth(f, self.reader.camera)
+        if self.maps is not None:
+            f.depth = self.maps[t]
         return f
 
 
 class HumanMaskedFrames(DepthFrames):
     """Frames whose missing human masks are filled from the human estimator's person masks."""
 
-    def __init__(self, reader, backend, person_masks):
-        super().__init__(reader, backend)
+    def __init__(self, reader, maps, person_masks):
+        super().__init__(reader, maps)
         self.person_masks = person_masks
 
     def __getitem__(self, t: int) -> Frame:
@@ -45,12 +46,10 @@ class HumanMaskedFrames(DepthFrames):
 
 
 def _frames(ctx, with_person_masks: bool = True):
-    from cari4d.perception.depth import make_depth_backend
-
-    backend = make_depth_backend(ctx.cfg.depth)
+    maps = ctx.outputs["depth"].maps
     if not with_person_masks or "human_observe" not in ctx.outputs:
-        return DepthFrames(ctx.reader, backend)
-    return HumanMaskedFrames(ctx.reader, backend, ctx.outputs["human_observe"].person_mask)
+        return DepthFrames(ctx.reader, maps)
+    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask)
 
 
 def human_masks(ctx) -> list:
@@ -73,11 +72,35 @@ def check_inputs(reader, cfg) -> None:
 
 
 # --------------------------------------------------------------------------------------- stages
+@dataclass
+class DepthOutput:
+    maps: np.ndarray | None  # (T, H, W) float32 metres (0 = invalid), or None: the sequence's own depth/
+    backend: str
+
+
+def depth(ctx) -> DepthOutput:
+    """Each frame's metric depth from the configured backend, computed once. The sensor backend's
+    depth is the sequence's depth/, read with each frame: nothing to compute or to cache."""
+    from cari4d.perception.depth import make_depth_backend
+
+    backend = make_depth_backend(ctx.cfg.depth)
+    if backend.name == "sensor":
+        return DepthOutput(None, backend.name)
+    T = len(ctx.reader)
+    maps = np.zeros((T, ctx.camera.height, ctx.camera.width), np.float32)
+    for t in range(T):
+        ctx.progress(t, T)
+        maps[t] = backend.depth(ctx.reader[t], ctx.camera)
+    ctx.progress(T, T)
+    return DepthOutput(maps, backend.name)
+
+
 def human_observe(ctx):
     from cari4d.perception.factory import make_human_estimator
 
     est = make_human_estimator(ctx.cfg.human_backend, ctx.cfg.human if ctx.cfg.human_backend == "mediapipe" else None)
-    obs = est.estimate(_frames(ctx, with_person_masks=False), ctx.camera, progress=ctx.progress)
+    # the human estimators read colour only: the frames as the sequence has them
+    obs = est.estimate(DepthFrames(ctx.reader, None), ctx.camera, progress=ctx.progress)
     if not obs.detected.any():
         raise InputError(f"No person was found in any frame of {ctx.reader.path}; the method needs a visible "
                          "person interacting with the object (check the video, or add masks/human/).")

@@ -107,15 +107,12 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     ``"metric"`` (the true mesh) or ``"none"`` (no template: the object is built from frame 0).
     ``progress(done, total)`` is called after every frame.
     """
-    import torch
-    import trimesh
-
     from cari4d.geometry.render import MeshInstance, render, render_object_poses
     from cari4d.io.images import write_depth
     from cari4d.io.results import save_result
     from cari4d.io.sequence import write_sequence
     from cari4d.synth.render import DepthNoise, estimate_depth, perturb_mask
-    from cari4d.core.types import Frame, HOITrack, HumanTrack, ObjectTrack
+    from cari4d.core.types import Frame
 
     if depth not in ("estimate", "true"):
         raise ValueError(f"depth must be 'estimate' or 'true', got {depth!r}")
@@ -133,15 +130,7 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     mask_rng = np.random.default_rng([seed, 2])
     out_dir = Path(out_dir)
 
-    # Skin all frames (camera frame) in chunks; J from the same pass.
-    verts, joints = [], []
-    with torch.no_grad():
-        for s in range(0, T, cfg.body_chunk):
-            o = body.forward(sc["params_c"].frames(slice(s, s + cfg.body_chunk)), vertices=True)
-            verts.append(o.vertices.numpy().astype(np.float32))
-            joints.append(o.joints.double().numpy())
-    verts = np.concatenate(verts)
-    joints = np.concatenate(joints)
+    verts, joints = _skin(body, sc["params_c"], T, cfg.body_chunk)
     obj_pose = sc["obj_pose_c"]
     # Visibility: visible object pixels over the pixels of the object rendered alone.
     alone = render_object_poses(cam, obj.vertices, obj.faces, obj_pose, maps=("instance",)).instance == 0
@@ -175,16 +164,43 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
                 progress(t + 1, T)
             yield Frame(t, rgb, d_out.astype(np.float32), om, hm)
 
-    mesh = None
-    if template != "none":
-        half = float((obj.vertices.max(0) - obj.vertices.min(0)).max() / 2)
-        tpl_vertices = obj.vertices / half if template == "normalized" else obj.vertices
-        mesh = trimesh.Trimesh(tpl_vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
-    write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=mesh)
-    mot = sc["motion"]
-    gt = HOITrack(
-        frames=np.arange(T),
-        object=ObjectTrack(obj.vertices, obj.faces, obj_pose, visibility=visibility.copy(),
+    write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=_template_mesh(obj, template))
+    save_result(out_dir / "gt" / "gt.npz", _ground_truth(sc, verts, joints, visibility, noise, depth))
+    return out_dir
+
+
+def _skin(body, params, T: int, chunk: int):
+    """(vertices (T, V, 3) float32, joints (T, J, 3) float64) of every frame, skinned in chunks."""
+    import torch
+
+    verts, joints = [], []
+    with torch.no_grad():
+        for s in range(0, T, chunk):
+            o = body.forward(params.frames(slice(s, s + chunk)), vertices=True)
+            verts.append(o.vertices.numpy().astype(np.float32))
+            joints.append(o.joints.double().numpy())
+    return np.concatenate(verts), np.concatenate(joints)
+
+
+def _template_mesh(obj, template: str):
+    """The object_mesh.ply of the sequence (None for ``template="none"``)."""
+    import trimesh
+
+    if template == "none":
+        return None
+    half = float((obj.vertices.max(0) - obj.vertices.min(0)).max() / 2)
+    tpl_vertices = obj.vertices / half if template == "normalized" else obj.vertices
+    return trimesh.Trimesh(tpl_vertices, obj.faces, vertex_colors=obj.vertex_colors, process=False)
+
+
+def _ground_truth(sc: dict, verts, joints, visibility, noise, depth: str):
+    """gt/gt.npz's track: the scene's object and body in the camera frame, contacts and the extras."""
+    from cari4d.core.types import HOITrack, HumanTrack, ObjectTrack
+
+    obj, body, mot = sc["obj"], sc["body"], sc["motion"]
+    return HOITrack(
+        frames=np.arange(len(verts)),
+        object=ObjectTrack(obj.vertices, obj.faces, sc["obj_pose_c"], visibility=visibility.copy(),
                            vertex_colors=obj.vertex_colors, symmetry=obj.symmetry),
         human=HumanTrack(verts, body.faces, joints, list(body.joint_names), body.name,
                          params=body.params_to_numpy(sc["params_c"])),
@@ -192,10 +208,8 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
         extras={"interaction": np.asarray(sc["interaction"]),
                 "object_family": np.asarray(sc["family"]), "depth_scale": np.asarray(noise.scale),
                 "depth_offset": np.asarray(noise.offset), "hand_object_distance": mot.hand_dist,
-                "camera_extrinsics_world": ext, "depth_source": np.asarray(depth)},
+                "camera_extrinsics_world": sc["ext"], "depth_source": np.asarray(depth)},
     )
-    save_result(out_dir / "gt" / "gt.npz", gt)
-    return out_dir
 
 
 # Fixed benchmark split: every family and every interaction appears; seeds fixed.

@@ -1,0 +1,245 @@
+"""The interaction scripts of the synthetic motions: per-frame root path, heading, crouch, scripted
+object pose and hand targets of each interaction (lift and carry, one hand, push, rotate), and the
+small rigid-motion helpers they are written with. `cari4d.synth.motion` poses the body on them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cari4d.synth.objects import SynthObject
+
+
+def smooth(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def ramp(t: np.ndarray, a: float, b: float) -> np.ndarray:
+    return smooth((t - a) / max(b - a, 1e-9))
+
+
+def rz(a) -> np.ndarray:
+    a = np.asarray(a, float)
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def pose_matrix(R, t) -> np.ndarray:
+    R, t = np.asarray(R, float), np.asarray(t, float)
+    P = np.zeros(np.broadcast_shapes(R.shape[:-2], t.shape[:-1]) + (4, 4))
+    P[..., :3, :3], P[..., :3, 3], P[..., 3, 3] = R, t, 1.0
+    return P
+
+
+def body_world_rotation(heading: np.ndarray) -> np.ndarray:
+    """(T,) heading (facing direction angle in the floor plane) -> (T, 3, 3) rotation taking the
+    model's canonical frame (x: body's left, y: down, z: backwards) to the world."""
+    f = np.stack([np.cos(heading), np.sin(heading), np.zeros_like(heading)], -1)
+    u = np.broadcast_to([0.0, 0.0, 1.0], f.shape)
+    left = np.cross(u, f)
+    return np.stack([left, -u, -f], -1)
+
+
+def transform(P: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return np.einsum("...ij,...nj->...ni", P[..., :3, :3], pts) + P[..., None, :3, 3]
+
+
+def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
+    import roma
+    import torch
+
+    return roma.rotvec_to_rotmat(torch.as_tensor(rv, dtype=torch.float64)).numpy()
+
+
+
+
+@dataclass
+class Timeline:
+    T: int
+    root_xy: np.ndarray  # (T, 2)
+    heading: np.ndarray  # (T,)
+    crouch: np.ndarray  # (T,)
+    obj_pose: np.ndarray  # (T, 4, 4) scripted object pose (world)
+    weight: np.ndarray  # (T, 2) hand target weights in [0, 1]
+    approach: np.ndarray  # (T,) 0 at the surface .. 1 far: pre-grasp offset along the normal
+    attach: np.ndarray  # (T,) 0 none, 1 two hands, 2 right hand, 3 scripted (push)
+    grasp_local: np.ndarray  # (2, 3) object-frame targets (left, right)
+    normal_local: np.ndarray  # (2, 3)
+    statics: list
+
+
+def _walk_path(p0, p1, n):
+    s = smooth(np.linspace(0, 1, n))[:, None]
+    return p0 + (p1 - p0) * s
+
+
+def _rest_pose_on(obj: SynthObject, xy, yaw, support_h: float) -> np.ndarray:
+    z = support_h + obj.extents[2] / 2 - obj.vertices[:, 2].min() - obj.extents[2] / 2
+    return pose_matrix(rz(yaw), [xy[0], xy[1], z])
+
+
+def _pedestal(xy, yaw, size_xy, h, rng):
+    import trimesh
+
+    m = trimesh.creation.box([size_xy, size_xy, h])
+    v = transform(pose_matrix(rz(yaw), [xy[0], xy[1], h / 2]), m.vertices[None])[0]
+    col = np.tile((rng.uniform(0.35, 0.6, 3) * 255).astype(np.uint8), (len(v), 1))
+    return (v, np.asarray(m.faces), col)
+
+
+def script(obj: SynthObject, interaction: str, T: int, rng, cfg) -> Timeline:
+    t = np.linspace(0.0, 1.0, T)
+    ext = obj.extents
+    yaw0 = rng.uniform(-np.pi, np.pi)
+    heading0 = yaw0 + np.pi / 2  # the person faces the object's +y from its -y side
+    f0 = np.array([np.cos(heading0), np.sin(heading0)])
+    statics = []
+    one = interaction == "one_hand"
+    support = 0.0
+    if (ext[2] < cfg.pedestal_below or one) and interaction != "push":
+        support = float(np.clip(rng.uniform(0.75, 0.9) - (obj.one_hand[2] - obj.vertices[:, 2].min()
+                                                            if one else ext[2] * 0.6), 0.35, 0.9))
+        statics.append(_pedestal([0, 0], yaw0, max(ext[0], ext[1]) + 0.1, support, rng))
+    rest0 = _rest_pose_on(obj, [0.0, 0.0], yaw0, support)
+
+    if interaction == "push":
+        # Palms on the near (-y) face, at a height a standing person pushes comfortably.
+        zg = min(obj.vertices[:, 2].max() - 0.03, obj.vertices[:, 2].min() + 0.95)
+        xg = min(ext[0] * 0.3, 0.2)
+        near = obj.vertices[:, 1].min()
+        grasp = np.array([[-xg, near, zg], [xg, near, zg]])
+        normal = np.array([[0, -1.0, 0], [0, -1.0, 0]])
+    elif one:
+        grasp = np.stack([obj.one_hand, obj.one_hand])
+        normal = np.stack([obj.normal_one, obj.normal_one])
+    else:
+        grasp, normal = obj.two_hand.copy(), obj.normals_two.copy()
+
+    stand_d = max(-grasp[:, 1].min(), 0.0) + (0.42 if one else 0.36) + (0.05 if interaction == "push" else 0)
+    if not one and interaction != "push":  # room for the body in front of a wide object
+        stand_d = max(stand_d, ext[1] / 2 + 0.25)
+    stand = -f0 * stand_d
+    start = stand - f0 * rng.uniform(0.5, 1.1) + np.array([-f0[1], f0[0]]) * rng.uniform(-0.4, 0.4)
+    root = np.zeros((T, 2))
+    heading = np.full(T, heading0)
+    crouch = np.zeros(T)
+    weight = np.zeros((T, 2))
+    approach = np.ones(T)
+    attach = np.zeros(T, int)
+    obj_pose = np.repeat(rest0[None], T, 0)
+
+    def seg(a, b):
+        return (t >= a) & (t <= b)
+
+    # Approach: walk to the stand point (heading turns from the walking direction to the object).
+    a_end = 0.22
+    s = seg(0, a_end)
+    root[s] = _walk_path(start, stand, int(s.sum()))
+    d = stand - start
+    walk_h = np.arctan2(d[1], d[0])
+    dh = (heading0 - walk_h + np.pi) % (2 * np.pi) - np.pi
+    heading[s] = walk_h + dh * ramp(t[s], a_end * 0.6, a_end)
+    root[t > a_end] = stand
+    hands = [1] if one else [0, 1]
+    grasp_z = rest0[2, 3] + grasp[:, 2].max()
+    low = float(np.clip((1.05 - grasp_z) / 0.75, 0.0, 1.0))  # crouch needed to reach this height
+    r0, r1 = a_end, a_end + 0.12  # reach
+    crouch += low * ramp(t, r0, r1)
+    for h in hands:
+        weight[:, h] = ramp(t, r0, r0 + 0.05)
+    approach[:] = 1 - ramp(t, r0 + 0.02, r1)
+    g0 = r1  # grasp frame
+
+    if interaction in ("lift_carry", "rotate", "one_hand"):
+        attach[t >= g0] = 2 if one else 1
+        l0, l1 = g0, g0 + 0.12
+        lift = ramp(t, l0, l1)
+        crouch -= low * lift
+        up = 0.25 if one else 0.15
+        hold_h = 0.95 + ext[2] * 0.3 if not one else grasp_z + up
+        hold_z = max(hold_h, rest0[2, 3] + up)
+        if interaction == "lift_carry":
+            c0, c1 = l1, 0.72
+            turn = rng.choice([-1, 1]) * rng.uniform(0.5, 1.6)
+            dist = rng.uniform(0.6, 1.4)
+            sc = seg(c0, c1)
+            u = smooth((t[sc] - c0) / (c1 - c0))
+            heading[sc] = heading0 + turn * u
+            heading[t > c1] = heading0 + turn
+            # Arc of constant curvature from the stand point.
+            th = heading0 + turn * u
+            k = turn / dist
+            xs = np.where(abs(k) > 1e-6, (np.sin(th) - np.sin(heading0)) / k, np.cos(heading0) * dist * u)
+            ys = np.where(abs(k) > 1e-6, -(np.cos(th) - np.cos(heading0)) / k, np.sin(heading0) * dist * u)
+            root[sc] = stand + np.stack([xs, ys], -1)
+            root[t > c1] = root[sc][-1]
+        else:
+            c1 = l1
+        R_turn = rz(heading - heading0)
+        # Object centre relative to the stand point, rotated with the body about the pelvis.
+        # Carried a little closer to the body than it stood.
+        k = max(0.85, (ext[1] / 2 + 0.22) / stand_d) if not one else 0.85
+        rel_c = np.array([(rest0[0, 3] - stand[0]) * k, (rest0[1, 3] - stand[1]) * k, 0.0])
+        hold_pos = np.einsum("tij,j->ti", R_turn, rel_c) + np.c_[root, np.full(T, hold_z)]
+        hold_R = np.einsum("tij,jk->tik", R_turn, rest0[:3, :3])
+        spin = np.zeros(T)
+        if interaction == "rotate" or one:
+            amp = rng.choice([-1, 1]) * rng.uniform(0.6, 1.2)
+            spin = amp * (ramp(t, l1, l1 + 0.15) - ramp(t, l1 + 0.25, l1 + 0.4))
+            if one:  # tilt the object as when pouring or inspecting it
+                ax = np.array([np.cos(heading0), np.sin(heading0), 0.0])
+                Rs = rotvec_to_mat(spin[:, None] * 0.5 * ax)
+            else:
+                Rs = rz(spin)
+            hold_R = np.einsum("tij,tjk->tik", Rs, hold_R)
+        hold = pose_matrix(hold_R, hold_pos)
+        p_end = c1 + 0.13 if interaction == "lift_carry" else min(l1 + 0.45, 0.85)
+        # Put down: back to the support (a new pedestal if it had one) under the hold position.
+        down_at = hold[-1].copy() if interaction == "lift_carry" else rest0.copy()
+        low_put = low
+        if interaction == "lift_carry":
+            # Put down on the floor: a second pedestal would stand between camera and person.
+            down_at[:3, :3] = hold_R[-1]
+            down_at[2, 3] = -obj.vertices[:, 2].min()
+            low_put = float(np.clip((1.05 - down_at[2, 3] - grasp[:, 2].max()) / 0.75, 0.0, 1.0))
+        put = ramp(t, p_end - 0.12, p_end)
+        lift_s = lift[:, None, None]
+        obj_pose = rest0[None] * (1 - lift_s) + hold * lift_s
+        # The hold orientation starts equal to the rest one (spins begin after the lift).
+        obj_pose[:, :3, :3] = np.where(lift_s > 0, hold[:, :3, :3], rest0[:3, :3])
+        down = put[:, None, None]
+        obj_pose = np.where(down > 0, obj_pose * (1 - down) + down_at[None] * down, obj_pose)
+        obj_pose[:, :3, :3] = np.where(down > 0, hold[:, :3, :3], obj_pose[:, :3, :3])
+        obj_pose[t >= p_end] = down_at
+        crouch += low_put * put * (1 - ramp(t, p_end + 0.02, p_end + 0.12))
+        rel_end = p_end + 0.02
+        attach[t > rel_end] = 0
+        for h in hands:
+            weight[:, h] *= 1 - ramp(t, rel_end, rel_end + 0.06)
+        approach = np.maximum(approach, ramp(t, rel_end, rel_end + 0.06))
+        # Step back after the release.
+        back = ramp(t, rel_end + 0.04, rel_end + 0.14)
+        hb = heading[-1]
+        root = root - back[:, None] * 0.3 * np.stack([np.cos(hb), np.sin(hb)])[None]
+    else:  # push
+        attach[t >= g0] = 3
+        p1 = 0.8
+        dist = rng.uniform(0.5, 1.0)
+        u = ramp(t, g0, p1)
+        root = root + u[:, None] * dist * f0
+        obj_pose = rest0[None].repeat(T, 0)
+        obj_pose[:, :2, 3] += u[:, None] * dist * f0
+        rel_end = p1 + 0.02
+        attach[t > rel_end] = 0
+        for h in hands:
+            weight[:, h] *= 1 - ramp(t, rel_end, rel_end + 0.06)
+        approach = np.maximum(approach, ramp(t, rel_end, rel_end + 0.06))
+        back = ramp(t, rel_end + 0.04, rel_end + 0.14)
+        root = root - back[:, None] * 0.35 * f0[None]
+    return Timeline(T, root, heading, np.clip(crouch, 0, 1), obj_pose, weight, approach, attach,
+                     grasp, normal, statics)
