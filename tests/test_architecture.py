@@ -33,15 +33,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
 MAX_FILE_LINES = 500
 MAX_FUNCTION_LINES = 80
 
-# Offenders still to split, each with its size when it was listed. Empty is the goal: remove an
-# entry when its file or function is split, never add one without a reason beside it.
+# Offenders still to split, each with its size when it was listed: none today. An entry needs a
+# reason beside it, and goes when its file or function is split (the test says when).
 ALLOWED_LONG_FILES: dict[str, int] = {}
-ALLOWED_LONG_FUNCTIONS: dict[str, int] = {
-    # One timeline per interaction, each phase reading the ones before it and drawing from one
-    # random stream: a split must keep every draw in its place (the synthetic data, the demo's
-    # sequence included, must stay the same file by file), so it is left for its own change.
-    "cari4d/synth/script.py:script": 151,
-}
+ALLOWED_LONG_FUNCTIONS: dict[str, int] = {}
 
 
 def module_files() -> dict[str, Path]:
