@@ -5,14 +5,14 @@ Per frame the network sees two branches, cropped around human + object (docs/met
 - observed: RGB with the background masked out (3), xyz from depth (3), human and object masks (2);
 - rendered at the current poses: part-coloured RGB (3), xyz (3), human and object masks (2).
 
-xyz maps are centred on the human translation and scaled by 2 / body diameter. With the default
-``fusion="early"`` the two branches and their explicit difference (observed minus rendered xyz where
-both see the human or object, signed mask differences) are stacked into one 21-channel image that a
-single conv encoder reads; a pose error shows up there as a thin band of +-1 mask pixels and an xyz
-offset, which the late-fusion variant (``fusion="late"``: one shared encoder per branch, token maps
-merged at 1/8 resolution) had to reconstruct from two separately pooled feature maps and did not
-learn in our CPU budget (docs/coconet.md). The token map then goes through spatio-temporal
-blocks mix information over space (within a frame) and time (across a window), blended by a
+xyz maps are centred on the human translation and scaled by 2 / body diameter. The default
+``fusion="late"`` (the shipped model) encodes each branch with one shared encoder and merges the
+token maps at 1/8 resolution. ``fusion="early"`` instead stacks the two branches and their explicit
+difference (observed minus rendered xyz where both see the human or object, signed mask
+differences) into one 21-channel image that a single conv encoder reads, so a pose error shows up
+directly as a thin band of +-1 mask pixels and an xyz offset (the trials: docs/coconet.md). The
+token map then goes through spatio-temporal
+blocks that mix information over space (within a frame) and time (across a window), blended by a
 learnable factor a in [0, 1]. Mean-pooled MLP heads predict per frame: object delta rotation (6D),
 object delta translation, per-bone body pose delta (6D), shape delta, body translation delta and
 two hand-contact logits.
