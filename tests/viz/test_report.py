@@ -101,3 +101,14 @@ def test_report_renders_in_headless_chromium(tmp_path):
     np.testing.assert_allclose(img[20, 500], [0x23, 0x32, 0x4A], atol=3)
     r, g, b = (img[..., c].astype(int) for c in range(3))
     assert ((r > 150) & (r > g + 40) & (g > b + 20)).sum() > 20
+
+
+def test_evaluation_metrics_are_one_row_per_metric_with_the_camera_frame_beside(tmp_path):
+    track = make_track(T=3)
+    metrics = {"summary": {"cd_c": 10.35, "contact_f1_both": 0.92}, "camera_frame": {"cd_c": 6.46},
+               "units": {"cd_c": "cm"}, "num_frames": 3, "counts": {"cd_c": 3},
+               "info": {"alignment": "first_frame", "procrustes": "reference", "aligned_on": "vertices"}}
+    section = _section(write_report(tmp_path, track, {}, metrics, {}).read_text(), "Metrics")
+    assert re.search(r"<td>cd_c</td><td class=\"num\">10.35</td><td class=\"num\">6.46</td><td>cm</td>", section)
+    assert "<td>contact_f1_both</td>" in section and "first_frame (reference Procrustes on vertices)" in section
+    assert "counts" not in section  # bookkeeping for benchmarks, not for the reader

@@ -269,9 +269,22 @@ def _contact_section(track: HOITrack, gt) -> str:
     return _img(_png_b64(fig), "contact timeline") + note
 
 
+def _evaluation_table(metrics: dict) -> str:
+    """`evaluate_if_gt`'s dict as one row per metric: aligned, camera frame, unit; then the alignment."""
+    aligned, camera = metrics["summary"], metrics.get("camera_frame") or {}
+    units, info = metrics.get("units") or {}, metrics.get("info") or {}
+    rows = [[k, v, camera.get(k, ""), units.get(k, "")] for k, v in aligned.items()]
+    how = f"{info.get('alignment', '?')} ({info.get('procrustes', '-')} Procrustes on {info.get('aligned_on', '-')})"
+    return (_table(["metric", f"aligned: {how}", "camera frame", "unit"], rows)
+            + f"<p>{html.escape(str(metrics.get('num_frames', '?')))} frames; {html.escape(how)}; "
+              "docs/evaluation.md defines every metric.</p>")
+
+
 def _metrics_section(metrics) -> str:
     if not metrics:
         return _na("no ground truth")
+    if isinstance(metrics.get("summary"), dict):
+        return _evaluation_table(metrics)
     nested = {k: v for k, v in metrics.items() if isinstance(v, dict)}
     flat = [[k, v] for k, v in metrics.items() if not isinstance(v, dict)]
     parts = []
