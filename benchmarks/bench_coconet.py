@@ -1,6 +1,6 @@
 """CoCoNet inference speed on CPU (issue target: <= 0.2 s per frame).
 
-    PYTHONPATH=src python benchmarks/bench_coconet.py --seq /work/coconet_run/heldout/train_0200 \
+    PYTHONPATH=src python benchmarks/bench_coconet.py --seq OUT/heldout/train_0200 \
         --out benchmarks/results/coconet_speed.json
 
 Runs `cari4d.coconet.refine.refine_sequence` (input crops, rendering, network, applying deltas;

@@ -13,7 +13,7 @@ ground-truth labels (``input_contact_f1``) and, per hand, whether the optimised 
 (``geom_contact_f1``: contact made, not just predicted).
 
     PYTHONPATH=src python benchmarks/bench_joint_opt_ablation.py \\
-        --runs /work/synthbench/out/runs --data /work/synthbench/data \\
+        --runs OUT/runs --data OUT/data/synth-bench \\
         --variants before,fast300,full3000 --out benchmarks/results/joint_opt_ablation.json
     # term ablations at the fast preset's 300 steps:
     ... --variants before,fast300,no_mask,no_contact,no_j2d,no_pen,no_acc
@@ -150,8 +150,8 @@ def table(rows: dict, variants: list[str]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", default="/work/synthbench/out/runs", help="folder of <sequence>/cache")
-    ap.add_argument("--data", default="/work/synthbench/data", help="folder of the sequences (with gt/)")
+    ap.add_argument("--runs", default="out/bench/runs", help="folder of <sequence>/cache (cari4d benchmark ... --out out/bench)")
+    ap.add_argument("--data", default="out/bench/data/synth-bench", help="folder of the sequences (with gt/)")
     ap.add_argument("--variants", default="before,fast300,full3000",
                     help=f"comma-separated, of: {', '.join(VARIANTS)}")
     ap.add_argument("--set", action="append", default=[], metavar="NAME:KEY=VALUE[,KEY=VALUE]",

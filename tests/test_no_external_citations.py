@@ -1,5 +1,5 @@
 """The repository cites only what it contains: docs/method.md for the method and the paper by its
-sections, never notes that live outside the repository.
+sections, never notes or folders that live outside the repository.
 
 The forbidden names are built by concatenation so that this file does not match itself.
 """
@@ -17,8 +17,11 @@ FORBIDDEN = tuple(s.encode() for s in (
     "STYLE" + ".md",
     "shared" + "/seed",
     ".." + "/shared",
+    "/" + "work/",  # the development machine's folders: users have only the repository
 ))
 SKIP_DIRS = {"__pycache__", ".pytest_cache", ".mypy_cache", ".ruff_cache"}
+# Benchmark JSON is history: it records where each past run read its inputs, and is not read as docs.
+SKIP_TREES = (("benchmarks", "results"),)
 
 
 def _files():
@@ -31,7 +34,7 @@ def _files():
             continue
         for path in sorted(top.rglob("*")):
             rel = path.relative_to(ROOT).parts
-            if any(p in SKIP_DIRS or p.endswith(".egg-info") for p in rel):
+            if any(p in SKIP_DIRS or p.endswith(".egg-info") for p in rel) or rel[:2] in SKIP_TREES:
                 continue  # caches and the generated package metadata
             if path.is_file() and not path.is_symlink():
                 yield path
