@@ -122,7 +122,8 @@ def test_empty_and_missing_first_mask(seq):
     with pytest.raises(InputError, match="is empty"):
         open_sequence(seq)
     (seq / "masks/object/000000.png").unlink()
-    with pytest.raises(InputError, match="mask is required"):
+    with pytest.raises(InputError, match="mask is required .*add masks/object/000000.png to the folder or give "
+                                         "--object-mask FILE"):
         open_sequence(seq)
 
 
@@ -142,9 +143,10 @@ def test_depth_in_metres_is_refused(seq):
 
 def test_missing_camera_json_uses_60_degrees(seq):
     (seq / "camera.json").unlink()
-    with pytest.warns(MissingCameraWarning, match="60 degree"):
+    with pytest.warns(MissingCameraWarning, match="60 degree.*give --fx .*or --fov"):
         r = open_sequence(seq)
     assert r.camera.fx == pytest.approx(16.0 / np.tan(np.radians(30)))
+    assert (r.camera_source, r.original_size, r.camera.fps) == ("default", (32, 24), 30.0)
 
 
 def test_bad_camera_json(seq):
