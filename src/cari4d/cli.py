@@ -56,8 +56,19 @@ def _entry(module: str, attr: str, command: str):
 @app.command()
 @_user_errors
 def run(
-    seq: Path = typer.Argument(..., help="sequence folder (rgb.mp4 or rgb/, camera.json, masks/object/...)"),
+    seq: Path = typer.Argument(..., help="a video file (mp4, mov, avi, mkv, webm) or a sequence folder "
+                                         "(rgb.mp4 or rgb/, optional camera.json, depth/, masks/)"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder (result.npz, cache/, run.json, ...)"),
+    depth: Optional[str] = typer.Option(None, help="metric depth: auto (the default: sensor when SEQ/depth/ "
+                                                   "exists, else body), sensor (SEQ/depth/), body (the person "
+                                                   "as the ruler), unidepth"),
+    fov: Optional[float] = typer.Option(None, help="horizontal field of view in degrees (without camera.json)"),
+    fx: Optional[float] = typer.Option(None, help="focal length in pixels of the video (without camera.json)"),
+    max_size: Optional[int] = typer.Option(None, "--max-size", help="long side of the working frames in pixels "
+                                                                    "(default 960; 0: native)"),
+    object_mask: Optional[Path] = typer.Option(None, "--object-mask", help="PNG of the object's mask in frame 0"),
+    object_mesh: Optional[Path] = typer.Option(None, "--object-mesh", help="the object's mesh (obj, ply, glb), "
+                                                                          "metric or normalised"),
     from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on: " + ", ".join(STAGE_NAMES)),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
@@ -66,8 +77,8 @@ def run(
 ) -> None:
     """Reconstruct one sequence."""
     run_cli = _entry("cari4d.apps.run", "run_cli", "run")
-    run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast,
-            outputs=outputs)
+    run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast, outputs=outputs,
+            depth=depth, fov=fov, fx=fx, max_size=max_size, object_mask=object_mask, object_mesh=object_mesh)
 
 
 @app.command()

@@ -153,7 +153,8 @@ def ray_batch(seqs):
 
     out = seqs["root"] / "out_ray"
     src = seqs["src"]
-    # seq_b starts with the first five stages cached, then computes human_fit and is killed in human_align.
+    # seq_b starts with the object stages and human_observe cached (their keys do not depend on
+    # the body fit with sensor depth), then computes human_fit and is killed in the next stage.
     seeded = ("depth", "human_observe", "object_shape", "scale", "object_track")
     _seed_cache(seqs["ref_out"], out / "seq_b", seeded)
     watcher, killed = _kill_after_first_stage(out / "seq_b", seeded)
@@ -187,7 +188,7 @@ def test_ray_batch_results_identical_to_run_sequence(seqs, ray_batch):
     summary = json.loads((ray_batch["out"] / "batch.json").read_text())["sequences"]
     assert [r["status"] for r in summary] == ["failed", "failed", "done", "done"]
     md = (ray_batch["out"] / "batch.md").read_text().splitlines()
-    assert md[0].startswith("| name | status | attempts | seconds | depth s | human_observe s |") and "| CD-o (cm) |" in md[0]
+    assert md[0].startswith("| name | status | attempts | seconds | human_observe s | human_fit s | depth s |") and "| CD-o (cm) |" in md[0]
     assert md[5].startswith("| seq_b | done | 2 | ") and " (c) | " in md[5]  # cached stages marked
     assert not any(json.loads((ray_batch["out"] / "seq_a" / "run.json").read_text())["stages"][s]["cached"]
                    for s in ("human_observe", "object_track", "joint_opt"))  # seq_a ran in full on Ray

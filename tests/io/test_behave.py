@@ -207,7 +207,7 @@ def test_convert_behave_video_with_key_frame_meshes(tmp_path):
 
 def test_behave_video_needs_a_human_source(tmp_path):
     vid, params, _ = write_behave_video(tmp_path)
-    with pytest.raises(InputError, match="smplh-model"):
+    with pytest.raises(InputError, match="smplh_model="):
         B.convert_behave_video(vid, params, SEQ, tmp_path / "out", calibs_dir=tmp_path / "calibs",
                                objects_dir=tmp_path / "objects", camera=0)
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cari4d.core.errors import BackendUnavailable, InputError
-from cari4d.perception.depth import DepthConfig, make_depth_backend, require_depth
+from cari4d.perception.depth import DepthConfig, make_depth_backend, resolve_depth_source
 from cari4d.core.types import Camera, Frame
 
 CAM = Camera(20.0, 20.0, 7.5, 5.5, 16, 12)
@@ -19,10 +19,18 @@ def test_sensor_depth_passes_through_and_names_missing_depth():
         be.depth(Frame(3, np.zeros((12, 16, 3), np.uint8)), CAM)
 
 
-def test_missing_depth_is_one_clear_sentence():
-    with pytest.raises(InputError, match="no depth/ folder and no monocular depth backend"):
-        require_depth(False, DepthConfig("sensor"))
-    require_depth(True, DepthConfig("sensor"))
+def test_the_depth_source_resolves_at_start_up_with_the_fix_when_it_cannot_run(monkeypatch):
+    assert resolve_depth_source(True, DepthConfig()).backend == "sensor"  # auto: the sequence's depth/
+    assert resolve_depth_source(False, DepthConfig()).backend == "body"  # auto: the person as the ruler
+    assert resolve_depth_source(False, DepthConfig("body")).backend == "body"
+    assert resolve_depth_source(True, DepthConfig("body")).backend == "body"  # depth/ ignored on request
+    with pytest.raises(InputError, match="no depth/ folder; run with --depth body"):
+        resolve_depth_source(False, DepthConfig("sensor"))
+    monkeypatch.setitem(sys.modules, "unidepth", None)
+    with pytest.raises(InputError, match="--depth unidepth needs the unidepth package"):
+        resolve_depth_source(True, DepthConfig("unidepth"))
+    with pytest.raises(InputError, match="choose one of auto, sensor, body, unidepth"):
+        resolve_depth_source(True, DepthConfig("lidar"))
 
 
 def test_unidepth_absent_says_how_to_install(monkeypatch):

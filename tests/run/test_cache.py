@@ -18,7 +18,7 @@ from cari4d.run import cache as cache_mod
 from cari4d.run.cache import CACHE_FORMAT, StageCache
 from cari4d.run.cache_codec import CACHEABLE_DATACLASSES, UncacheableType, type_name
 from cari4d.object.selection import SelectionResult
-from cari4d.run.stages import DepthOutput, HumanOutput, JointOutput, RefineOutput, ScaleOutput
+from cari4d.run.stages import DepthOutput, HumanOutput, JointOutput, MetricObject, RefineOutput, ScaleOutput
 
 
 def _same(a, b) -> bool:
@@ -62,10 +62,13 @@ def stage_outputs(T=7, H=12, W=16):
                           source)
     return {
         "depth": DepthOutput(rng.random((T, H, W)).astype(np.float32), "unidepth"),
+        "depth_body": DepthOutput(None, "body", rng.normal(size=(T, 2, 3)), rng.random(T)),
         "human_observe": obs,
         "object_shape": _mesh(rng),
         "scale": ScaleOutput(_mesh(rng), 0.43, [(np.float64(0.4), 0.81), (0.5, float("nan"))], True),
+        "scale_provisional": ScaleOutput(_mesh(rng), 0.43, [], False, True, {"anchor": "person", "guess": 0.4}),
         "object_track": sel,
+        "object_metric": MetricObject(_mesh(rng), 0.5, np.tile(np.eye(4), (T, 1, 1)), 1.1, {"hand_frames": 12}),
         "human_fit": HumanOutput(params, rng.random(T) > 0.2, {}),
         "human_align": HumanOutput(params, rng.random(T) > 0.2, {"offset_mean": [0.1, -0.2, 1e-300],
                                                                   "scale": 0.97, "fell_back": False, "reason": ""}),

@@ -8,6 +8,7 @@ import numpy as np
 from cari4d.core.types import Camera, Frame
 from cari4d.run import stages
 from cari4d.run.cache import StageCache
+from cari4d.perception.depth import DepthConfig
 from cari4d.run.config import RunConfig
 
 CAM = Camera.from_fov(8, 6, 60.0)
@@ -59,6 +60,7 @@ def test_an_estimate_is_computed_once_per_frame_and_round_trips_the_cache(tmp_pa
 
 def test_sensor_depth_is_the_sequence_s_own_and_not_cached():
     ctx = _ctx()
+    ctx.cfg = RunConfig(depth=DepthConfig("sensor"))
     out = stages.depth(ctx)
     assert out.maps is None and out.backend == "sensor"
     ctx.outputs["depth"] = out

@@ -1,6 +1,7 @@
 """The stage registry, the recipes and the typed choices of the run configuration."""
 
 import dataclasses
+from dataclasses import replace
 
 import pytest
 
@@ -22,12 +23,17 @@ def test_every_stage_reads_only_earlier_stages_and_known_sections():
 def test_settings_hold_the_device_the_body_model_and_the_named_sections():
     cfg = RunConfig(device="cpu", body_model="smplh")
     s = registry.settings(cfg, "object_track")
-    assert s == {"device": "cpu", "body_model": "smplh", "pose_backend": "builtin", "pose": cfg.pose,
-                 "selection": cfg.selection}
+    assert s == {"device": "cpu", "body_model": "smplh", "input": cfg.input, "pose_backend": "builtin",
+                 "pose": cfg.pose, "selection": cfg.selection}
     # the depth settings reach the stages that read depth through the depth stage's key
     assert registry.settings(cfg, "depth")["depth"] == cfg.depth
     assert all("depth" in registry.stage(n).inputs for n in ("object_shape", "scale", "object_track",
                                                              "human_align", "refine"))
+    # the body depth source reads the body fit; a sensor run's depth stage does not (its object
+    # stages must not be recomputed when the body fit changes)
+    assert registry.inputs(cfg, "depth") == ()
+    body = RunConfig(depth=replace(cfg.depth, backend="body"))
+    assert registry.inputs(body, "depth") == ("human_fit", "human_observe")
     # the scale search runs the pose generator too: changing its backend recomputes it
     assert "pose_backend" in registry.settings(cfg, "scale")
 
@@ -79,4 +85,6 @@ def test_the_architecture_page_lists_the_registry():
         if len(cells) == 5 and re.fullmatch(r"`\w+`", cells[0]):
             rows.append((cells[0].strip("`"), tuple(re.findall(r"`(\w+)`", cells[1])),
                          tuple(re.findall(r"`(\w+)`", cells[2]))))
-    assert rows == [(s.name, s.inputs, s.sections) for s in registry.STAGES]
+    # the page lists every input a stage may read: those of the body depth source included
+    body = RunConfig(depth=replace(RunConfig().depth, backend="body"))
+    assert rows == [(s.name, registry.inputs(body, s.name), s.sections) for s in registry.STAGES]

@@ -113,11 +113,22 @@ def test_interrupted_run_resumes_without_redoing_finished_stages(first_run, seq,
     assert (out / "result.npz").is_file()
 
 
-def test_missing_depth_fails_at_start_with_the_fix(seq, tmp_path):
+def test_sensor_depth_without_depth_fails_at_start_naming_the_body_source(seq, tmp_path):
     s = tmp_path / "nodepth"
     shutil.copytree(seq, s)
     shutil.rmtree(s / "depth")
-    with pytest.raises(InputError, match="no depth/ folder"):
+    cfg = load_config(overrides={**TINY, "depth": {"backend": "sensor"}})
+    with pytest.raises(InputError, match="no depth/ folder; run with --depth body"):
+        run_sequence(s, tmp_path / "out", cfg, show_progress=False)
+
+
+def test_no_depth_and_no_object_mesh_is_one_sentence_naming_the_mesh(seq, tmp_path):
+    s = tmp_path / "nodepth"
+    shutil.copytree(seq, s)
+    shutil.rmtree(s / "depth")
+    for mesh in s.glob("object_mesh.*"):
+        mesh.unlink()
+    with pytest.raises(InputError, match="no depth and no object mesh.*--object-mesh"):
         run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
 
 
@@ -160,3 +171,33 @@ def test_cpu_runs_use_the_configured_torch_threads_and_restore_them():
     assert torch.get_num_threads() == before
     with torch_threads(None):
         assert torch.get_num_threads() == before
+
+
+def test_a_sequence_without_depth_runs_with_the_body_as_the_ruler(tmp_path_factory):
+    """No depth/: the depth source resolves to ``body`` (recorded in run.json), the human stays the
+    fit, a normalised template gets a provisional scale from frame 0 that object_metric makes metric,
+    and result.npz carries the camera it is in."""
+    from cari4d.io.results import load_result
+    from cari4d.run.cache import StageCache
+    from cari4d.synth import generate_sequence
+
+    s = generate_sequence(tmp_path_factory.mktemp("mono") / "seq", frames=8, seed=4, width=320, height=240)
+    shutil.rmtree(s / "depth")
+    out = tmp_path_factory.mktemp("mono_run") / "out"
+    run_sequence(s, out, load_config(overrides=TINY), show_progress=False, outputs=False)
+    info = json.loads((out / "run.json").read_text())
+    assert info["config"]["depth"]["backend"] == "body" and info["camera_source"] == "camera.json"
+    cache = StageCache(out / "cache")
+    assert cache.read("depth").hands.shape == (8, 2, 3)
+    assert "body depth source" in cache.read("human_align").info["reason"]
+    sc, metric = cache.read("scale"), cache.read("object_metric")
+    assert sc.provisional and sc.info["anchor"] in ("hand", "person")
+    assert metric.scale == pytest.approx(sc.scale * metric.factor)
+    res = load_result(out / "result.npz")
+    cam = json.loads((s / "camera.json").read_text())
+    assert np.allclose(res.extras["camera_K"], [[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    assert res.extras["image_size"].tolist() == [320, 240] and float(res.extras["fps"]) == 30.0
+    # the first hand contact of this script comes after frame 8: too few hand-frames to re-scale,
+    # and the result says so (the accuracy with contacts: bench_monocular, test_metric_anchor)
+    assert metric.factor == 1.0 and "hand-frames" in metric.info["kept"]
+    assert np.allclose(np.ptp(res.object.vertices, 0), np.ptp(sc.mesh.vertices, 0))

@@ -1,4 +1,5 @@
-"""`cari4d run`: one sequence, with the config file, preset and device of the command line."""
+"""`cari4d run`: one sequence or video, with the config file, preset, device and input flags of the
+command line. Flags override the config file."""
 
 from __future__ import annotations
 
@@ -8,9 +9,28 @@ from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
 
 
-def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True) -> None:
+def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=None, object_mesh=None) -> dict:
+    """The nested config overrides of the input flags that were given (a flag left out keeps the
+    config file's value); `apply_overrides` checks the depth source's name."""
+    from dataclasses import replace
+
+    from cari4d.io.input_options import InputOptions, validate_input_options
+
+    given = {k: v for k, v in (("max_size", max_size), ("fov_deg", fov), ("fx", fx),
+                               ("object_mask", None if object_mask is None else str(object_mask))) if v is not None}
+    validate_input_options(replace(InputOptions(), **given))
+    out: dict = {"input": given} if given else {}
+    if depth is not None:
+        out["depth"] = {"backend": depth}
+    if object_mesh is not None:
+        out["object_template"] = str(object_mesh)
+    return out
+
+
+def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True,
+            **flags) -> None:
     from rich.console import Console
 
-    cfg = load_config(config_path, device=device, fast=fast)
+    cfg = load_config(config_path, device=device, fast=fast, overrides=flag_overrides(**flags))
     track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
     Console().print(f"[green]done[/]: {track.num_frames} frames -> {out / 'result.npz'}")

@@ -191,8 +191,8 @@ def _video_ground_truth(seq: str, params_dir: Path, obj_t, keep, out_idx, w2c, t
         hv = to_camera(np.stack([m[0] for m in meshes]), w2c)
         gt = gt_track(out_idx[sel], hv, meshes[0][1], tv, tf, obj_pose[sel], "smplh", None, symmetry)
     else:
-        raise InputError("BEHAVE 30 fps human ground truth needs --smplh-model (SMPL-H model file) or "
-                         "--frames-dir (the sequence's 1 fps folder with person/fit02/person_fit.ply).")
+        raise InputError("BEHAVE 30 fps human ground truth needs smplh_model= (the SMPL-H model file) or "
+                         "frames_dir= (the sequence's 1 fps folder with person/fit02/person_fit.ply).")
     return gt
 
 

@@ -1,6 +1,9 @@
 """Metric depth backends.
 
+- ``auto`` (default): ``sensor`` when the sequence has depth/, else ``body``.
 - ``sensor``: the sequence's own depth/ folder (sensor depth or a precomputed metric estimate).
+- ``body``: no depth map at all; the fitted body is the metric ruler (`cari4d.human.body_depth`,
+  docs/monocular.md). It is resolved here and computed by the depth stage from the body fit.
 - ``unidepth``: UniDepth V2 monocular metric depth, for users who installed the `unidepth` package
   and its weights. Built against its documented interface (``UniDepthV2.from_pretrained(name)``,
   ``model.infer(rgb (3,H,W) uint8 tensor, K (3,3)) -> {"depth": (1,1,H,W)}``) and tested with a
@@ -27,7 +30,7 @@ class DepthBackend(Protocol):
 
 @dataclass
 class DepthConfig:
-    backend: Literal["sensor", "unidepth"] = "sensor"
+    backend: Literal["auto", "sensor", "body", "unidepth"] = "auto"
     unidepth_model: str = "lpiccinelli-eth/unidepth-v2-vitl14"
     device: str = "cpu"
 
@@ -38,7 +41,7 @@ class SensorDepth:
     def depth(self, frame: Frame, camera: Camera) -> np.ndarray:
         if frame.depth is None:
             raise InputError(f"frame {frame.index} has no depth image; the sequence needs depth/000000.png ... "
-                             "(16-bit millimetres) for every frame, or use --depth unidepth.")
+                             "(16-bit millimetres) for every frame, or run with --depth body.")
         return frame.depth
 
 
@@ -69,22 +72,33 @@ class UniDepth:
 
 
 def make_depth_backend(cfg: DepthConfig | None = None) -> DepthBackend:
+    """The per-frame backend of a resolved ``sensor`` or ``unidepth`` source."""
     cfg = cfg or DepthConfig()
     if cfg.backend == "sensor":
         return SensorDepth()
     if cfg.backend == "unidepth":
         return UniDepth(cfg)
-    raise InputError(f"Unknown depth backend {cfg.backend!r}; choose 'sensor' or 'unidepth'.")
+    raise InputError(f"Depth backend {cfg.backend!r} has no per-frame maps; choose --depth sensor or unidepth.")
 
 
-def require_depth(has_depth_folder: bool, cfg: DepthConfig) -> None:
-    """Fail at start-up, with the fix, when no depth source is available."""
+def resolve_depth_source(has_depth_folder: bool, cfg: DepthConfig) -> DepthConfig:
+    """``cfg`` with ``auto`` resolved; fails at start-up, with the fix, when the source cannot run."""
+    from dataclasses import replace
+
+    if cfg.backend not in DEPTH_SOURCES:
+        raise InputError(f"Unknown depth source {cfg.backend!r}; choose one of {', '.join(DEPTH_SOURCES)} (--depth).")
+    if cfg.backend == "auto":
+        return replace(cfg, backend="sensor" if has_depth_folder else "body")
     if cfg.backend == "sensor" and not has_depth_folder:
+        raise InputError("--depth sensor needs SEQ/depth/000000.png ... (16-bit millimetres), and this sequence "
+                         "has no depth/ folder; run with --depth body (the person as the metric ruler) instead.")
+    if cfg.backend == "unidepth":
         try:
             import unidepth  # noqa: F401
         except ImportError:
-            raise InputError(
-                "This sequence has no depth/ folder and no monocular depth backend is installed: add "
-                "metric depth as SEQ/depth/000000.png ... (16-bit millimetres), or install UniDepth and "
-                "run with --depth unidepth.") from None
-        raise InputError("This sequence has no depth/ folder; run with --depth unidepth to estimate it.")
+            raise InputError("--depth unidepth needs the unidepth package and its weights (pip install from the "
+                             "UniDepth repository); run with --depth body or give depth/ instead.") from None
+    return cfg
+
+
+DEPTH_SOURCES = ("auto", "sensor", "body", "unidepth")

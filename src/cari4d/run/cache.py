@@ -55,13 +55,20 @@ def stage_key(stage: str, config: Any, upstream: list[str], fingerprint: str) ->
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
-def input_fingerprint(folder: Path) -> str:
-    """Cheap identity of an input folder: names, sizes and modification times of its files."""
+def input_fingerprint(folder: Path, extra_files=()) -> str:
+    """Cheap identity of an input: names, sizes and modification times of the files of a folder
+    (or of a video file), and of ``extra_files`` (a mask or a mesh named on the command line)."""
     h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() and "gt" not in p.relative_to(folder).parts[:1]:
+    folder = Path(folder)
+    files = [folder] if folder.is_file() else sorted(folder.rglob("*"))
+    for p in files:
+        if p.is_file() and (p == folder or "gt" not in p.relative_to(folder).parts[:1]):
             st = p.stat()
-            h.update(f"{p.relative_to(folder)}:{st.st_size}:{int(st.st_mtime)}".encode())
+            h.update(f"{p.name if p == folder else p.relative_to(folder)}:{st.st_size}:{int(st.st_mtime)}".encode())
+    for p in map(Path, extra_files):
+        if p.is_file():
+            st = p.stat()
+            h.update(f"{p.resolve()}:{st.st_size}:{int(st.st_mtime)}".encode())
     return h.hexdigest()[:16]
 
 

@@ -35,6 +35,7 @@ CACHEABLE_DATACLASSES = (
     "cari4d.object.selection:SelectionResult",
     "cari4d.run.stages:DepthOutput",
     "cari4d.run.stages:ScaleOutput",
+    "cari4d.run.stages:MetricObject",
     "cari4d.run.stages:HumanOutput",
     "cari4d.run.stages:RefineOutput",
     "cari4d.run.stages:JointOutput",

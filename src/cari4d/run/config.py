@@ -27,6 +27,8 @@ from cari4d.human.fit import HumanFitConfig
 from cari4d.object.selection import SelectionConfig
 from cari4d.joint.optimization import JointOptConfig
 from cari4d.object.scale_search import ScaleSearchConfig
+from cari4d.object.metric_anchor import MetricAnchorConfig
+from cari4d.io.input_options import InputOptions
 
 
 def checkpoint_digest(cfg: RefineConfig) -> str | None:
@@ -61,7 +63,9 @@ class RunConfig:
     # small: on the 2-core machine one thread made the demo's human fit 3.4x and the depth
     # alignment 2.5x faster than two (docs/decisions.md).
     cpu_threads: int | None = 1
+    input: InputOptions = field(default_factory=InputOptions)  # frame size, intrinsics, frame-0 mask
     depth: DepthConfig = field(default_factory=DepthConfig)
+    metric: MetricAnchorConfig = field(default_factory=MetricAnchorConfig)
     human: MediapipeConfig = field(default_factory=MediapipeConfig)
     object_shape: ObjectShapeConfig = field(default_factory=ObjectShapeConfig)
     scale: ScaleSearchConfig = field(default_factory=ScaleSearchConfig)

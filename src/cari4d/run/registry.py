@@ -26,23 +26,27 @@ class Stage:
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("depth", stages.depth, (), ("depth",),
-          "DepthOutput", "metric depth per frame: the sequence's own, or a monocular estimate"),
     Stage("human_observe", stages.human_observe, (), ("human_backend", "human"),
           "HumanObservations", "2D/3D body and hand landmarks and a person mask per frame"),
+    Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit",),
+          "HumanOutput", "whole-sequence body fit to the landmarks (metric from the world landmarks)"),
+    # reads the body fit with the ``body`` source only (`inputs`): a sensor run's object stages
+    # must not be recomputed when the body fit's settings change
+    Stage("depth", stages.depth, (), ("depth",),
+          "DepthOutput", "metric depth: the sequence's own, a monocular estimate, or the body as the ruler"),
     Stage("object_shape", stages.object_shape, ("depth",), ("object_template", "object_shape"),
           "ObjectMesh", "the object template, or a mesh from frame 0's RGB-D"),
-    Stage("scale", stages.scale, ("object_shape", "depth"), ("pose_backend", "scale", "pose"),
-          "ScaleOutput", "metric scale of a normalised template"),
+    Stage("scale", stages.scale, ("object_shape", "depth"), ("pose_backend", "scale", "pose", "metric"),
+          "ScaleOutput", "metric scale of a normalised template (provisional without object depth)"),
     Stage("object_track", stages.object_track, ("scale", "human_observe", "depth"),
           ("pose_backend", "pose", "selection"),
           "SelectionResult", "object pose per frame, chosen among hypotheses through occlusions"),
-    Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit",),
-          "HumanOutput", "whole-sequence body fit to the landmarks"),
+    Stage("object_metric", stages.object_metric, ("object_track", "scale", "depth"), ("metric",),
+          "MetricObject", "the tracked object at metric scale (hands as the ruler without object depth)"),
     Stage("human_align", stages.human_align, ("human_fit", "depth"), ("alignment",),
           "HumanOutput", "body aligned to the metric depth (offset and scale)"),
-    Stage("refine", stages.refine, ("object_track", "human_align", "human_observe", "depth"), ("refine",),
-          "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
+    Stage("refine", stages.refine, ("object_metric", "object_track", "human_align", "human_observe", "depth"),
+          ("refine",), "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
     Stage("contacts", stages.contacts, ("refine",), ("contacts",),
           "ndarray (T, 2)", "hand contacts: CoCoNet's, else the geometric estimator's"),
     Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe"), ("joint_opt",),
@@ -55,9 +59,16 @@ def stage(name: str) -> Stage:
     return STAGES[NAMES.index(name)]
 
 
+def inputs(cfg, name: str) -> tuple[str, ...]:
+    """The earlier stages stage ``name`` reads with this configuration (their keys are part of its own)."""
+    extra = ("human_fit", "human_observe") if name == "depth" and cfg.depth.backend == "body" else ()
+    return stage(name).inputs + extra
+
+
 def settings(cfg, name: str) -> dict:
     """The settings that determine stage ``name``'s output (part of its cache key)."""
-    out = {"device": cfg.device, "body_model": cfg.body_model}
+    # the input options change every frame (their size, the intrinsics): part of every key
+    out = {"device": cfg.device, "body_model": cfg.body_model, "input": cfg.input}
     out.update({section: getattr(cfg, section) for section in stage(name).sections})
     if name == "refine":  # the weights' hash only where it matters (it stats the checkpoint)
         # imported here: run.config imports every stage's config, torch among them, and the CLI

@@ -4,8 +4,8 @@ Stages are pure functions of typed inputs (see each stage module); this file is 
 that reads the sequence, the cache and the config. The stages, their order and their inputs are
 those of `cari4d.run.registry.STAGES`:
 
-    human_observe -> object_shape -> scale -> object_track -> human_fit -> human_align
-    -> refine (CoCoNet, when a checkpoint is available) -> contacts -> joint_opt -> result
+    human_observe -> human_fit -> depth -> object_shape -> scale -> object_track -> object_metric
+    -> human_align -> refine (CoCoNet, when a checkpoint is available) -> contacts -> joint_opt -> result
 """
 
 from __future__ import annotations
@@ -126,10 +126,10 @@ def run_sequence(
 
 def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_progress: bool,
                  outputs: bool) -> HOITrack:
-    reader = open_sequence(seq)
-    stages.check_inputs(reader, cfg)
+    reader = open_sequence(seq, cfg.input)
+    cfg = stages.check_inputs(reader, cfg)
     cache = StageCache(out / "cache")
-    fingerprint = input_fingerprint(reader.path)
+    fingerprint = input_fingerprint(reader.path, [f for f in (cfg.input.object_mask, cfg.object_template) if f])
     keys: dict[str, str] = {}
     records: dict[str, dict] = {}
     forced = set(registry.NAMES[registry.NAMES.index(from_stage):]) if from_stage else set()
@@ -138,7 +138,7 @@ def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_pr
         ctx = RunContext(reader, cfg, out, progress=lambda d, t: None)
         for entry in registry.STAGES:
             name = entry.name
-            keys[name] = stage_key(name, registry.settings(cfg, name), [keys[d] for d in entry.inputs], fingerprint)
+            keys[name] = stage_key(name, registry.settings(cfg, name), [keys[d] for d in registry.inputs(cfg, name)], fingerprint)
             record = records[name] = {"cached": False}
             value = None if name in forced else cache.load(name, keys[name])
             if value is not None:
@@ -191,6 +191,7 @@ def _versions() -> dict[str, str]:
 def _run_info(reader, cfg: RunConfig, records: dict, total_s: float, metrics) -> dict:
     return {
         "sequence": str(reader.path), "frames": len(reader), "camera": reader.camera.to_dict(),
+        "camera_source": getattr(reader, "camera_source", "camera.json"),
         "config": config_as_dict(cfg), "backends": cfg.backends(), "versions": _versions(),
         "stages": records, "total_seconds": round(total_s, 3), "metrics": metrics,
     }

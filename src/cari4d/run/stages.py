@@ -3,7 +3,8 @@ the pure stage function. Outputs are cached: their types must be ones `cache_cod
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import logging
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -11,15 +12,18 @@ import numpy as np
 from cari4d.core.errors import InputError
 from cari4d.core.types import Frame, HOITrack, ObjectTrack
 
+log = logging.getLogger(__name__)
+
 MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
 
 
 class DepthFrames:
-    """The sequence with each frame's depth taken from the depth stage (its estimate when it made
-    one; the sequence's own depth/ otherwise)."""
+    """The sequence with each frame's depth taken from the depth stage: its estimate when it made
+    one (``maps``), the fitted body's depth with the ``body`` source (``body``: a BodyDepth; no
+    object depth then), the sequence's own depth/ otherwise."""
 
-    def __init__(self, reader, maps):
-        self.reader, self.maps = reader, maps
+    def __init__(self, reader, maps, body=None):
+        self.reader, self.maps, self.body = reader, maps, body
 
     def __len__(self):
         return len(self.reader)
@@ -28,14 +32,16 @@ class DepthFrames:
         f = self.reader[t]
         if self.maps is not None:
             f.depth = self.maps[t]
+        elif self.body is not None:
+            f.depth = self.body.depth(t)
         return f
 
 
 class HumanMaskedFrames(DepthFrames):
     """Frames whose missing human masks are filled from the human estimator's person masks."""
 
-    def __init__(self, reader, maps, person_masks):
-        super().__init__(reader, maps)
+    def __init__(self, reader, maps, person_masks, body=None):
+        super().__init__(reader, maps, body)
         self.person_masks = person_masks
 
     def __getitem__(self, t: int) -> Frame:
@@ -45,11 +51,30 @@ class HumanMaskedFrames(DepthFrames):
         return f
 
 
-def _frames(ctx, with_person_masks: bool = True):
+def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
+    """The frames with the depth stage's depth. The ``body`` source's depth (the person only) is
+    rendered only where ``body_depth`` asks for it: the object stages gain nothing from it."""
     maps = ctx.outputs["depth"].maps
+    body = body_depth_frames(ctx) if body_depth and ctx.outputs["depth"].backend == "body" else None
     if not with_person_masks or "human_observe" not in ctx.outputs:
-        return DepthFrames(ctx.reader, maps)
-    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask)
+        return DepthFrames(ctx.reader, maps, body)
+    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body)
+
+
+def fitted_track(ctx):
+    """The HumanTrack of the body fit, skinned once per run."""
+    if getattr(ctx, "_fit_track", None) is None:
+        from cari4d.human.fit import make_track
+
+        fit = ctx.outputs["human_fit"]
+        ctx._fit_track = make_track(ctx.body.params_from_numpy(fit.params), ctx.body, detected=fit.detected)
+    return ctx._fit_track
+
+
+def body_depth_frames(ctx):
+    from cari4d.human.body_depth import BodyDepth
+
+    return BodyDepth(fitted_track(ctx), ctx.camera, human_masks(ctx))
 
 
 def human_masks(ctx) -> list:
@@ -60,15 +85,21 @@ def human_masks(ctx) -> list:
     return [None if masks is None else masks[t] for t in range(len(ctx.reader))]
 
 
-def check_inputs(reader, cfg) -> None:
-    """Start-up checks that would otherwise fail minutes into the run."""
-    from cari4d.perception.depth import require_depth
+def check_inputs(reader, cfg):
+    """Start-up checks that would otherwise fail minutes into the run; returns ``cfg`` with the
+    depth source resolved (``auto`` -> ``sensor`` or ``body``), as run.json records it."""
+    from cari4d.perception.depth import resolve_depth_source
 
-    require_depth(reader.has_depth, cfg.depth)
+    cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
+    if cfg.depth.backend == "body" and template_path_of(reader, cfg) is None:
+        raise InputError(f"{reader.path} has no depth and no object mesh: without depth the object's shape "
+                         "cannot be built from frame 0; give the object's mesh (SEQ/object_mesh.obj or "
+                         "--object-mesh FILE), or depth/ (sensor or precomputed metric depth).")
     if cfg.body_model != "anny":
         from cari4d.body import load_body_model
 
         load_body_model(cfg.body_model)  # raises BackendUnavailable with the expected path
+    return cfg
 
 
 # --------------------------------------------------------------------------------------- stages
@@ -76,6 +107,10 @@ def check_inputs(reader, cfg) -> None:
 class DepthOutput:
     maps: np.ndarray | None  # (T, H, W) float32 metres (0 = invalid), or None: the sequence's own depth/
     backend: str
+    # The ``body`` source (docs/monocular.md): no maps (the body's depth is rendered on demand),
+    # the metric rulers instead: each hand's centre (T, 2, 3) and the body's median depth (T,).
+    hands: np.ndarray | None = None
+    person_depth: np.ndarray | None = None
 
 
 def depth(ctx) -> DepthOutput:
@@ -83,6 +118,13 @@ def depth(ctx) -> DepthOutput:
     depth is the sequence's depth/, read with each frame: nothing to compute or to cache."""
     from cari4d.perception.depth import make_depth_backend
 
+    if ctx.cfg.depth.backend == "body":
+        from cari4d.human.body_depth import hand_centres
+
+        track = fitted_track(ctx)
+        ctx.progress(1, 1)
+        return DepthOutput(None, "body", hand_centres(track, ctx.body),
+                           np.median(np.asarray(track.vertices)[..., 2], axis=1).astype(np.float64))
     backend = make_depth_backend(ctx.cfg.depth)
     if backend.name == "sensor":
         return DepthOutput(None, backend.name)
@@ -108,13 +150,20 @@ def human_observe(ctx):
 
 
 def template_path(ctx) -> Path | None:
-    if ctx.cfg.object_template:
-        p = Path(ctx.cfg.object_template)
+    return template_path_of(ctx.reader, ctx.cfg)
+
+
+def template_path_of(reader, cfg) -> Path | None:
+    """The object template: ``object_template`` (--object-mesh), else SEQ/object_mesh.*, else None."""
+    if cfg.object_template:
+        p = Path(cfg.object_template)
         if not p.is_file():
-            raise InputError(f"Object template {p} does not exist; fix object_template or remove it to "
-                             "reconstruct the object from the first frame's depth.")
+            raise InputError(f"Object mesh {p} does not exist; fix --object-mesh (object_template) or remove it "
+                             "to reconstruct the object from the first frame's depth.")
         return p
-    return next((ctx.reader.path / n for n in MESH_NAMES if (ctx.reader.path / n).is_file()), None)
+    if not reader.path.is_dir():
+        return None
+    return next((reader.path / n for n in MESH_NAMES if (reader.path / n).is_file()), None)
 
 
 def object_shape(ctx):
@@ -140,6 +189,10 @@ class ScaleOutput:
     scale: float
     curve: list
     searched: bool
+    # True with the ``body`` depth source: a scale from frame 0's anchor (the hand or the person),
+    # made metric by the object_metric stage once the object is tracked
+    provisional: bool = False
+    info: dict = field(default_factory=dict)
 
 
 def scale(ctx) -> ScaleOutput:
@@ -148,6 +201,13 @@ def scale(ctx) -> ScaleOutput:
     mesh = ctx.outputs["object_shape"]
     if not mesh.normalized:
         return ScaleOutput(mesh, 1.0, [], False)
+    dep = ctx.outputs["depth"]
+    if dep.hands is not None:
+        from cari4d.object.metric_anchor import provisional_scale
+
+        s, info = provisional_scale(_frames(ctx, False)[0], ctx.camera, mesh, _generator(ctx), dep.hands[0],
+                                    float(dep.person_depth[0]), ctx.cfg.metric)
+        return ScaleOutput(mesh.scaled(s), s, [], False, True, info)
     ctx.progress(0, 1)
     res = search_scale(_frames(ctx, False)[0], ctx.camera, mesh, _generator(ctx), ctx.cfg.scale)
     ctx.progress(1, 1)
@@ -160,6 +220,37 @@ def object_track(ctx):
     mesh = ctx.outputs["scale"].mesh
     return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
                                human_masks=human_masks(ctx), progress=ctx.progress)
+
+
+@dataclass
+class MetricObject:
+    """The object at its metric scale: mesh, scale and its pose per frame (the object_track
+    stage's poses, scaled about the camera with a provisional scale)."""
+
+    mesh: object  # ObjectMesh, metric
+    scale: float
+    poses: np.ndarray  # (T, 4, 4)
+    factor: float
+    info: dict
+
+
+def object_metric(ctx) -> MetricObject:
+    sc, sel = ctx.outputs["scale"], ctx.outputs["object_track"]
+    dep = ctx.outputs["depth"]
+    if not sc.provisional:
+        return MetricObject(sc.mesh, float(sc.scale), np.asarray(sel.poses), 1.0, {})
+    from cari4d.geometry.sampling import sample_surface
+    from cari4d.object.metric_anchor import contact_factor
+
+    cfg = ctx.cfg.metric
+    pts, _, _ = sample_surface(sc.mesh.vertices, sc.mesh.faces, cfg.surface_samples, seed=cfg.seed)
+    seen = np.flatnonzero(np.asarray(sel.reliable, bool)) if sel.reliable is not None else None
+    k, info = contact_factor(np.asarray(sel.poses), pts, dep.hands, ctx.camera, cfg, seen)
+    poses = np.array(sel.poses, np.float64)
+    poses[:, :3, 3] *= k
+    if "kept" in info:
+        log.warning("object scale kept at frame 0's %s anchor: %s", sc.info.get("anchor", "?"), info["kept"])
+    return MetricObject(sc.mesh.scaled(k), float(sc.scale * k), poses, k, {**sc.info, **info})
 
 
 @dataclass
@@ -183,6 +274,9 @@ def human_align(ctx) -> HumanOutput:
     from cari4d.human.alignment import align_to_depth
 
     fit = ctx.outputs["human_fit"]
+    if ctx.outputs["depth"].backend == "body":  # the body is its own depth: nothing to align to
+        return HumanOutput(fit.params, fit.detected, {"scale": 1.0, "fell_back": False,
+                                                      "reason": "body depth source: the fit is the metric estimate"})
     params = ctx.body.params_from_numpy(fit.params)
     ctx.progress(0, 1)
     res = align_to_depth(params, ctx.body, _frames(ctx), ctx.camera, ctx.cfg.alignment)
@@ -205,20 +299,21 @@ def refine(ctx) -> RefineOutput:
     from cari4d.coconet.refine import SequenceState, load_coconet, refine_sequence, resolve_checkpoint
 
     human = ctx.outputs["human_align"]
-    sel = ctx.outputs["object_track"]
+    obj = ctx.outputs["object_metric"]
     ckpt = resolve_checkpoint(ctx.cfg.refine) if ctx.cfg.refine.enabled else None
     if ckpt is None:
-        return RefineOutput(human.params, sel.poses, None, False, None)
+        return RefineOutput(human.params, obj.poses, None, False, None)
     model, _ = load_coconet(ckpt, ctx.cfg.device)
-    mesh = ctx.outputs["scale"].mesh
-    res = refine_sequence(model, _frames(ctx), ctx.camera, ctx.body, SequenceState(human.params, sel.poses),
+    mesh = obj.mesh
+    res = refine_sequence(model, _frames(ctx, body_depth=True), ctx.camera, ctx.body,
+                          SequenceState(human.params, obj.poses),
                           mesh.vertices, mesh.faces, human_masks(ctx), ctx.cfg.refine, progress=ctx.progress)
     return RefineOutput(res.state.body_params, res.state.object_pose,
                         res.contacts if ctx.cfg.refine.use_contacts else None, True, str(ckpt))
 
 
 def _object_track(ctx, poses: np.ndarray) -> ObjectTrack:
-    mesh = ctx.outputs["scale"].mesh
+    mesh = ctx.outputs["object_metric"].mesh
     sel = ctx.outputs["object_track"]
     return ObjectTrack(vertices=mesh.vertices, faces=mesh.faces, pose=poses, visibility=sel.visibility,
                        reliable=sel.reliable, vertex_colors=mesh.vertex_colors)
@@ -272,12 +367,19 @@ def assemble_result(ctx) -> HOITrack:
     human = _human_track(ctx, final.params)
     obj = _object_track(ctx, final.object_pose)
     T = len(ctx.reader)
-    extras = {"object_scale": np.asarray(ctx.outputs["scale"].scale)}
+    extras = {"object_scale": np.asarray(ctx.outputs["object_metric"].scale), **camera_keys(ctx)}
     sel = ctx.outputs["object_track"]
     if getattr(sel, "iou", None) is not None:
         extras["object_iou"] = np.asarray(sel.iou)
     return HOITrack(frames=np.arange(T), object=obj, human=human, contacts=np.asarray(ctx.outputs["contacts"]),
                     extras=extras)
+
+
+def camera_keys(ctx) -> dict:
+    """The camera of the result (docs/formats.md): intrinsics of the working frames, their size
+    and the frame rate, so that a result can be reprojected without the input."""
+    cam = ctx.camera
+    return {"camera_K": cam.K, "image_size": np.array([cam.width, cam.height]), "fps": np.asarray(cam.fps)}
 
 
 def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
@@ -304,7 +406,7 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     from cari4d.viz.report import write_report
 
     out = ctx.out
-    obj = ctx.outputs["scale"].mesh
+    obj = ctx.outputs["object_metric"].mesh
     with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
         obj.to_trimesh().export(f, file_type="obj")
     steps = 4
@@ -320,7 +422,7 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     except BackendUnavailable as exc:
         (out / "recording.rrd.txt").write_text(f"{exc}\n")
     ctx.progress(3, steps)
-    extra = {"scale_curve": ctx.outputs["scale"].curve, "scale": ctx.outputs["scale"].scale,
+    extra = {"scale_curve": ctx.outputs["scale"].curve, "scale": ctx.outputs["object_metric"].scale,
              "selection_jumps": ctx.outputs["object_track"].jumps, "loss_log": ctx.outputs["joint_opt"].loss_log,
              "overlay_video": out / "overlay.mp4"}
     gt_path = ctx.reader.ground_truth_path()
