@@ -138,10 +138,12 @@ def benchmark(
     limit: Optional[int] = typer.Option(None, help="only the first N sequences"),
     only: Optional[str] = typer.Option(None, help="comma-separated sequence names or numbers, e.g. 00,02,09"),
     fast: bool = typer.Option(False, "--fast", help="the demo's reduced optimisation steps"),
+    depth: Optional[str] = typer.Option(None, help="depth source for every sequence (e.g. body: ignore depth/); "
+                                                   "default auto"),
 ) -> None:
     """Run the pipeline on every sequence of a split and tabulate every metric."""
     run_benchmark_cli = _entry("cari4d.apps.benchmark", "run_benchmark_cli", "benchmark")
-    run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only)
+    run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only, depth=depth)
 
 
 @app.command()

@@ -61,8 +61,10 @@ def _row_metrics(metrics: dict | None) -> dict | None:
 
 
 def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
-                  fast: bool = False, console=None, only: list[str] | None = None) -> dict[str, dict]:
-    """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}."""
+                  fast: bool = False, console=None, only: list[str] | None = None,
+                  depth: str | None = None) -> dict[str, dict]:
+    """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}.
+    ``depth``: the depth source of every run (``body`` ignores the sequences' depth/)."""
     from cari4d.run.recipes import load_config
     from cari4d.eval.benchmark import aggregate
     from cari4d.run.runner import run_sequence
@@ -77,7 +79,8 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
     for seq in seqs:
         for name in names:
             work = out / "runs" / seq.name
-            cfg = load_config(None, fast=fast, overrides=ABLATIONS[name])
+            over = ABLATIONS[name] if depth is None else {**ABLATIONS[name], "depth": {"backend": depth}}
+            cfg = load_config(None, fast=fast, overrides=over)
             if console:
                 console.print(f"[bold]{seq.name}[/] ({name})")
             run_sequence(seq, work, cfg, show_progress=console is not None, outputs=False)
@@ -98,12 +101,12 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
 
 
 def run_benchmark_cli(split: str, out: Path, stages: str = "full", limit: int | None = None,
-                      fast: bool = False, only: str | None = None) -> None:
+                      fast: bool = False, only: str | None = None, depth: str | None = None) -> None:
     from rich.console import Console
 
     console = Console()
     picked = [o.strip() for o in only.split(",") if o.strip()] if only else None
-    run_benchmark(split, out, stages=stages, limit=limit, fast=fast, console=console, only=picked)
+    run_benchmark(split, out, stages=stages, limit=limit, fast=fast, console=console, only=picked, depth=depth)
     for f in sorted(Path(out).glob("benchmark_*.md")):
         console.print(f"[bold]{f.name}[/]")
         console.print(f.read_text())
