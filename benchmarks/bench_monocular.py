@@ -56,9 +56,13 @@ def geometry_errors(result: Path, gt: Path) -> dict:
     r, g = np.load(result), np.load(gt)
     pc, gc = r["human_vertices"].mean(1), g["human_vertices"].mean(1)
     dist = np.linalg.norm(gc, axis=-1)
+    ratio = pc[:, 2] / gc[:, 2]
     return {"object_scale_ratio": _diag(r["object_vertices"]) / _diag(g["object_vertices"]),
             "root_error_rel": float(np.mean(np.linalg.norm(pc - gc, axis=-1) / dist)),
-            "root_depth_ratio": float(np.median(pc[:, 2] / gc[:, 2]))}
+            "root_depth_ratio": float(np.median(ratio)),
+            # scale drift: how much the person's depth error changes over the video (one camera,
+            # one person: a constant ratio is a size error, a varying one is drift)
+            "root_depth_ratio_iqr": float(np.subtract(*np.percentile(ratio, [75, 25])))}
 
 
 def run_variant(seq: Path, work: Path, variant: str, fast: bool) -> dict:
@@ -101,6 +105,17 @@ def summarise(rows: dict) -> dict:
     return out
 
 
+def rescore(res_file: Path, data: Path) -> None:
+    """Recompute `geometry_errors` of every row from its run's result.npz (after a change to them)."""
+    res = json.loads(res_file.read_text())
+    for seq, variants in res["rows"].items():
+        for variant, row in variants.items():
+            row.update(geometry_errors(res_file.parent / "runs" / f"{seq}_{variant}" / "result.npz",
+                                       data / seq / "gt" / "gt.npz"))
+    res["summary"] = summarise(res["rows"])
+    res_file.write_text(json.dumps(res, indent=2, default=str))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path("out/bench/data/synth-bench"))
@@ -108,14 +123,23 @@ def main() -> None:
     ap.add_argument("--only", default="00,02,04,05,09,10")
     ap.add_argument("--variants", default="sensor,body,body_nocam")
     ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
+    ap.add_argument("--rescore", action="store_true", help="recompute the geometry errors of finished runs only")
+    ap.add_argument("--redo", default="", help="variants to rerun although OUT/monocular.json has them")
     args = ap.parse_args()
+    if args.rescore:
+        return rescore(args.out / "monocular.json", args.data)
     from cari4d.apps.benchmark import split_sequences
 
     seqs = split_sequences("synth-bench", args.data.parent, only=args.only.split(","))
-    rows: dict = {}
     res_file = args.out / "monocular.json"
+    rows: dict = json.loads(res_file.read_text())["rows"] if res_file.is_file() else {}
+    redo = set(filter(None, args.redo.split(",")))
     for seq in seqs:
         for variant in args.variants.split(","):
+            if variant in rows.get(seq.name, {}) and variant not in redo:
+                continue  # resumed: this row was measured by an earlier invocation
+            if variant in redo:
+                shutil.rmtree(args.out / "runs" / f"{seq.name}_{variant}", ignore_errors=True)
             rows.setdefault(seq.name, {})[variant] = run_variant(seq, args.out, variant, not args.full)
             commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
             res_file.parent.mkdir(parents=True, exist_ok=True)

@@ -65,3 +65,18 @@ def test_sensor_depth_is_the_sequence_s_own_and_not_cached():
     assert out.maps is None and out.backend == "sensor"
     ctx.outputs["depth"] = out
     assert float(stages._frames(ctx, False)[1].depth[0, 0]) == 2.0
+
+
+def test_the_body_source_hides_a_depth_folder_from_the_object_stages_and_gives_coconet_the_body(monkeypatch):
+    """`--depth body` on a sequence that has depth/: no stage may read that depth (the object
+    tracker would silently use it), and CoCoNet's frames carry the body's depth only."""
+    ctx = _ctx()
+    ctx.outputs["depth"] = stages.DepthOutput(None, "body", np.zeros((3, 2, 3)), np.ones(3))
+
+    class _Body:
+        def depth(self, t):
+            return np.full((6, 8), 10.0 + t, np.float32)
+
+    assert all(stages._frames(ctx, with_person_masks=False)[t].depth is None for t in range(3))
+    monkeypatch.setattr(stages, "body_depth_frames", lambda ctx: _Body())  # rendering: tests/human
+    assert float(stages._frames(ctx, False, body_depth=True)[2].depth[0, 0]) == 12.0

@@ -22,8 +22,8 @@ class DepthFrames:
     one (``maps``), the fitted body's depth with the ``body`` source (``body``: a BodyDepth; no
     object depth then), the sequence's own depth/ otherwise."""
 
-    def __init__(self, reader, maps, body=None):
-        self.reader, self.maps, self.body = reader, maps, body
+    def __init__(self, reader, maps, body=None, no_depth: bool = False):
+        self.reader, self.maps, self.body, self.no_depth = reader, maps, body, no_depth
 
     def __len__(self):
         return len(self.reader)
@@ -34,14 +34,16 @@ class DepthFrames:
             f.depth = self.maps[t]
         elif self.body is not None:
             f.depth = self.body.depth(t)
+        elif self.no_depth:  # the body source ignores a depth/ folder the sequence may have
+            f.depth = None
         return f
 
 
 class HumanMaskedFrames(DepthFrames):
     """Frames whose missing human masks are filled from the human estimator's person masks."""
 
-    def __init__(self, reader, maps, person_masks, body=None):
-        super().__init__(reader, maps, body)
+    def __init__(self, reader, maps, person_masks, body=None, no_depth: bool = False):
+        super().__init__(reader, maps, body, no_depth)
         self.person_masks = person_masks
 
     def __getitem__(self, t: int) -> Frame:
@@ -55,10 +57,11 @@ def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
     """The frames with the depth stage's depth. The ``body`` source's depth (the person only) is
     rendered only where ``body_depth`` asks for it: the object stages gain nothing from it."""
     maps = ctx.outputs["depth"].maps
-    body = body_depth_frames(ctx) if body_depth and ctx.outputs["depth"].backend == "body" else None
+    is_body = ctx.outputs["depth"].backend == "body"
+    body = body_depth_frames(ctx) if body_depth and is_body else None
     if not with_person_masks or "human_observe" not in ctx.outputs:
-        return DepthFrames(ctx.reader, maps, body)
-    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body)
+        return DepthFrames(ctx.reader, maps, body, is_body)
+    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body, is_body)
 
 
 def fitted_track(ctx):

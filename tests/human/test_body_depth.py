@@ -1,0 +1,46 @@
+"""The body depth source: the fitted body's depth inside the person mask, and the hand rulers."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from cari4d.core.types import Camera, HumanTrack
+from cari4d.human.body_depth import BodyDepth, hand_centres, render_body_depth
+
+CAM = Camera.from_fov(64, 48, 60)
+
+
+def _slab(z_front: float):
+    """A 1 m x 1 m x 0.2 m box whose front face is at depth ``z_front``, centred on the axis."""
+    m = trimesh.creation.box((1.0, 1.0, 0.2))
+    return np.asarray(m.vertices) + [0.0, 0.0, z_front + 0.1], np.asarray(m.faces)
+
+
+def test_the_render_is_the_front_surface_s_depth_and_zero_off_the_person():
+    v, f = _slab(2.0)
+    mask = np.zeros(CAM.size, bool)
+    mask[:, :32] = True  # the person covers the image's left half
+    d = render_body_depth(v, f, CAM, mask)
+    assert d.dtype == np.float32
+    assert d[24, 24] == pytest.approx(2.0, abs=1e-5)  # on the box and on the person
+    assert d[24, 40] == 0.0  # on the box, off the person mask
+    assert render_body_depth(v, f, CAM)[24, 40] == pytest.approx(2.0, abs=1e-5)  # no mask: all of it
+
+
+def test_body_depth_renders_each_frame_of_a_track():
+    v0, f = _slab(2.0)
+    verts = np.stack([v0, v0 + [0, 0, 1.0]]).astype(np.float32)
+    track = HumanTrack(verts, f, np.zeros((2, 1, 3)), ["root"])
+    src = BodyDepth(track, CAM, person_masks=[None, None])
+    assert src.depth(0)[24, 32] == pytest.approx(2.0, abs=1e-5)
+    assert src.depth(1)[24, 32] == pytest.approx(3.0, abs=1e-5)
+
+
+def test_hand_centres_average_each_hand_s_contact_points():
+    class _Model:
+        def hand_point_indices(self, side):
+            return [0, 1] if side == "left" else [2, 3]
+
+    joints = np.array([[[0, 0, 1.0], [0, 0, 3.0], [1, 1, 2.0], [1, 3, 2.0]]])
+    track = HumanTrack(np.zeros((1, 3, 3), np.float32), np.zeros((1, 3), int), joints, list("abcd"))
+    assert hand_centres(track, _Model()).tolist() == [[[0, 0, 2.0], [1, 2, 2.0]]]
