@@ -201,3 +201,29 @@ def test_a_sequence_without_depth_runs_with_the_body_as_the_ruler(tmp_path_facto
     # and the result says so (the accuracy with contacts: bench_monocular, test_metric_anchor)
     assert metric.factor == 1.0 and "hand-frames" in metric.info["kept"]
     assert np.allclose(np.ptp(res.object.vertices, 0), np.ptp(sc.mesh.vertices, 0))
+
+
+def test_a_bare_video_with_a_mask_and_a_mesh_runs_from_the_command_line(seq, tmp_path):
+    """`cari4d run clip.mp4 --object-mask --object-mesh --fov`: no folder, no camera.json, no depth."""
+    from typer.testing import CliRunner
+
+    from cari4d.cli import app
+    from cari4d.io.images import read_rgb
+    from cari4d.io.results import load_result
+    from cari4d.io.video import VideoWriter
+
+    clip = tmp_path / "clip.mp4"
+    with VideoWriter(clip, fps=24.0) as w:
+        for p in sorted((seq / "rgb").iterdir()):
+            w.write(read_rgb(p))
+    out = tmp_path / "out"
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    res = CliRunner().invoke(app, ["run", str(clip), "--out", str(out), "--config", str(cfg), "--no-outputs",
+                                   "--object-mask", str(seq / "masks/object/000000.png"),
+                                   "--object-mesh", str(seq / "object_mesh.ply"), "--fov", "62"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((out / "run.json").read_text())
+    assert info["camera_source"] == "--fov" and info["config"]["depth"]["backend"] == "body"
+    K = load_result(out / "result.npz").extras["camera_K"]
+    assert K[0, 0] == pytest.approx(160 / np.tan(np.radians(31))) and float(info["camera"]["fps"]) == 24.0
