@@ -341,8 +341,12 @@ def main() -> None:
                        "crash": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
             print(json.dumps(rec, indent=1), flush=True)
             clips.append(rec)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    res = {"benchmark": "real_footage_human", "commit": commit, "date": str(date.today()),
+    repo = Path(__file__).resolve().parents[1]  # the clips may be anywhere: ask the script's own checkout
+    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=repo).stdout.strip()  # noqa: E731
+    commit = git("rev-parse", "--short", "HEAD")
+    src_dirty = bool(git("status", "--porcelain", "--", "src"))
+    res = {"benchmark": "real_footage_human", "commit": commit, "src_uncommitted_changes": src_dirty,
+           "date": str(date.today()),
            "machine": f"{platform.processor() or platform.machine()}, torch threads 1",
            "python": sys.version.split()[0], "torch": torch.__version__, "source": args.source,
            "pipeline": "mediapipe -> fit_body_to_observations(HumanFitConfig(steps=20, init_iters=100)) -> "
