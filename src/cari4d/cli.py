@@ -207,7 +207,15 @@ def train(
     train_cli(out, data=data, steps=steps, resume=resume, init=init, normalise_targets=normalise_targets)
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Warnings for people running the command: the sentence, not the library file and source line."""
+    return f"warning: {message}\n"
+
+
 def main() -> None:
+    import warnings
+
+    warnings.formatwarning = _one_line_warning
     app(prog_name="cari4d")
 
 

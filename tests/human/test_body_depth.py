@@ -44,3 +44,39 @@ def test_hand_centres_average_each_hand_s_contact_points():
     joints = np.array([[[0, 0, 1.0], [0, 0, 3.0], [1, 1, 2.0], [1, 3, 2.0]]])
     track = HumanTrack(np.zeros((1, 3, 3), np.float32), np.zeros((1, 3), int), joints, list("abcd"))
     assert hand_centres(track, _Model()).tolist() == [[[0, 0, 2.0], [1, 2, 2.0]]]
+
+
+def _hand_obs(centres, T=6, seed=0):
+    """Observations whose hands are 21 camera-aligned metric points around ``centres`` (T, 2, 3)."""
+    from cari4d.perception.human_pose import HumanObservations
+
+    rng = np.random.default_rng(seed)
+    obs = HumanObservations.empty(T)
+    rel = rng.normal(0, 0.04, (T, 2, 21, 3))
+    rel -= rel.mean(2, keepdims=True)
+    obs.hands3d = rel.astype(np.float32)
+    obs.hands2d = CAM.project(rel + centres[:, :, None]).astype(np.float32)
+    obs.hands_conf[:] = 0.9
+    return obs
+
+
+def test_hands_alone_are_placed_by_their_own_metric_landmarks():
+    from cari4d.human.body_depth import hand_pnp_centres
+
+    centres = np.tile([[-0.2, 0.1, 0.6], [0.15, 0.05, 0.55]], (6, 1, 1))
+    obs = _hand_obs(centres)
+    obs.hands_conf[2, 1] = 0.1  # not confident: unknown
+    got = hand_pnp_centres(obs, CAM)
+    assert np.isnan(got[2, 1]).all()
+    ok = np.isfinite(got[..., 0])
+    np.testing.assert_allclose(got[ok], centres[ok], atol=2e-3)
+
+
+def test_an_arm_alone_makes_the_hands_the_ruler():
+    from cari4d.human.body_depth import choose_ruler
+
+    hands = np.tile([[0.0, 0.0, 0.5], [0.1, 0.0, 0.5]], (6, 1, 1))
+    assert choose_ruler(hands * 1.2, hands)[0] == "body"  # the fit's usual error: keep the body
+    ruler, ratio = choose_ruler(hands * 5.6, hands)  # a skeleton squeezed into the arm
+    assert ruler == "hands" and ratio == pytest.approx(5.6)
+    assert choose_ruler(hands[:2] * 5.6, hands[:2])[0] == "body"  # too few hand-frames to judge

@@ -10,13 +10,23 @@ turns the fitted body into what later stages read as depth:
   sparse metric depth, valid on the person only;
 - ``hand_centres``: each hand's metric position per frame, the ruler of the object's scale in the
   frames where a hand touches it (`cari4d.object.metric_anchor`).
+
+When only an arm and a hand are in view, mediapipe still returns a whole skeleton, squeezed into
+the arm, and the body fit places that "person" metres too far. ``choose_ruler`` catches it: the
+hands' own metric landmarks, solved for their translation (``hand_pnp_centres``), put the hands
+at a depth that does not depend on the body; where the fitted body's hands are off that by more
+than ``trust_factor`` in the median, the hands are the ruler instead of the body.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+import logging
+
 from cari4d.core.types import Camera, HumanTrack
+
+log = logging.getLogger(__name__)
 
 
 def hand_centres(track: HumanTrack, body_model) -> np.ndarray:
@@ -24,6 +34,43 @@ def hand_centres(track: HumanTrack, body_model) -> np.ndarray:
     joints = np.asarray(track.joints, np.float64)
     return np.stack([joints[:, np.asarray(body_model.hand_point_indices(side))].mean(1)
                      for side in ("left", "right")], 1)
+
+
+def hand_pnp_centres(obs, camera: Camera, min_conf: float = 0.5) -> np.ndarray:
+    """(T, 2, 3) each hand's centre from its own metric landmarks (mediapipe's hand world
+    landmarks, hand-centred, camera-aligned) and their 2D: NaN where no confident hand was seen."""
+    from cari4d.human.fit_init import ls_translation
+
+    T = obs.num_frames
+    out = np.full((T, 2, 3), np.nan)
+    if obs.hands3d is None:
+        return out
+    for h in range(2):
+        conf = np.asarray(obs.hands_conf[:, h], np.float64)
+        seen = (conf.reshape(T, -1).mean(-1) if conf.ndim > 1 else conf) >= min_conf
+        if not seen.any():
+            continue
+        rel = np.asarray(obs.hands3d[seen, h], np.float64)
+        H, ok = ls_translation(np.asarray(obs.hands2d[seen, h], np.float64), rel, np.ones(rel.shape[:2]), camera)
+        ok &= H[:, 2] > 0.05
+        idx = np.flatnonzero(seen)[ok]
+        out[idx, h] = H[ok] + rel[ok].mean(1)
+    return out
+
+
+def choose_ruler(body_hands: np.ndarray, pnp_hands: np.ndarray, trust_factor: float = 1.8,
+                 min_frames: int = 5) -> tuple[str, float]:
+    """("body" or "hands", median depth ratio fitted body / hands alone) over the hand-frames
+    where both are known; "body" when fewer than ``min_frames`` such hand-frames exist."""
+    both = np.isfinite(body_hands[..., 2]) & np.isfinite(pnp_hands[..., 2]) & (pnp_hands[..., 2] > 0)
+    if both.sum() < min_frames:
+        return "body", float("nan")
+    ratio = float(np.median(body_hands[..., 2][both] / pnp_hands[..., 2][both]))
+    if max(ratio, 1.0 / ratio) > trust_factor:
+        log.warning("the body fit puts the hands %.1fx as far as their own size says: probably only an arm and "
+                    "a hand are in view, so the hands are the metric ruler", ratio)
+        return "hands", ratio
+    return "body", ratio
 
 
 def render_body_depth(vertices: np.ndarray, faces: np.ndarray, camera: Camera,

@@ -110,23 +110,31 @@ def translation_init(obs: HumanObservations, camera: Camera, rel3d: np.ndarray, 
     z = np.where(t2 > 1.0, f * t3 / np.maximum(t2, 1.0), 3.0)
     hip_px = mid(p2, 23, 24)
     H = np.stack([(hip_px[:, 0] - camera.cx) * z / camera.fx, (hip_px[:, 1] - camera.cy) * z / camera.fy, z], -1)
-    # Linear LS: fx (X + Hx) = (u - cx)(Z + Hz) and the same for v.
+    H_ls, ok = ls_translation(p2, rel3d, w, camera)
+    ok &= H_ls[:, 2] > 0.1
+    return np.where(ok[:, None], H_ls, H)
+
+
+def ls_translation(p2: np.ndarray, rel3d: np.ndarray, w: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) translation H minimising the weighted reprojection of ``rel3d + H`` onto ``p2`` (a
+    linear perspective-n-point solve for camera-aligned metric points), and (T,) bool where it is
+    well conditioned (at least 4 weighted points). p2 (T, K, 2) px, rel3d (T, K, 3) m, w (T, K)."""
+    # fx (X + Hx) = (u - cx)(Z + Hz) and the same for v: linear in H
     du, dv = p2[..., 0] - camera.cx, p2[..., 1] - camera.cy
     X, Y, Z = rel3d[..., 0], rel3d[..., 1], rel3d[..., 2]
-    T = p2.shape[0]
-    A = np.zeros((T, 33, 2, 3))
+    T, K = p2.shape[:2]
+    A = np.zeros((T, K, 2, 3))
     A[:, :, 0, 0], A[:, :, 0, 2] = camera.fx, -du
     A[:, :, 1, 1], A[:, :, 1, 2] = camera.fy, -dv
     b = np.stack([du * Z - camera.fx * X, dv * Z - camera.fy * Y], -1)
     sw = np.sqrt(w)[..., None]
-    A = (A * sw[..., None]).reshape(T, 66, 3)
-    b = (b * sw).reshape(T, 66)
+    A = (A * sw[..., None]).reshape(T, 2 * K, 3)
+    b = (b * sw).reshape(T, 2 * K)
     AtA = A.transpose(0, 2, 1) @ A
     Atb = np.einsum("tki,tk->ti", A, b)
     ok = (w > 0).sum(-1) >= 4
     ok &= np.linalg.cond(AtA + 1e-12 * np.eye(3)) < 1e8
-    H_ls = np.zeros_like(H)
+    H = np.zeros((T, 3))
     if ok.any():
-        H_ls[ok] = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
-    ok &= H_ls[:, 2] > 0.1
-    return np.where(ok[:, None], H_ls, H)
+        H[ok] = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
+    return H, ok

@@ -157,6 +157,7 @@ def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_pr
         save_result(out / "result.npz", track)
         metrics = stages.evaluate_if_gt(ctx, track)
         run_info = _run_info(reader, cfg, records, time.perf_counter() - t_start, metrics)
+        run_info["object_metric"] = stages.object_metric_info(ctx)
         atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
         if outputs:
             ctx.progress = display.stage("outputs")

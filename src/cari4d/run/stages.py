@@ -114,6 +114,27 @@ class DepthOutput:
     # the metric rulers instead: each hand's centre (T, 2, 3) and the body's median depth (T,).
     hands: np.ndarray | None = None
     person_depth: np.ndarray | None = None
+    ruler: str = ""  # "body", or "hands" when only an arm is in view (human/body_depth.py)
+    body_vs_hands: float = float("nan")  # median depth ratio of the fit's hands to the hands' own
+
+
+def body_rulers(ctx) -> DepthOutput:
+    """The ``body`` source's rulers: the fitted body's hands and depth, or, when the fit's hands
+    contradict the hands' own metric landmarks (an arm alone in view), the hands alone."""
+    from cari4d.human.body_depth import choose_ruler, hand_centres, hand_pnp_centres
+
+    track = fitted_track(ctx)
+    hands = hand_centres(track, ctx.body)
+    person = np.median(np.asarray(track.vertices)[..., 2], axis=1).astype(np.float64)
+    pnp = hand_pnp_centres(ctx.outputs["human_observe"], ctx.camera)
+    ruler, ratio = choose_ruler(hands, pnp)
+    if ruler == "hands":
+        hands = pnp
+        z = np.nanmedian(pnp[..., 2], axis=1)
+        known = np.isfinite(z)
+        person = np.interp(np.arange(len(z)), np.flatnonzero(known), z[known])
+    ctx.progress(1, 1)
+    return DepthOutput(None, "body", hands, person, ruler, ratio)
 
 
 def depth(ctx) -> DepthOutput:
@@ -122,12 +143,7 @@ def depth(ctx) -> DepthOutput:
     from cari4d.perception.depth import make_depth_backend
 
     if ctx.cfg.depth.backend == "body":
-        from cari4d.human.body_depth import hand_centres
-
-        track = fitted_track(ctx)
-        ctx.progress(1, 1)
-        return DepthOutput(None, "body", hand_centres(track, ctx.body),
-                           np.median(np.asarray(track.vertices)[..., 2], axis=1).astype(np.float64))
+        return body_rulers(ctx)
     backend = make_depth_backend(ctx.cfg.depth)
     if backend.name == "sensor":
         return DepthOutput(None, backend.name)
@@ -147,8 +163,9 @@ def human_observe(ctx):
     # the human estimators read colour only: the frames as the sequence has them
     obs = est.estimate(DepthFrames(ctx.reader, None), ctx.camera, progress=ctx.progress)
     if not obs.detected.any():
-        raise InputError(f"No person was found in any frame of {ctx.reader.path}; the method needs a visible "
-                         "person interacting with the object (check the video, or add masks/human/).")
+        raise InputError(f"No person was found in any frame of {ctx.reader.path}; the method needs a person "
+                         "in view interacting with the object, most of the body visible (check the video; for "
+                         "small, distant people try --max-size 0 to keep the native resolution).")
     return obs
 
 
@@ -376,6 +393,16 @@ def assemble_result(ctx) -> HOITrack:
         extras["object_iou"] = np.asarray(sel.iou)
     return HOITrack(frames=np.arange(T), object=obj, human=human, contacts=np.asarray(ctx.outputs["contacts"]),
                     extras=extras)
+
+
+def object_metric_info(ctx) -> dict:
+    """How the object's metric scale was found, for run.json (the anchor, the hands' factor, and
+    why a provisional scale was kept)."""
+    m, dep = ctx.outputs["object_metric"], ctx.outputs["depth"]
+    out = {"scale": float(m.scale), "factor": float(m.factor), **m.info}
+    if dep.backend == "body":
+        out.update(ruler=dep.ruler, body_vs_hands_depth=dep.body_vs_hands)
+    return out
 
 
 def camera_keys(ctx) -> dict:
