@@ -124,7 +124,8 @@ def main() -> None:
     ap.add_argument("--variants", default="sensor,body,body_nocam")
     ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
     ap.add_argument("--rescore", action="store_true", help="recompute the geometry errors of finished runs only")
-    ap.add_argument("--redo", default="", help="variants to rerun although OUT/monocular.json has them")
+    ap.add_argument("--redo", default="", help="variants to rerun although OUT/monocular.json has them (the "
+                                               "stage cache keeps what a code change did not touch)")
     args = ap.parse_args()
     if args.rescore:
         return rescore(args.out / "monocular.json", args.data)
@@ -138,8 +139,6 @@ def main() -> None:
         for variant in args.variants.split(","):
             if variant in rows.get(seq.name, {}) and variant not in redo:
                 continue  # resumed: this row was measured by an earlier invocation
-            if variant in redo:
-                shutil.rmtree(args.out / "runs" / f"{seq.name}_{variant}", ignore_errors=True)
             rows.setdefault(seq.name, {})[variant] = run_variant(seq, args.out, variant, not args.full)
             commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
             res_file.parent.mkdir(parents=True, exist_ok=True)

@@ -82,3 +82,14 @@ def test_provisional_scale_puts_the_silhouette_registered_mesh_at_the_anchor_dep
     # an anchor 30 % too far gives a scale 30 % too large: the image does not tell them apart
     s2, _ = provisional_scale(frame, cam, mesh, gen, no_hands, 0.95 * 1.3, MetricAnchorConfig())
     assert s2 / s == pytest.approx(1.3, rel=0.03)
+
+
+def test_surface_samples_follow_the_object_s_area():
+    from cari4d.object.metric_anchor import surface_samples
+
+    cfg = MetricAnchorConfig()
+    small, large = unit_box().scaled(0.1), unit_box().scaled(0.6)  # 0.2 m and 1.2 m boxes
+    assert len(surface_samples(small, cfg)) == cfg.sample_bounds[0]
+    area = 0.36 * 2 * (2.0 * 1.4 + 2.0 * 0.9 + 1.4 * 0.9)  # m^2 of the 1.2 x 0.84 x 0.54 m box
+    assert len(surface_samples(large, cfg)) == int(area * cfg.sample_density)
+    assert len(surface_samples(unit_box().scaled(2.0), cfg)) == cfg.sample_bounds[1]

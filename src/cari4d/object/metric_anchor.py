@@ -32,8 +32,21 @@ class MetricAnchorConfig:
     min_samples: int = 15  # object samples near the hand for a frame to count
     min_frames: int = 5  # hand-frames needed; fewer keep the provisional scale
     max_factor: float = 2.0  # |log k| beyond log(max_factor) is implausible: keep the provisional scale
-    surface_samples: int = 3000
+    # Object surface samples: at least this many per m^2 so that a hand-sized disc holds
+    # min_samples on a large object too (a chair's back), between the two bounds
+    sample_density: float = 4000.0
+    sample_bounds: tuple[int, int] = (3000, 40000)
     seed: int = 0
+
+
+def surface_samples(mesh, cfg: MetricAnchorConfig) -> np.ndarray:
+    """(N, 3) object-frame surface samples for the hand ruler, N by the mesh's area."""
+    from cari4d.geometry.sampling import sample_surface
+
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=-1).sum()
+    n = int(np.clip(area * cfg.sample_density, *cfg.sample_bounds))
+    return sample_surface(v, f, n, seed=cfg.seed)[0]
 
 
 def _near_hand(points: np.ndarray, hand: np.ndarray, camera: Camera, radius: float) -> np.ndarray:

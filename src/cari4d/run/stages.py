@@ -259,11 +259,10 @@ def object_metric(ctx) -> MetricObject:
     dep = ctx.outputs["depth"]
     if not sc.provisional:
         return MetricObject(sc.mesh, float(sc.scale), np.asarray(sel.poses), 1.0, {})
-    from cari4d.geometry.sampling import sample_surface
-    from cari4d.object.metric_anchor import contact_factor
+    from cari4d.object.metric_anchor import contact_factor, surface_samples
 
     cfg = ctx.cfg.metric
-    pts, _, _ = sample_surface(sc.mesh.vertices, sc.mesh.faces, cfg.surface_samples, seed=cfg.seed)
+    pts = surface_samples(sc.mesh, cfg)
     seen = np.flatnonzero(np.asarray(sel.reliable, bool)) if sel.reliable is not None else None
     k, info = contact_factor(np.asarray(sel.poses), pts, dep.hands, ctx.camera, cfg, seen)
     poses = np.array(sel.poses, np.float64)
