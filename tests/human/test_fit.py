@@ -176,3 +176,21 @@ def test_fixed_shape_joints_match_the_forward(body):
         p.shape = torch.tensor([[0.3, 0.7, 0.4, 0.6, 0.2, 0.55]])
         fn = fixed_shape_joints(body, p)
         np.testing.assert_allclose(fn(p).numpy(), body.forward(p, vertices=False).joints.numpy(), atol=1e-5)
+
+
+def test_the_root_depth_prior_holds_the_hip_to_the_pnp_solve(body):
+    """With the prior on, a body whose 2D was scaled up 10 % in one frame (as a crouch's poor
+    landmarks pull the fit) keeps its depth near the initial perspective-n-point solve."""
+    from cari4d.human.fit import _root_depth_prior
+    from cari4d.human.priors import mp_joint_index
+
+    gt, joints = known_motion(body, 6)
+    obs = observations_from_joints(joints, CAM, body.mediapipe_pose_indices())
+    params, _ = fit_body_to_observations(obs, CAM, body, HumanFitConfig(**FAST))
+    z0 = _root_depth_prior(params, body, mp_joint_index(body), window=1)
+    hip = 0.5 * (joints[:, body.mediapipe_pose_indices()[23]] + joints[:, body.mediapipe_pose_indices()[24]])
+    np.testing.assert_allclose(z0, hip[:, 2], rtol=0.02)  # the fitted hips are at the true depth
+    # the prior of a filtered sequence is the median of its neighbours: one outlier frame is gone
+    params.transl[3, 2] += 1.0
+    z = _root_depth_prior(params, body, mp_joint_index(body), window=3)
+    assert abs(z[3] - hip[3, 2]) < 0.05

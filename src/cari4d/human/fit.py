@@ -90,6 +90,13 @@ class HumanFitConfig:
     w_hand_2d: float = 0.01
     w_hand_3d: float = 100.0
     w_hand_pose: float = 1e-3
+    # Root depth prior (ours; on with the body depth source, docs/monocular.md): the hip depth stays
+    # near the linear perspective-n-point solve of the initialisation (median over
+    # ``root_depth_window`` frames), relative error squared. Without depth nothing else corrects
+    # the fit's depth, and the fit drifted 30-60 % too far on crouching frames where that solve
+    # was within 15 %.
+    w_root_depth: float = 0.0
+    root_depth_window: int = 9
     device: str = "cpu"
     vertex_chunk: int = 64  # frames per skinning call when building the output track
     seed: int = 0
@@ -113,6 +120,7 @@ class _Targets:
     h2: "object | None" = None  # (T, 2, 21, 2)
     h3: "object | None" = None  # (T, 2, 21, 3) wrist-relative
     hw: "object | None" = None  # (T, 2, 21)
+    hip_z: "object | None" = None  # (T,) the perspective-n-point hip depth (the root depth prior)
 
 
 def _weights(obs: HumanObservations, valid: np.ndarray, cfg: HumanFitConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -164,6 +172,9 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
         p3=torch.as_tensor(obs.pose3d, dtype=torch.float32, device=dev),
         w3=torch.as_tensor(w3, dtype=torch.float32, device=dev),
     )
+    if cfg.w_root_depth > 0:
+        tg.hip_z = torch.as_tensor(_root_depth_prior(params, body_model, mp_idx, cfg.root_depth_window),
+                                   dtype=torch.float32, device=dev)
     hand_idx = _hand_setup(obs, body_model, cfg, tg, dev)
     f32 = lambda x: torch.as_tensor(x, dtype=torch.float32, device=dev)  # noqa: E731
     hinges = [(b, f32(a), f32(d), m) for b, a, d, m in hinge_axes(body_model, zero.cpu().numpy())]
@@ -207,6 +218,17 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     cfg.timings["skin"] = time.perf_counter() - t2
     cfg.timings["total"] = time.perf_counter() - t0
     return params, track
+
+
+def _root_depth_prior(params, body_model, mp_idx, window: int) -> np.ndarray:
+    """(T,) hip depth of the initial parameters (the perspective-n-point solve), median-filtered."""
+    import torch
+    from scipy.ndimage import median_filter
+
+    with torch.no_grad():
+        lm = landmark_joints(body_model.forward(params, vertices=False).joints, mp_idx)
+    z = (0.5 * (lm[:, MP_LEFT_HIP, 2] + lm[:, MP_RIGHT_HIP, 2])).cpu().numpy().astype(np.float64)
+    return median_filter(z, size=max(1, window), mode="nearest")
 
 
 def fixed_shape_joints(body_model, params):
@@ -291,6 +313,10 @@ def _loss_terms(params, body_model, camera: Camera, tg: _Targets, mp_idx, hinges
     terms["j2d"] = cfg.w_2d * _wmean(((uv - tg.p2) ** 2).sum(-1), tg.w2)
     hip = 0.5 * (lm[:, MP_LEFT_HIP] + lm[:, MP_RIGHT_HIP])
     terms["j3d"] = cfg.w_3d * _wmean(((lm - hip[:, None] - tg.p3) ** 2).sum(-1), tg.w3)
+    if tg.hip_z is not None:
+        # absolute, in mediapipe's skeleton size: a free factor for the sequence (the prior's
+        # shape over time only) was worse on three of four synth-bench sequences (docs/monocular.md)
+        terms["root_depth"] = cfg.w_root_depth * (((hip[:, 2] - tg.hip_z) / tg.hip_z) ** 2).mean()
     if J.shape[0] >= 3:
         acc = J[2:] - 2 * J[1:-1] + J[:-2]
         terms["acc"] = acc_scale * cfg.w_acc * (acc**2).sum(-1).mean()

@@ -15,6 +15,9 @@ from cari4d.core.types import Frame, HOITrack, ObjectTrack
 log = logging.getLogger(__name__)
 
 MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
+# HumanFitConfig.w_root_depth with the body depth source (measured on synth-bench: person root
+# error 14.6 % -> 7.9 % of the distance, mean of four sequences, docs/monocular.md)
+BODY_ROOT_DEPTH_WEIGHT = 1000.0
 
 
 class DepthFrames:
@@ -94,6 +97,9 @@ def check_inputs(reader, cfg):
     from cari4d.perception.depth import resolve_depth_source
 
     cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
+    if cfg.depth.backend == "body" and cfg.human_fit.w_root_depth == 0:
+        # without depth the fit's own depth drifts in crouches: hold it to the PnP solve
+        cfg = replace(cfg, human_fit=replace(cfg.human_fit, w_root_depth=BODY_ROOT_DEPTH_WEIGHT))
     if cfg.depth.backend == "body" and template_path_of(reader, cfg) is None:
         raise InputError(f"{reader.path} has no depth and no object mesh: without depth the object's shape "
                          "cannot be built from frame 0; give the object's mesh (SEQ/object_mesh.obj or "
