@@ -58,7 +58,7 @@ def hand_pnp_centres(obs, camera: Camera, min_conf: float = 0.5) -> np.ndarray:
     return out
 
 
-def choose_ruler(body_hands: np.ndarray, pnp_hands: np.ndarray, trust_factor: float = 1.8,
+def choose_ruler(body_hands: np.ndarray, pnp_hands: np.ndarray, trust_factor: float = 3.0,
                  min_frames: int = 5) -> tuple[str, float]:
     """("body" or "hands", median depth ratio fitted body / hands alone) over the hand-frames
     where both are known; "body" when fewer than ``min_frames`` such hand-frames exist."""

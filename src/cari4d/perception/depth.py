@@ -31,6 +31,10 @@ class DepthBackend(Protocol):
 @dataclass
 class DepthConfig:
     backend: Literal["auto", "sensor", "body", "unidepth"] = "auto"
+    # ``body``: the hands become the ruler when the fit's hands are this many times off the hands'
+    # own metric landmarks (docs/monocular.md: 2.0 on a synthetic full-body sequence, whose
+    # rendered hands mediapipe sizes poorly; 6.3 on a real clip showing only an arm)
+    body_hands_trust: float = 3.0
     unidepth_model: str = "lpiccinelli-eth/unidepth-v2-vitl14"
     device: str = "cpu"
 

@@ -133,12 +133,12 @@ def body_rulers(ctx) -> DepthOutput:
     hands = hand_centres(track, ctx.body)
     person = np.median(np.asarray(track.vertices)[..., 2], axis=1).astype(np.float64)
     pnp = hand_pnp_centres(ctx.outputs["human_observe"], ctx.camera)
-    ruler, ratio = choose_ruler(hands, pnp)
+    ruler, ratio = choose_ruler(hands, pnp, ctx.cfg.depth.body_hands_trust)
     if ruler == "hands":
         hands = pnp
-        z = np.nanmedian(pnp[..., 2], axis=1)
-        known = np.isfinite(z)
-        person = np.interp(np.arange(len(z)), np.flatnonzero(known), z[known])
+        known = np.isfinite(pnp[..., 2]).any(axis=1)
+        z = np.nanmedian(pnp[known, :, 2], axis=1)  # frames with a hand only: no all-NaN rows
+        person = np.interp(np.arange(len(known)), np.flatnonzero(known), z)
     ctx.progress(1, 1)
     return DepthOutput(None, "body", hands, person, ruler, ratio)
 
