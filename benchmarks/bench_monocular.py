@@ -8,9 +8,10 @@ predicted and true body centroids, mean over frames, over the true distance to t
 - ``sensor``: the sequence as generated, its simulated monocular depth estimate in depth/;
 - ``body``: the same sequence with ``--depth body`` (depth/ ignored: the person is the ruler);
 - ``body_nocam``: a copy without depth/ and without camera.json, opened with the default
-  intrinsics (60 degree horizontal field of view; the synth-bench camera has 62.0 degrees).
-  With ``--fov`` set to the true field of view the camera equals camera.json's exactly (a unit
-  test checks that), so that variant is the ``body`` row.
+  intrinsics (60 degree horizontal field of view; the synth-bench cameras have 55-70 degrees,
+  each row records its own as ``true_hfov_deg``). With ``--fov`` set to the true field of view
+  the camera equals camera.json's exactly (a unit test checks that), so that variant is the
+  ``body`` row.
 
     python benchmarks/bench_monocular.py --data out/bench/data/synth-bench --out out/bench_mono \\
         --only 00,02,04,05,09,10 --variants sensor,body,body_nocam
@@ -77,7 +78,9 @@ def run_variant(seq: Path, work: Path, variant: str, fast: bool) -> dict:
     info = json.loads((out / "run.json").read_text())
     m = info["metrics"]
     stage_s = {k: v.get("seconds", v.get("computed_seconds")) for k, v in info["stages"].items()}
-    return {"means": m["summary"], "camera_frame": m.get("camera_frame", {}).get("means", m.get("camera_frame")),
+    true = json.loads((seq / "camera.json").read_text())
+    return {"true_hfov_deg": float(np.degrees(2 * np.arctan(0.5 * true["width"] / true["fx"]))),
+            "used_fx_over_true": float(info["camera"]["fx"] / true["fx"]), "means": m["summary"], "camera_frame": m.get("camera_frame", {}).get("means", m.get("camera_frame")),
             **geometry_errors(out / "result.npz", seq / "gt" / "gt.npz"),
             "object_metric": info.get("object_metric"), "camera_source": info.get("camera_source"),
             "stage_seconds": stage_s, "cpu_seconds": time.process_time() - t0, "frames": info["frames"]}
