@@ -16,7 +16,7 @@ log = logging.getLogger(__name__)
 
 MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
 # HumanFitConfig.w_root_depth with the body depth source (measured on synth-bench: person root
-# error 14.6 % -> 7.9 % of the distance, mean of four sequences, docs/monocular.md)
+# error 12.3 % -> 8.4 % of the distance, mean of five sequences, docs/monocular.md)
 BODY_ROOT_DEPTH_WEIGHT = 1000.0
 
 
