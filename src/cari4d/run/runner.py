@@ -42,6 +42,7 @@ class RunContext:
     progress: Callable[[int, int], None]
     outputs: dict[str, Any] = field(default_factory=dict)
     _body: Any = None
+    _fit_track: Any = None  # the body fit's HumanTrack, skinned once (`stages.fitted_track`)
 
     @property
     def camera(self):

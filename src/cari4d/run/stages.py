@@ -69,7 +69,7 @@ def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
 
 def fitted_track(ctx):
     """The HumanTrack of the body fit, skinned once per run."""
-    if getattr(ctx, "_fit_track", None) is None:
+    if ctx._fit_track is None:
         from cari4d.human.fit import make_track
 
         fit = ctx.outputs["human_fit"]
