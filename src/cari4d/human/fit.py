@@ -166,6 +166,7 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
     params, zero, w3, bounds = initial_params(obs, camera, body_model, cfg, mp_idx, valid, w2, w3, dev)
     cfg.timings["init"] = time.perf_counter() - t0
 
+    f32 = lambda x: torch.as_tensor(x, dtype=torch.float32, device=dev)  # noqa: E731
     tg = _Targets(
         p2=torch.as_tensor(obs.pose2d, dtype=torch.float32, device=dev),
         w2=torch.as_tensor(w2, dtype=torch.float32, device=dev),
@@ -173,10 +174,8 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
         w3=torch.as_tensor(w3, dtype=torch.float32, device=dev),
     )
     if cfg.w_root_depth > 0:
-        tg.hip_z = torch.as_tensor(_root_depth_prior(params, body_model, mp_idx, cfg.root_depth_window),
-                                   dtype=torch.float32, device=dev)
+        tg.hip_z = f32(_root_depth_prior(params, body_model, mp_idx, cfg.root_depth_window))
     hand_idx = _hand_setup(obs, body_model, cfg, tg, dev)
-    f32 = lambda x: torch.as_tensor(x, dtype=torch.float32, device=dev)  # noqa: E731
     hinges = [(b, f32(a), f32(d), m) for b, a, d, m in hinge_axes(body_model, zero.cpu().numpy())]
     shape0 = params.shape.detach().clone()
 
