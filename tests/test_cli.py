@@ -39,7 +39,7 @@ def _options_of_every_command() -> set[str]:
     import typer.main
 
     group = typer.main.get_command(app)
-    return {opt for cmd in group.commands.values() for p in cmd.params
+    return {opt for cmd in [group, *group.commands.values()] for p in cmd.params
             for opt in [*getattr(p, "opts", []), *getattr(p, "secondary_opts", [])] if opt.startswith("--")} | {"--help"}
 
 
@@ -71,3 +71,10 @@ def test_bad_run_flags_are_one_sentence_before_any_work(tmp_path, args, says):
     assert res.exit_code == 1, res.output
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
     assert "Traceback" not in res.output and len(lines) <= 3 and says in res.output
+
+
+def test_version_is_the_package_s():
+    from cari4d import __version__
+
+    res = CliRunner().invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"cari4d {__version__}"

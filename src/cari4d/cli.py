@@ -21,6 +21,20 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Reconstruct 4D human-object interaction from video (CARI4D).")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from cari4d import __version__
+
+        typer.echo(f"cari4d {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """Reconstruct 4D human-object interaction from video (CARI4D)."""
+
+
 def _user_errors(fn):
     """Print user-facing errors as one line instead of a traceback."""
 
