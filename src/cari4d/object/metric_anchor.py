@@ -33,7 +33,7 @@ class MetricAnchorConfig:
     min_frames: int = 5  # hand-frames needed; fewer keep the provisional scale
     max_factor: float = 2.0  # |log k| beyond log(max_factor) is implausible: keep the provisional scale
     # Object surface samples: at least this many per m^2 so that a hand-sized disc holds
-    # min_samples on a large object too (a chair's back), between the two bounds
+    # min_samples on a large object too, between the two bounds
     sample_density: float = 4000.0
     sample_bounds: tuple[int, int] = (3000, 40000)
     seed: int = 0
