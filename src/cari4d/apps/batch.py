@@ -185,7 +185,7 @@ def process_item(item: BatchItem, out_root: str, cfg: BatchConfig) -> dict:
     t0 = time.perf_counter()
     run_cfg = run_config(item, cfg)
     key = run_key(item, cfg)
-    open_sequence(item.path)  # a broken input fails here, in a second, before torch is imported
+    open_sequence(item.path, run_cfg.input)  # a broken input fails here, in a second, before torch is imported
     from cari4d.core.threads import torch_threads
 
     with torch_threads(max(1, int(cfg.num_cpus))):
