@@ -17,11 +17,9 @@ FORBIDDEN = tuple(s.encode() for s in (
     "STYLE" + ".md",
     "shared" + "/seed",
     ".." + "/shared",
-    "/" + "work/",  # the development machine's folders: users have only the repository
+    "/" + "work/",  # the development machine's folders (benchmark JSON too: run folders as OUT/...)
 ))
 SKIP_DIRS = {"__pycache__", ".pytest_cache", ".mypy_cache", ".ruff_cache"}
-# Benchmark JSON is history: it records where each past run read its inputs, and is not read as docs.
-SKIP_TREES = (("benchmarks", "results"),)
 
 
 def _files():
@@ -34,7 +32,7 @@ def _files():
             continue
         for path in sorted(top.rglob("*")):
             rel = path.relative_to(ROOT).parts
-            if any(p in SKIP_DIRS or p.endswith(".egg-info") for p in rel) or rel[:2] in SKIP_TREES:
+            if any(p in SKIP_DIRS or p.endswith(".egg-info") for p in rel):
                 continue  # caches and the generated package metadata
             if path.is_file() and not path.is_symlink():
                 yield path
