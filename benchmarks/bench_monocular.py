@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import shutil
 import subprocess
 import time
 from datetime import date

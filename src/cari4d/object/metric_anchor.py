@@ -49,10 +49,15 @@ def surface_samples(mesh, cfg: MetricAnchorConfig) -> np.ndarray:
     return sample_surface(v, f, n, seed=cfg.seed)[0]
 
 
+def _radius_px(camera: Camera, radius: float, depth: float) -> float:
+    """``radius`` metres at ``depth`` in pixels."""
+    return radius * 0.5 * (camera.fx + camera.fy) / max(depth, 1e-3)
+
+
 def _near_hand(points: np.ndarray, hand: np.ndarray, camera: Camera, radius: float) -> np.ndarray:
     """(N,) bool: camera-frame points whose pixel lies within ``radius`` metres (at the hand's
     depth) of the hand's pixel."""
-    r_px = radius * 0.5 * (camera.fx + camera.fy) / max(hand[2], 1e-3)
+    r_px = _radius_px(camera, radius, hand[2])
     uv = camera.project(points)
     return np.linalg.norm(uv - camera.project(hand[None])[0], axis=-1) < r_px
 
@@ -103,7 +108,7 @@ def anchor_depth(object_mask: np.ndarray, hands0: np.ndarray, person_depth0: flo
         if not np.all(np.isfinite(hand)) or hand[2] <= 0:
             continue
         u, v = np.rint(camera.project(hand[None])[0]).astype(int)
-        r_px = cfg.contact_radius * camera.fx / hand[2]
+        r_px = _radius_px(camera, cfg.contact_radius, hand[2])
         if 0 <= v < dist.shape[0] and 0 <= u < dist.shape[1] and dist[v, u] <= r_px:
             touching.append(hand[2])
     if touching:

@@ -175,10 +175,6 @@ def human_observe(ctx):
     return obs
 
 
-def template_path(ctx) -> Path | None:
-    return template_path_of(ctx.reader, ctx.cfg)
-
-
 def template_path_of(reader, cfg) -> Path | None:
     """The object template: ``object_template`` (--object-mesh), else SEQ/object_mesh.*, else None."""
     if cfg.object_template:
@@ -195,7 +191,7 @@ def template_path_of(reader, cfg) -> Path | None:
 def object_shape(ctx):
     from cari4d.perception.object_shape import build_object_mesh
 
-    template = template_path(ctx)
+    template = template_path_of(ctx.reader, ctx.cfg)
     cfg = ctx.cfg.object_shape if template is not None else replace(ctx.cfg.object_shape, backend="rgbd")
     ctx.progress(0, 1)
     mesh = build_object_mesh(_frames(ctx, False)[0], ctx.camera, template, cfg)
