@@ -81,8 +81,16 @@ def run(
     max_size: Optional[int] = typer.Option(None, "--max-size", help="long side of the working frames in pixels "
                                                                     "(default 960; 0: native)"),
     object_mask: Optional[Path] = typer.Option(None, "--object-mask", help="PNG of the object's mask in frame 0"),
+    object_box: Optional[str] = typer.Option(None, "--object-box", help="X0,Y0,X1,Y1: a box around the object "
+                                                                        "in frame --object-frame (video pixels)"),
+    object_point: Optional[str] = typer.Option(None, "--object-point", help="X,Y: a point on the object in frame "
+                                                                            "--object-frame (video pixels)"),
+    object_frame: Optional[int] = typer.Option(None, "--object-frame", help="the frame --object-box/--object-point "
+                                                                            "mark (default 0)"),
     object_mesh: Optional[Path] = typer.Option(None, "--object-mesh", help="the object's mesh (obj, ply, glb), "
                                                                           "metric or normalised"),
+    shape: Optional[str] = typer.Option(None, help="object shape without --object-mesh: rgbd (needs depth), "
+                                                   "silhouette (the default without depth), hunyuan3d"),
     from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on: " + ", ".join(STAGE_NAMES)),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
@@ -92,7 +100,8 @@ def run(
     """Reconstruct one sequence."""
     run_cli = _entry("cari4d.apps.run", "run_cli", "run")
     run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast, outputs=outputs,
-            depth=depth, fov=fov, fx=fx, max_size=max_size, object_mask=object_mask, object_mesh=object_mesh)
+            depth=depth, fov=fov, fx=fx, max_size=max_size, object_mask=object_mask, object_mesh=object_mesh,
+            object_box=object_box, object_point=object_point, object_frame=object_frame, shape=shape)
 
 
 @app.command()

@@ -164,7 +164,6 @@ SEQUENCE_CASES = {
                          "000001.png is 168x120 but the frames are 160x120"),
     "depth truncated (a later frame)": (lambda s: _truncate(s / "depth/000001.png"), "000001.png cannot be read"),
     # masks
-    "object mask 0 missing": (lambda s: (s / "masks/object/000000.png").unlink(), "first frame's object mask is required"),
     "object mask 0 empty": (lambda s: write_mask(s / "masks/object/000000.png", np.zeros((H, W), bool)), "is empty"),
     "object mask beyond the frames": (lambda s: shutil.copy(s / "masks/object/000000.png", s / "masks/object/000009.png"),
                                       "has frame index 9 but the video has only 4 frames"),

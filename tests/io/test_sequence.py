@@ -122,9 +122,9 @@ def test_empty_and_missing_first_mask(seq):
     with pytest.raises(InputError, match="is empty"):
         open_sequence(seq)
     (seq / "masks/object/000000.png").unlink()
-    with pytest.raises(InputError, match="mask is required .*add masks/object/000000.png to the folder or give "
-                                         "--object-mask FILE"):
-        open_sequence(seq)
+    # no frame-0 mask: the run's object_masks stage starts from another frame's mask or a prompt
+    reader = open_sequence(seq)
+    assert 0 not in reader.object_mask_frames and reader.object_mask(0) is None
 
 
 def test_later_masks_are_optional(seq):

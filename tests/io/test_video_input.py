@@ -122,10 +122,9 @@ def test_the_object_mask_option_supplies_frame_0_at_either_size(hd_video, hd_mas
         _quiet_open(hd_video, InputOptions(640, object_mask=str(tmp_path / "nope.png")))
 
 
-def test_a_bare_video_without_a_mask_names_the_object_mask_option(hd_video):
-    with pytest.raises(InputError, match="object mask is required; give it with --object-mask FILE") as err:
-        _quiet_open(hd_video)
-    assert "\n" not in str(err.value) and str(err.value).endswith(".")
+def test_a_bare_video_opens_without_a_mask(hd_video):
+    """The object is marked later: --object-box / --object-point or the run's own proposal."""
+    assert _quiet_open(hd_video).object_mask_frames == []
 
 
 def test_fps_comes_from_the_container(hd_video, hd_mask):

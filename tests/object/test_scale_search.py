@@ -7,7 +7,7 @@ from cari4d.geometry.render import render_object_poses
 from cari4d.geometry.rotations import random_rotation
 from cari4d.perception.builtin_pose import BuiltinPoseConfig, BuiltinPoseGenerator
 from cari4d.perception.object_pose import PoseHypotheses
-from cari4d.perception.object_shape import ObjectMesh
+from cari4d.perception.object_mesh import ObjectMesh
 from cari4d.object.scale_search import ScaleSearchConfig, search_scale
 from cari4d.core.types import Camera, Frame
 

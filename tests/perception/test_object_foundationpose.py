@@ -10,7 +10,7 @@ from cari4d.core.errors import BackendUnavailable
 from cari4d.perception.foundationpose import FoundationPoseConfig, FoundationPoseGenerator
 from cari4d.perception.factory import make_pose_generator
 from cari4d.perception.object_pose import PoseObservation
-from cari4d.perception.object_shape import ObjectMesh
+from cari4d.perception.object_mesh import ObjectMesh
 from cari4d.core.types import Camera
 
 

@@ -15,7 +15,7 @@ from cari4d.perception.object_pose import (
     mask_roi,
     sample_into_roi,
 )
-from cari4d.perception.object_shape import ObjectMesh
+from cari4d.perception.object_mesh import ObjectMesh
 from cari4d.core.types import Camera
 
 

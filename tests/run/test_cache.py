@@ -13,11 +13,12 @@ import torch
 
 from cari4d.core.errors import InputError
 from cari4d.perception.human_pose import HumanObservations
-from cari4d.perception.object_shape import ObjectMesh
+from cari4d.perception.object_mesh import ObjectMesh
 from cari4d.run import cache as cache_mod
 from cari4d.run.cache import CACHE_FORMAT, StageCache
 from cari4d.run.cache_codec import CACHEABLE_DATACLASSES, UncacheableType, type_name
 from cari4d.object.selection import SelectionResult
+from cari4d.run.object_masks import ObjectMasks
 from cari4d.run.stages import DepthOutput, HumanOutput, JointOutput, MetricObject, RefineOutput, ScaleOutput
 
 
@@ -64,6 +65,9 @@ def stage_outputs(T=7, H=12, W=16):
         "depth": DepthOutput(rng.random((T, H, W)).astype(np.float32), "unidepth"),
         "depth_body": DepthOutput(None, "body", rng.normal(size=(T, 2, 3)), rng.random(T)),
         "human_observe": obs,
+        "object_masks": ObjectMasks(np.packbits(rng.random((T, H, W)) > 0.5, axis=-1), W, 2, "box",
+                                    rng.random(T) > 0.8, {"lost_frames": 1, "start_area_px": 40}),
+        "object_masks_sequence": ObjectMasks(None, W, 0, "sequence"),
         "object_shape": _mesh(rng),
         "scale": ScaleOutput(_mesh(rng), 0.43, [(np.float64(0.4), 0.81), (0.5, float("nan"))], True),
         "scale_provisional": ScaleOutput(_mesh(rng), 0.43, [], False, True, {"anchor": "person", "guess": 0.4}),

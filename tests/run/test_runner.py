@@ -122,14 +122,20 @@ def test_sensor_depth_without_depth_fails_at_start_naming_the_body_source(seq, t
         run_sequence(s, tmp_path / "out", cfg, show_progress=False)
 
 
-def test_no_depth_and_no_object_mesh_is_one_sentence_naming_the_mesh(seq, tmp_path):
+def test_no_depth_and_no_object_mesh_builds_the_shape_from_the_silhouette(seq, tmp_path):
     s = tmp_path / "nodepth"
     shutil.copytree(seq, s)
     shutil.rmtree(s / "depth")
     for mesh in s.glob("object_mesh.*"):
         mesh.unlink()
-    with pytest.raises(InputError, match="no depth and no object mesh.*--object-mesh"):
-        run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
+    run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False, outputs=False)
+    info = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert info["config"]["object_shape"]["backend"] == "silhouette"
+    gt = load_result(s / "gt" / "gt.npz").object
+    res = load_result(tmp_path / "out" / "result.npz").object
+    # the silhouette's mesh at the hands' scale: its size within a factor 2 of the truth's
+    ratio = np.linalg.norm(np.ptp(res.vertices, 0)) / np.linalg.norm(np.ptp(gt.vertices, 0))
+    assert 0.5 < ratio < 2.0
 
 
 def test_no_person_is_one_clear_sentence(seq, tmp_path):

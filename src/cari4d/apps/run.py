@@ -9,21 +9,28 @@ from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
 
 
-def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=None, object_mesh=None) -> dict:
+def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=None, object_mesh=None,
+                   object_box=None, object_point=None, object_frame=None, shape=None) -> dict:
     """The nested config overrides of the input flags that were given (a flag left out keeps the
-    config file's value); `apply_overrides` checks the depth source's name."""
+    config file's value); `apply_overrides` checks the depth source's and the shape's names."""
     from dataclasses import replace
 
     from cari4d.io.input_options import InputOptions, validate_input_options
+    from cari4d.object.prompt import parse_box, parse_point
 
     given = {k: v for k, v in (("max_size", max_size), ("fov_deg", fov), ("fx", fx),
-                               ("object_mask", None if object_mask is None else str(object_mask))) if v is not None}
+                               ("object_mask", None if object_mask is None else str(object_mask)),
+                               ("object_box", None if object_box is None else parse_box(object_box)),
+                               ("object_point", None if object_point is None else parse_point(object_point)),
+                               ("object_frame", object_frame)) if v is not None}
     validate_input_options(replace(InputOptions(), **given))
     out: dict = {"input": given} if given else {}
     if depth is not None:
         out["depth"] = {"backend": depth}
     if object_mesh is not None:
         out["object_template"] = str(object_mesh)
+    if shape is not None:
+        out["object_shape"] = {"backend": shape}
     return out
 
 

@@ -31,12 +31,19 @@ class InputOptions:
         used when there is no camera.json.
     object_mask: a PNG of frame 0's object mask, at the original or the working size; supplies it
         for a bare video file and replaces masks/object/000000.png of a folder.
+    object_box: (x0, y0, x1, y1) around the object in frame ``object_frame``, pixels of the video
+        as it plays (the original size); the object_masks stage turns it into a mask.
+    object_point: (x, y) on the object in frame ``object_frame``, likewise.
+    object_frame: the frame the box or point belongs to.
     """
 
     max_size: int = 960
     fov_deg: float | None = None
     fx: float | None = None
     object_mask: str | None = None
+    object_box: tuple[float, float, float, float] | None = None
+    object_point: tuple[float, float] | None = None
+    object_frame: int = 0
 
 
 # Library callers that pass no options get the frames as stored, as before these options existed.
@@ -53,6 +60,12 @@ def validate_input_options(options: InputOptions) -> InputOptions:
     if fx is not None and not (isinstance(fx, (int, float)) and math.isfinite(fx) and fx > 0):
         raise InputError(f"--fx {fx} is not a focal length; give a positive number of pixels of the original "
                          "video (e.g. --fx 1400 for a 1920-wide phone video).")
+    frame = options.object_frame
+    if not isinstance(frame, (int, np.integer)) or frame < 0:
+        raise InputError(f"--object-frame {frame} is not a frame index; give the index (0, 1, ...) of the frame "
+                         "that --object-box or --object-point marks.")
+    if options.object_box is not None and options.object_point is not None:
+        raise InputError("--object-box and --object-point both mark the object; give one of them.")
     size = options.max_size
     if not isinstance(size, (int, np.integer)) or (size != 0 and size < MIN_MAX_SIZE):
         raise InputError(f"--max-size {size} is too small; give the long side of the working frames in pixels, "

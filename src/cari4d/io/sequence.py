@@ -297,14 +297,10 @@ class SequenceReader:
         return resize_to(mask, self._work, nearest=True)
 
     def _validate_first_frame(self) -> None:
+        """A frame-0 mask that was given must mark something. Without one the run's object_masks
+        stage starts from --object-box / --object-point or proposes the object itself."""
         if 0 not in self._object_masks and self._mask0 is None:
-            if self.folder is None:
-                raise InputError(f"{self.path} is a video file without masks, and the first frame's object mask "
-                                 "is required; give it with --object-mask FILE (a PNG of the object in frame 0, "
-                                 "e.g. segmented with SAM).")
-            raise InputError(f"{self.folder / 'masks/object/000000.png'} is missing; the first frame's object "
-                             "mask is required (segment the object in frame 0, e.g. with SAM): add "
-                             "masks/object/000000.png to the folder or give --object-mask FILE.")
+            return
         frame = self[0]
         if not frame.object_mask.any():
             file = Path(self.options.object_mask) if self._mask0 is not None else self._object_masks[0]
@@ -321,6 +317,11 @@ class SequenceReader:
     @property
     def has_depth(self) -> bool:
         return bool(self._depth)
+
+    @property
+    def object_mask_frames(self) -> list[int]:
+        """The frames with an object mask of their own (a file, or --object-mask for frame 0)."""
+        return sorted(set(self._object_masks) | ({0} if self._mask0 is not None else set()))
 
     @property
     def has_human_masks(self) -> bool:

@@ -80,7 +80,7 @@ import numpy as np
 
 from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.core.types import Camera, Frame
-from cari4d.perception.object_shape import ObjectMesh
+from cari4d.perception.object_mesh import ObjectMesh
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""Object shape: a template mesh (normalised or metric) or a watertight mesh built from frame-0 RGB-D.
+"""Object shape: a template mesh (normalised or metric), or a closed mesh built from the video.
 
 Backends (``ObjectShapeConfig.backend``):
 
@@ -15,11 +15,15 @@ Backends (``ObjectShapeConfig.backend``):
   front and back are stitched along the silhouette into a closed (watertight) mesh coloured from the
   image. The object frame is the camera frame of frame 0 shifted to the mesh's bounding-box centre,
   so the frame-0 pose is a pure translation (``ObjectMesh.frame0_pose``).
+- ``silhouette``: no template and no depth: the mask inflated with round cross-sections, normalised
+  (`cari4d.perception.silhouette_shape`).
+- ``hunyuan3d``: Hunyuan3D-2's image-to-3D on the masked object crop, normalised
+  (`cari4d.perception.hunyuan3d`; needs hy3dgen and its weights, not run here).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 from pathlib import Path
 
@@ -27,39 +31,14 @@ import numpy as np
 
 from cari4d.core.errors import InputError
 from cari4d.core.types import Camera, Frame
-
-
-@dataclass
-class ObjectMesh:
-    """Object mesh in its own frame. ``normalized`` meshes still need a metric scale."""
-
-    vertices: np.ndarray  # (V, 3) float64
-    faces: np.ndarray  # (F, 3) int64
-    vertex_colors: np.ndarray | None = None  # (V, 3) uint8
-    normalized: bool = False
-    frame0_pose: np.ndarray | None = None  # (4, 4) object -> camera at frame 0, when known (rgbd backend)
-
-    def scaled(self, scale: float) -> "ObjectMesh":
-        """The mesh with vertices multiplied by ``scale`` about the object origin, marked metric."""
-        pose = None
-        if self.frame0_pose is not None:
-            pose = self.frame0_pose.copy()
-        return replace(self, vertices=self.vertices * float(scale), normalized=False, frame0_pose=pose)
-
-    @property
-    def half_extent(self) -> float:
-        """Longest half side of the axis-aligned bounding box."""
-        return float((self.vertices.max(0) - self.vertices.min(0)).max() / 2.0)
-
-    def to_trimesh(self):
-        import trimesh
-
-        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=self.vertex_colors, process=False)
+from cari4d.perception.hunyuan3d import Hunyuan3DConfig
+from cari4d.perception.object_mesh import ObjectMesh, closed_shell, remove_pinches
 
 
 @dataclass
 class ObjectShapeConfig:
-    backend: Literal["template", "rgbd"] = "template"
+    # template: the given mesh; without one, rgbd where there is object depth, else silhouette
+    backend: Literal["template", "rgbd", "silhouette", "hunyuan3d"] = "template"
     metric: bool | None = None  # None: decide from the extent; True/False: the user says so
     normalized_half_extent_tolerance: float = 0.05  # docs/method.md §1: normalised = longest axis spans [-1, 1]
     # rgbd backend
@@ -68,6 +47,7 @@ class ObjectShapeConfig:
     thickness_ratio: float = 1.0  # assumed depth extent, x the smaller lateral extent (at least)
     depth_jump: float = 0.05  # metres; grid neighbours further apart in depth are not one surface
     erode_px_at_1m: float = 2.0  # boundary erosion radius in px at 1 m; scales as 1/depth (small objects survive)
+    hunyuan3d: Hunyuan3DConfig = field(default_factory=Hunyuan3DConfig)  # the hunyuan3d backend
 
 
 def load_template(path: str | Path) -> ObjectMesh:
@@ -129,8 +109,17 @@ def build_object_mesh(frame0: Frame, camera: Camera, template=None, cfg: ObjectS
         else:
             mesh.normalized = not cfg.metric
         return mesh
+    if cfg.backend == "silhouette":
+        from cari4d.perception.silhouette_shape import mesh_from_silhouette
+
+        return mesh_from_silhouette(frame0, camera, cfg.grid_cells)
+    if cfg.backend == "hunyuan3d":
+        from cari4d.perception.hunyuan3d import mesh_from_hunyuan3d
+
+        return mesh_from_hunyuan3d(frame0, camera, cfg.hunyuan3d)
     if cfg.backend not in ("template", "rgbd"):
-        raise InputError(f"Unknown object shape backend '{cfg.backend}' (use 'template' or 'rgbd').")
+        raise InputError(f"Unknown object shape backend '{cfg.backend}' (use 'template', 'rgbd', 'silhouette' or "
+                         "'hunyuan3d').")
     return mesh_from_rgbd(frame0, camera, cfg)
 
 
@@ -149,40 +138,6 @@ def _depth_scaled_erosion(mask: np.ndarray, depth: np.ndarray, px_at_1m: float) 
     return out if out.sum() >= 0.3 * mask.sum() else mask
 
 
-def _remove_pinches(cells: np.ndarray) -> np.ndarray:
-    """Fill cells until no two cells touch only at a corner (keeps the stitched surface manifold)."""
-    cells = cells.copy()
-    for _ in range(64):
-        a, b, c, d = cells[:-1, :-1], cells[:-1, 1:], cells[1:, :-1], cells[1:, 1:]
-        diag1 = a & d & ~b & ~c
-        diag2 = b & c & ~a & ~d
-        if not (diag1.any() or diag2.any()):
-            break
-        ii, jj = np.nonzero(diag1 | diag2)
-        cells[ii, jj + 1] = True  # fill the upper-right cell of each offending 2x2 block
-        cells[ii, jj] = True
-    return cells
-
-
-def _closed_shell(cells: np.ndarray, vid: np.ndarray, front: np.ndarray, back: np.ndarray):
-    """(vertices, faces) of the front height field's kept ``cells`` (two triangles each, corners
-    ``vid``), its mirrored back and the side walls joining them along the boundary."""
-    nv = len(front)
-    ci, cj = np.nonzero(cells)
-    a, b = vid[ci, cj], vid[ci, cj + 1]
-    c, d = vid[ci + 1, cj], vid[ci + 1, cj + 1]
-    tri_front = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-    tri_back = tri_front[:, ::-1] + nv
-    # Side walls along the boundary: directed edges of the front that no other front face uses.
-    e = np.concatenate([tri_front[:, [0, 1]], tri_front[:, [1, 2]], tri_front[:, [2, 0]]])
-    key = np.minimum(e[:, 0], e[:, 1]) * (2 * nv) + np.maximum(e[:, 0], e[:, 1])
-    uniq, counts = np.unique(key, return_counts=True)
-    boundary = e[np.isin(key, uniq[counts == 1])]
-    i0, i1 = boundary[:, 0], boundary[:, 1]
-    walls = np.concatenate([np.stack([i1, i0, i0 + nv], 1), np.stack([i1, i0 + nv, i1 + nv], 1)])
-    return np.concatenate([front, back]), np.concatenate([tri_front, tri_back, walls])
-
-
 def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None = None) -> ObjectMesh:
     """Watertight mesh from frame 0's masked depth: front height field + mirrored back + side walls."""
     import trimesh
@@ -190,8 +145,8 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
 
     cfg = cfg or ObjectShapeConfig()
     if frame0.depth is None or frame0.object_mask is None:
-        raise InputError("The rgbd object shape backend needs depth and an object mask in frame 0; "
-                         "give a template mesh instead.")
+        raise InputError("The rgbd object shape backend needs depth and an object mask in frame 0; give the "
+                         "object's mesh (--object-mesh), or build it from the mask alone with --shape silhouette.")
     depth = np.asarray(frame0.depth, np.float64)
     support = frame0.object_mask.astype(bool) & (depth > 0) & (depth < cfg.max_depth)
     if support.sum() < 16:
@@ -218,7 +173,7 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     dz = np.maximum.reduce([np.abs(zf[:-1, :-1] - zf[1:, 1:]), np.abs(zf[:-1, 1:] - zf[1:, :-1])])
     cells &= dz < cfg.depth_jump
     cells = ndimage.binary_fill_holes(cells)
-    cells = _remove_pinches(cells)
+    cells = remove_pinches(cells)
     if cells.sum() < 2:
         raise InputError("The object in frame 0 is too small to build a mesh from depth.")
     lab, n = ndimage.label(cells)
@@ -244,7 +199,7 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     # and make the back larger than the silhouette).
     axis = front.mean(0) / front.mean(0)[2]
     back = front + (z_back - z_front)[:, None] * axis
-    vertices, faces = _closed_shell(cells, vid, front, back)
+    vertices, faces = closed_shell(cells, vid, front, back)
 
     rgb = np.asarray(frame0.rgb)
     col = rgb[vv[used], uu[used]][:, :3].astype(np.uint8)

@@ -31,7 +31,7 @@ import numpy as np
 # Every dataclass a stage returns (directly or nested). Add a new stage output type here.
 CACHEABLE_DATACLASSES = (
     "cari4d.perception.human_pose:HumanObservations",
-    "cari4d.perception.object_shape:ObjectMesh",
+    "cari4d.perception.object_mesh:ObjectMesh",
     "cari4d.object.selection:SelectionResult",
     "cari4d.run.stages:DepthOutput",
     "cari4d.run.stages:ScaleOutput",
@@ -39,6 +39,7 @@ CACHEABLE_DATACLASSES = (
     "cari4d.run.stages:HumanOutput",
     "cari4d.run.stages:RefineOutput",
     "cari4d.run.stages:JointOutput",
+    "cari4d.run.object_masks:ObjectMasks",
 )
 _SCALAR_KINDS = "biufU"  # numpy scalar kinds whose .item() is a JSON value
 # Plain float lists this long (the joint optimisation's loss log: one value per step) travel as

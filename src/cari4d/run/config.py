@@ -28,6 +28,8 @@ from cari4d.object.selection import SelectionConfig
 from cari4d.joint.optimization import JointOptConfig
 from cari4d.object.scale_search import ScaleSearchConfig
 from cari4d.object.metric_anchor import MetricAnchorConfig
+from cari4d.object.mask_track import MaskTrackConfig
+from cari4d.object.prompt import PromptConfig
 from cari4d.io.input_options import InputOptions
 
 
@@ -66,6 +68,8 @@ class RunConfig:
     input: InputOptions = field(default_factory=InputOptions)  # frame size, intrinsics, frame-0 mask
     depth: DepthConfig = field(default_factory=DepthConfig)
     metric: MetricAnchorConfig = field(default_factory=MetricAnchorConfig)
+    prompt: PromptConfig = field(default_factory=PromptConfig)  # --object-box/--object-point, the proposal
+    mask_track: MaskTrackConfig = field(default_factory=MaskTrackConfig)  # later frames' object masks
     human: MediapipeConfig = field(default_factory=MediapipeConfig)
     object_shape: ObjectShapeConfig = field(default_factory=ObjectShapeConfig)
     scale: ScaleSearchConfig = field(default_factory=ScaleSearchConfig)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from cari4d.run import stages
+from cari4d.run import object_masks, stages
 
 
 @dataclass(frozen=True)
@@ -34,11 +34,13 @@ STAGES: tuple[Stage, ...] = (
     # must not be recomputed when the body fit's settings change
     Stage("depth", stages.depth, (), ("depth",),
           "DepthOutput", "metric depth: the sequence's own, a monocular estimate, or the body as the ruler"),
-    Stage("object_shape", stages.object_shape, ("depth",), ("object_template", "object_shape"),
-          "ObjectMesh", "the object template, or a mesh from frame 0's RGB-D"),
-    Stage("scale", stages.scale, ("object_shape", "depth"), ("pose_backend", "scale", "pose", "metric"),
+    Stage("object_masks", object_masks.object_masks, ("human_observe",), ("prompt", "mask_track"),
+          "ObjectMasks", "the object's mask in every frame, from a mask, a box or point prompt, or a proposal"),
+    Stage("object_shape", stages.object_shape, ("depth", "object_masks"), ("object_template", "object_shape"),
+          "ObjectMesh", "the object template, or a mesh from RGB-D or from the silhouette"),
+    Stage("scale", stages.scale, ("object_shape", "depth", "object_masks"), ("pose_backend", "scale", "pose", "metric"),
           "ScaleOutput", "metric scale of a normalised template (provisional without object depth)"),
-    Stage("object_track", stages.object_track, ("scale", "human_observe", "depth"),
+    Stage("object_track", stages.object_track, ("scale", "human_observe", "depth", "object_masks"),
           ("pose_backend", "pose", "selection"),
           "SelectionResult", "object pose per frame, chosen among hypotheses through occlusions"),
     Stage("object_metric", stages.object_metric, ("object_track", "scale", "depth"), ("metric",),
@@ -49,7 +51,7 @@ STAGES: tuple[Stage, ...] = (
           ("refine",), "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
     Stage("contacts", stages.contacts, ("refine",), ("contacts",),
           "ndarray (T, 2)", "hand contacts: CoCoNet's, else the geometric estimator's"),
-    Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe"), ("joint_opt",),
+    Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe", "object_masks"), ("joint_opt",),
           "JointOutput", "contact-aware joint optimisation of body and object"),
 )
 NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)

@@ -25,8 +25,9 @@ class DepthFrames:
     one (``maps``), the fitted body's depth with the ``body`` source (``body``: a BodyDepth; no
     object depth then), the sequence's own depth/ otherwise."""
 
-    def __init__(self, reader, maps, body=None, no_depth: bool = False):
+    def __init__(self, reader, maps, body=None, no_depth: bool = False, object_masks=None):
         self.reader, self.maps, self.body, self.no_depth = reader, maps, body, no_depth
+        self.object_masks = object_masks  # the object_masks stage's ObjectMasks, or None
 
     def __len__(self):
         return len(self.reader)
@@ -39,14 +40,16 @@ class DepthFrames:
             f.depth = self.body.depth(t)
         elif self.no_depth:  # the body source ignores a depth/ folder the sequence may have
             f.depth = None
+        if self.object_masks is not None and self.object_masks.packed is not None:
+            f.object_mask = self.object_masks.mask(t)
         return f
 
 
 class HumanMaskedFrames(DepthFrames):
     """Frames whose missing human masks are filled from the human estimator's person masks."""
 
-    def __init__(self, reader, maps, person_masks, body=None, no_depth: bool = False):
-        super().__init__(reader, maps, body, no_depth)
+    def __init__(self, reader, maps, person_masks, body=None, no_depth: bool = False, object_masks=None):
+        super().__init__(reader, maps, body, no_depth, object_masks)
         self.person_masks = person_masks
 
     def __getitem__(self, t: int) -> Frame:
@@ -62,9 +65,18 @@ def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
     maps = ctx.outputs["depth"].maps
     is_body = ctx.outputs["depth"].backend == "body"
     body = body_depth_frames(ctx) if body_depth and is_body else None
+    masks = ctx.outputs.get("object_masks")
     if not with_person_masks or "human_observe" not in ctx.outputs:
-        return DepthFrames(ctx.reader, maps, body, is_body)
-    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body, is_body)
+        return DepthFrames(ctx.reader, maps, body, is_body, masks)
+    return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body, is_body, masks)
+
+
+def object_mask_at(ctx, t: int) -> np.ndarray | None:
+    """Frame t's object mask: the object_masks stage's, else the sequence's own."""
+    masks = ctx.outputs.get("object_masks")
+    if masks is not None and masks.packed is not None:
+        return masks.mask(t)
+    return ctx.reader.object_mask(t)
 
 
 def fitted_track(ctx):
@@ -93,17 +105,18 @@ def human_masks(ctx) -> list:
 
 def check_inputs(reader, cfg):
     """Start-up checks that would otherwise fail minutes into the run; returns ``cfg`` with the
-    depth source resolved (``auto`` -> ``sensor`` or ``body``), as run.json records it."""
+    depth source (``auto`` -> ``sensor`` or ``body``) and the shape backend resolved, as run.json
+    records them."""
     from cari4d.perception.depth import resolve_depth_source
 
     cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
     if cfg.depth.backend == "body" and cfg.human_fit.w_root_depth == 0:
         # without depth the fit's own depth drifts in crouches: hold it to the PnP solve
         cfg = replace(cfg, human_fit=replace(cfg.human_fit, w_root_depth=BODY_ROOT_DEPTH_WEIGHT))
-    if cfg.depth.backend == "body" and template_path_of(reader, cfg) is None:
-        raise InputError(f"{reader.path} has no depth and no object mesh: without depth the object's shape "
-                         "cannot be built from frame 0; give the object's mesh (SEQ/object_mesh.obj or "
-                         "--object-mesh FILE), or depth/ (sensor or precomputed metric depth).")
+    if cfg.object_shape.backend == "template" and template_path_of(reader, cfg) is None:
+        # no mesh given: built from frame 0's RGB-D where there is object depth, else the silhouette
+        shape = "silhouette" if cfg.depth.backend == "body" else "rgbd"
+        cfg = replace(cfg, object_shape=replace(cfg.object_shape, backend=shape))
     if cfg.body_model != "anny":
         from cari4d.body import load_body_model
 
@@ -188,13 +201,24 @@ def template_path_of(reader, cfg) -> Path | None:
     return next((reader.path / n for n in MESH_NAMES if (reader.path / n).is_file()), None)
 
 
+def prompt_frame(ctx) -> int:
+    """The frame the object's mask was given or proposed on (frame 0 for a masked sequence)."""
+    masks = ctx.outputs.get("object_masks")
+    return 0 if masks is None else masks.frame
+
+
+def shape_frame(ctx, backend: str) -> int:
+    """The frame a shape is built from: frame 0 for RGB-D (its pose is frame 0's), else the prompt's."""
+    return 0 if backend == "rgbd" else prompt_frame(ctx)
+
+
 def object_shape(ctx):
     from cari4d.perception.object_shape import build_object_mesh
 
     template = template_path_of(ctx.reader, ctx.cfg)
-    cfg = ctx.cfg.object_shape if template is not None else replace(ctx.cfg.object_shape, backend="rgbd")
+    cfg = ctx.cfg.object_shape
     ctx.progress(0, 1)
-    mesh = build_object_mesh(_frames(ctx, False)[0], ctx.camera, template, cfg)
+    mesh = build_object_mesh(_frames(ctx, False)[shape_frame(ctx, cfg.backend)], ctx.camera, template, cfg)
     ctx.progress(1, 1)
     return mesh
 
@@ -227,11 +251,12 @@ def scale(ctx) -> ScaleOutput:
     if dep.hands is not None:
         from cari4d.object.metric_anchor import provisional_scale
 
-        s, info = provisional_scale(_frames(ctx, False)[0], ctx.camera, mesh, _generator(ctx), dep.hands[0],
-                                    float(dep.person_depth[0]), ctx.cfg.metric)
+        a = prompt_frame(ctx)
+        s, info = provisional_scale(_frames(ctx, False)[a], ctx.camera, mesh, _generator(ctx), dep.hands[a],
+                                    float(dep.person_depth[a]), ctx.cfg.metric)
         return ScaleOutput(mesh.scaled(s), s, [], False, True, info)
     ctx.progress(0, 1)
-    res = search_scale(_frames(ctx, False)[0], ctx.camera, mesh, _generator(ctx), ctx.cfg.scale)
+    res = search_scale(_frames(ctx, False)[prompt_frame(ctx)], ctx.camera, mesh, _generator(ctx), ctx.cfg.scale)
     ctx.progress(1, 1)
     return ScaleOutput(mesh.scaled(res.scale), float(res.scale), list(res.curve), True)
 
@@ -373,7 +398,7 @@ def joint_opt(ctx) -> JointOutput:
     ref = ctx.outputs["refine"]
     if ctx.cfg.joint_opt.n_steps <= 0:
         return JointOutput(ref.params, ref.object_pose, {}, {}, 0)
-    obj_masks = [ctx.reader.object_mask(t) for t in range(len(ctx.reader))]
+    obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
                          object_masks=obj_masks, human_masks=human_masks(ctx), cfg=ctx.cfg.joint_opt,

@@ -1,0 +1,94 @@
+"""Object shape from one silhouette: the ``silhouette`` backend, for RGB alone with no template.
+
+A single mask says nothing about depth, so the unseen dimension is a prior: the silhouette is
+*inflated* as if every cross-section were round. For a pixel at distance ``d`` (pixels) from the
+mask's boundary, with ``R`` the largest such distance (the mask's inscribed radius), the surface
+lies ``sqrt(d (2R - d))`` pixels in front of and behind the silhouette's plane: a disc becomes a
+sphere, a bar seen side-on becomes a cylinder (a bottle, a cup, a stick), a rectangle seen
+face-on becomes a cylinder whose depth is its shorter side. The two surfaces are sampled on the
+same grid as the ``rgbd`` backend and stitched along the silhouette into a closed mesh coloured
+from the image (`object_shape.closed_shell`).
+
+The size is unknown too (a small near object and a large far one cast the same silhouette): the
+mesh is returned *normalised* (longest half-extent 1, centred), and the metric scale comes later
+from the hands (`cari4d.object.metric_anchor`) or the depth (`cari4d.object.scale_search`).
+The object frame's axes are the camera's at the frame the mask belongs to.
+
+What it cannot know: concavities (a bowl's inside), a depth unlike the round prior (a flat book
+seen face-on comes out as thick as it is narrow), and parts the hand hides in that frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cari4d.core.errors import InputError
+from cari4d.core.types import Camera, Frame
+
+MIN_MASK_PIXELS = 16  # fewer mask pixels than this do not outline a shape
+
+
+def _largest_blob(mask: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask)
+    if n > 1:
+        mask = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+    return ndimage.binary_fill_holes(mask)
+
+
+def inflation_depth(mask: np.ndarray) -> np.ndarray:
+    """(H, W) half-thickness in pixels of the round-section prior, 0 outside ``mask``."""
+    from scipy import ndimage
+
+    d = ndimage.distance_transform_edt(mask)
+    r = float(d.max())
+    return np.sqrt(np.clip(d * (2.0 * r - d), 0.0, None)) * mask
+
+
+def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48) -> "ObjectMesh":
+    """A closed, normalised mesh inflated from ``frame.object_mask`` (see the module docstring)."""
+    from cari4d.perception.object_mesh import ObjectMesh, closed_shell, remove_pinches
+
+    if frame.object_mask is None or np.count_nonzero(frame.object_mask) < MIN_MASK_PIXELS:
+        raise InputError(f"The object mask of frame {frame.index} has fewer than {MIN_MASK_PIXELS} pixels, too "
+                         "few to outline the object's shape; mark the object (--object-box or --object-mask) in a "
+                         "frame where it is clearly visible, or give its mesh with --object-mesh.")
+    mask = _largest_blob(np.asarray(frame.object_mask, bool))
+    half = inflation_depth(mask)
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
+    step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / grid_cells)))
+    gy = np.arange(y0, y1 + step, step)
+    gx = np.arange(x0, x1 + step, step)
+    gy, gx = gy[gy < mask.shape[0]], gx[gx < mask.shape[1]]
+    inside = mask[np.ix_(gy, gx)]
+    cells = remove_pinches(inside[:-1, :-1] & inside[:-1, 1:] & inside[1:, :-1] & inside[1:, 1:])
+    if cells.sum() < 2:
+        raise InputError(f"The object in frame {frame.index} is too small to build a mesh from its mask; mark it in "
+                         "a frame where it is larger, raise --max-size, or give --object-mesh.")
+    used = np.zeros(inside.shape, bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            used[di : di + cells.shape[0], dj : dj + cells.shape[1]] |= cells
+    vid = -np.ones(used.shape, np.int64)
+    vid[used] = np.arange(used.sum())
+    uu, vv = np.meshgrid(gx, gy)
+    # On the plane z = 1 (any depth would do: the mesh is normalised below); the thickness is in
+    # pixels, so it converts with the focal length, along the ray through the object's centre.
+    plane = np.stack([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, np.ones_like(uu, float)], -1)
+    pts = plane[used]
+    axis = pts.mean(0) / pts.mean(0)[2]
+    h = (half[vv[used], uu[used]] / camera.fx)[:, None]
+    h = np.maximum(h, 0.25 * step / camera.fx)  # the rim keeps a sliver of thickness: no zero-area walls
+    vertices, faces = closed_shell(cells, vid, pts - h * axis, pts + h * axis)
+    import trimesh
+
+    shell = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.repair.fix_normals(shell)
+    vertices, faces = np.asarray(shell.vertices), np.asarray(shell.faces, np.int64)
+    col = np.asarray(frame.rgb)[vv[used], uu[used]][:, :3].astype(np.uint8)
+    centre = (vertices.max(0) + vertices.min(0)) / 2.0
+    vertices = vertices - centre
+    vertices /= np.abs(vertices).max(0).max()
+    return ObjectMesh(vertices, faces, np.concatenate([col, col]), normalized=True)

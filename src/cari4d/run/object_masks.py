@@ -1,0 +1,123 @@
+"""The object_masks stage: the object's visible mask in every frame, from whatever the user gave.
+
+Where it starts (docs/object_from_video.md), in this order:
+
+1. masks the sequence has for every frame (masks/object/): used as they are, nothing computed;
+2. a mask of one frame (--object-mask, or masks/object/ for some frames): propagated to the rest;
+3. ``--object-box X0,Y0,X1,Y1`` or ``--object-point X,Y`` on frame ``--object-frame N``
+   (pixels of the video as it plays): GrabCut with the person excluded, then propagated;
+4. nothing: an automatic proposal near the detected hands (a background model over the video);
+   when nothing plausible is found, one sentence naming --object-box.
+
+Propagation (`cari4d.object.mask_track`) follows the object with sparse optical flow and refines
+each warped mask against the image; the frames the sequence masks itself keep their own masks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cari4d.core.errors import InputError
+
+# mediapipe hand landmarks whose confidence reaches this count as a detected hand
+HAND_CONFIDENCE = 0.5
+PROPOSAL_SAMPLES = 20  # frames sampled over the video for the proposal's background model
+
+
+@dataclass
+class ObjectMasks:
+    """Per-frame object masks of the stage; ``packed`` None: the sequence's own masks are used."""
+
+    packed: np.ndarray | None  # (T, H, ceil(W / 8)) uint8, np.packbits along the last axis
+    width: int
+    frame: int  # the frame the masks start from (the prompt's, the given mask's)
+    source: str  # "sequence", "mask", "box", "point" or "proposal"
+    lost: np.ndarray | None = None  # (T,) bool: frames where the propagation found no object
+    info: dict = field(default_factory=dict)
+
+    def mask(self, t: int) -> np.ndarray | None:
+        if self.packed is None:
+            return None
+        return np.unpackbits(self.packed[t], axis=-1, count=self.width).astype(bool)
+
+
+def hand_points(obs, t: int) -> np.ndarray:
+    """(N, 2) pixel centres of the hands detected in frame t (mediapipe's hand landmarks)."""
+    pts = []
+    for s in range(obs.hands2d.shape[1]):
+        ok = obs.hands_conf[t, s] >= HAND_CONFIDENCE
+        if ok.any():
+            pts.append(obs.hands2d[t, s][ok].mean(0))
+    return np.asarray(pts, np.float64).reshape(-1, 2)
+
+
+def _to_working(reader, values, flag: str) -> tuple:
+    """Pixel coordinates of the video as it plays -> the working frames' (``--max-size``)."""
+    width, height = reader.original_size
+    xs, ys = values[0::2], values[1::2]
+    if max(xs) < 0 or min(xs) >= width or max(ys) < 0 or min(ys) >= height:
+        raise InputError(f"{flag} {','.join(f'{v:g}' for v in values)} lies outside the video's {width}x{height} "
+                         "frames; give pixels of the frame as the video plays (x right, y down from the top-left).")
+    k = reader.camera.width / width
+    return tuple(float(v) * k for v in values)
+
+
+def _person_mask(ctx, t: int):
+    from cari4d.run.stages import human_masks
+
+    return human_masks(ctx)[t]
+
+
+def _start_mask(ctx) -> tuple[int, np.ndarray, str, dict]:
+    """(frame, mask, source, info) the propagation starts from."""
+    from cari4d.object import prompt
+
+    reader, opts = ctx.reader, ctx.cfg.input
+    given = reader.object_mask_frames
+    if given and opts.object_box is None and opts.object_point is None:
+        return given[0], reader.object_mask(given[0]), "mask", {}
+    t = opts.object_frame
+    if t >= len(reader):
+        raise InputError(f"--object-frame {t} is beyond the video's {len(reader)} frames; give a frame index "
+                         f"between 0 and {len(reader) - 1}.")
+    rgb, person = reader.rgb(t), _person_mask(ctx, t)
+    if opts.object_box is not None:
+        box = _to_working(reader, opts.object_box, "--object-box")
+        return t, prompt.mask_from_box(rgb, box, person, ctx.cfg.prompt), "box", {}
+    if opts.object_point is not None:
+        point = _to_working(reader, opts.object_point, "--object-point")
+        return t, prompt.mask_from_point(rgb, point, person, ctx.cfg.prompt), "point", {}
+    sample = np.unique(np.linspace(0, len(reader) - 1, min(PROPOSAL_SAMPLES, len(reader))).round().astype(int))
+    sample = np.union1d(sample, [t])
+    frames = [reader.rgb(int(i)) for i in sample]
+    hands = hand_points(ctx.outputs["human_observe"], t)
+    mask, info = prompt.propose_object_mask(frames, int(np.flatnonzero(sample == t)[0]), person, hands,
+                                            ctx.cfg.prompt)
+    if mask is None:
+        raise InputError(prompt.no_proposal_message(info.get("reason", "no candidate region")))
+    return t, mask, "proposal", info
+
+
+def object_masks(ctx) -> ObjectMasks:
+    from cari4d.object.mask_track import propagate_masks
+
+    reader = ctx.reader
+    T, (H, W) = len(reader), reader.camera.size
+    own = np.zeros(T, bool)
+    own[reader.object_mask_frames] = True
+    no_prompt = ctx.cfg.input.object_box is None and ctx.cfg.input.object_point is None
+    if all(own) and no_prompt:
+        return ObjectMasks(None, W, 0, "sequence")
+    start, mask, source, info = _start_mask(ctx)
+    track = propagate_masks(reader.rgb, T, start, np.asarray(mask, bool), lambda t: _person_mask(ctx, t),
+                            ctx.cfg.mask_track, progress=ctx.progress)
+    packed = np.array(track.masks, np.uint8)
+    packed[start] = np.packbits(np.asarray(mask, bool), axis=-1)
+    if source == "mask":  # the user's own masks win where they exist
+        for t in np.flatnonzero(own):
+            packed[t] = np.packbits(reader.object_mask(int(t)), axis=-1)
+    info = {**info, "lost_frames": int(np.count_nonzero(track.lost)),
+            "start_area_px": int(np.count_nonzero(mask))}
+    return ObjectMasks(packed, W, int(start), source, np.asarray(track.lost, bool), info)
