@@ -146,7 +146,7 @@ def test_no_person_is_one_clear_sentence(seq, tmp_path):
     for p in (s / "rgb").iterdir():
         write_png(p, np.full((240, 320, 3), 90, np.uint8))
     shutil.rmtree(s / "masks" / "human")
-    with pytest.raises(InputError, match="No person was found"):
+    with pytest.raises(InputError, match="No person and no hand was found"):
         run_sequence(s, tmp_path / "out", load_config(overrides=TINY), show_progress=False)
 
 

@@ -181,9 +181,9 @@ def human_observe(ctx):
     est = make_human_estimator(ctx.cfg.human_backend, ctx.cfg.human if ctx.cfg.human_backend == "mediapipe" else None)
     # the human estimators read colour only: the frames as the sequence has them
     obs = est.estimate(DepthFrames(ctx.reader, None), ctx.camera, progress=ctx.progress)
-    if not obs.detected.any():
-        raise InputError(f"No person was found in any frame of {ctx.reader.path}; the method needs a person "
-                         "in view interacting with the object, most of the body visible (check the video; for "
+    if not obs.detected.any() and not (obs.hands_conf >= 0.5).any():
+        raise InputError(f"No person and no hand was found in any frame of {ctx.reader.path}; the method needs a "
+                         "person (or at least a hand) in view interacting with the object (check the video; for "
                          "small, distant people try --max-size 0 to keep the native resolution).")
     return obs
 
@@ -311,9 +311,21 @@ def human_fit(ctx) -> HumanOutput:
 
     obs = ctx.outputs["human_observe"]
     ctx.progress(0, 1)
+    if not obs.detected.any():
+        from cari4d.human.placeholder import body_at_the_hand
+
+        params, side = body_at_the_hand(obs, ctx.camera, ctx.body)
+        log.warning("no body in view in any frame, only a hand: the result's body is a stand-in placed at the %s "
+                    "hand (human_detected is False in every frame)", side)
+        return HumanOutput(ctx.body.params_to_numpy(params), np.asarray(obs.detected), {"stand_in": side})
     params, _track = fit_body_to_observations(obs, ctx.camera, ctx.body, ctx.cfg.human_fit)
     ctx.progress(1, 1)
     return HumanOutput(ctx.body.params_to_numpy(params.detach()), np.asarray(obs.detected), {})
+
+
+def body_in_view(ctx) -> bool:
+    """False when no frame had a body (a stand-in at the hand): nothing to refine the object against."""
+    return "stand_in" not in ctx.outputs["human_fit"].info
 
 
 def human_align(ctx) -> HumanOutput:
@@ -346,7 +358,7 @@ def refine(ctx) -> RefineOutput:
 
     human = ctx.outputs["human_align"]
     obj = ctx.outputs["object_metric"]
-    ckpt = resolve_checkpoint(ctx.cfg.refine) if ctx.cfg.refine.enabled else None
+    ckpt = resolve_checkpoint(ctx.cfg.refine) if ctx.cfg.refine.enabled and body_in_view(ctx) else None
     if ckpt is None:
         return RefineOutput(human.params, obj.poses, None, False, None)
     model, _ = load_coconet(ckpt, ctx.cfg.device)
@@ -396,7 +408,7 @@ def joint_opt(ctx) -> JointOutput:
     from cari4d.joint.optimization import optimize_joint
 
     ref = ctx.outputs["refine"]
-    if ctx.cfg.joint_opt.n_steps <= 0:
+    if ctx.cfg.joint_opt.n_steps <= 0 or not body_in_view(ctx):
         return JointOutput(ref.params, ref.object_pose, {}, {}, 0)
     obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
