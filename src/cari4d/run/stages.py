@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from cari4d.core.errors import InputError
-from cari4d.core.types import Frame, HOITrack, ObjectTrack
+from cari4d.core.types import HOITrack, ObjectTrack
+from cari4d.run.frames import DepthFrames, HumanMaskedFrames
 
 log = logging.getLogger(__name__)
 
@@ -18,45 +19,6 @@ MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
 # HumanFitConfig.w_root_depth with the body depth source (measured on synth-bench: person root
 # error 12.3 % -> 8.4 % of the distance, mean of five sequences, docs/monocular.md)
 BODY_ROOT_DEPTH_WEIGHT = 1000.0
-
-
-class DepthFrames:
-    """The sequence with each frame's depth taken from the depth stage: its estimate when it made
-    one (``maps``), the fitted body's depth with the ``body`` source (``body``: a BodyDepth; no
-    object depth then), the sequence's own depth/ otherwise."""
-
-    def __init__(self, reader, maps, body=None, no_depth: bool = False, object_masks=None):
-        self.reader, self.maps, self.body, self.no_depth = reader, maps, body, no_depth
-        self.object_masks = object_masks  # the object_masks stage's ObjectMasks, or None
-
-    def __len__(self):
-        return len(self.reader)
-
-    def __getitem__(self, t: int) -> Frame:
-        f = self.reader[t]
-        if self.maps is not None:
-            f.depth = self.maps[t]
-        elif self.body is not None:
-            f.depth = self.body.depth(t)
-        elif self.no_depth:  # the body source ignores a depth/ folder the sequence may have
-            f.depth = None
-        if self.object_masks is not None and self.object_masks.packed is not None:
-            f.object_mask = self.object_masks.mask(t)
-        return f
-
-
-class HumanMaskedFrames(DepthFrames):
-    """Frames whose missing human masks are filled from the human estimator's person masks."""
-
-    def __init__(self, reader, maps, person_masks, body=None, no_depth: bool = False, object_masks=None):
-        super().__init__(reader, maps, body, no_depth, object_masks)
-        self.person_masks = person_masks
-
-    def __getitem__(self, t: int) -> Frame:
-        f = super().__getitem__(t)
-        if f.human_mask is None and self.person_masks is not None:
-            f.human_mask = self.person_masks[t]
-        return f
 
 
 def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
