@@ -43,3 +43,11 @@ class HumanMaskedFrames(DepthFrames):
         if f.human_mask is None and self.person_masks is not None:
             f.human_mask = self.person_masks[t]
         return f
+
+
+def human_masks(ctx) -> list:
+    """Per-frame (H, W) bool human masks (the sequence's own, else the estimator's), None if unknown."""
+    if ctx.reader.has_human_masks:
+        return [ctx.reader.human_mask(t) for t in range(len(ctx.reader))]
+    masks = ctx.outputs["human_observe"].person_mask
+    return [None if masks is None else masks[t] for t in range(len(ctx.reader))]

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cari4d.core.errors import InputError
+from cari4d.run.frames import human_masks
 
 # mediapipe hand landmarks whose confidence reaches this count as a detected hand
 HAND_CONFIDENCE = 0.5
@@ -53,24 +54,29 @@ def hand_points(obs, t: int) -> np.ndarray:
     return np.asarray(pts, np.float64).reshape(-1, 2)
 
 
-def _to_working(reader, values, flag: str) -> tuple:
-    """Pixel coordinates of the video as it plays -> the working frames' (``--max-size``)."""
+def check_prompt(reader, opts) -> None:
+    """One sentence, at start-up, for a box or point outside the video or a frame beyond it."""
+    if opts.object_frame >= len(reader):
+        raise InputError(f"--object-frame {opts.object_frame} is beyond the video's {len(reader)} frames; give a "
+                         f"frame index between 0 and {len(reader) - 1}.")
     width, height = reader.original_size
-    xs, ys = values[0::2], values[1::2]
-    if max(xs) < 0 or min(xs) >= width or max(ys) < 0 or min(ys) >= height:
-        raise InputError(f"{flag} {','.join(f'{v:g}' for v in values)} lies outside the video's {width}x{height} "
-                         "frames; give pixels of the frame as the video plays (x right, y down from the top-left).")
-    k = reader.camera.width / width
+    for flag, values in (("--object-box", opts.object_box), ("--object-point", opts.object_point)):
+        if values is None:
+            continue
+        xs, ys = values[0::2], values[1::2]
+        if max(xs) < 0 or min(xs) >= width or max(ys) < 0 or min(ys) >= height:
+            raise InputError(f"{flag} {','.join(f'{v:g}' for v in values)} lies outside the video's "
+                             f"{width}x{height} frames; give pixels of the frame as the video plays (x right, y "
+                             "down from the top-left corner).")
+
+
+def _to_working(reader, values) -> tuple:
+    """Pixel coordinates of the video as it plays -> the working frames' (``--max-size``)."""
+    k = reader.camera.width / reader.original_size[0]
     return tuple(float(v) * k for v in values)
 
 
-def _person_mask(ctx, t: int):
-    from cari4d.run.stages import human_masks
-
-    return human_masks(ctx)[t]
-
-
-def _start_mask(ctx) -> tuple[int, np.ndarray, str, dict]:
+def _start_mask(ctx, persons: list) -> tuple[int, np.ndarray, str, dict]:
     """(frame, mask, source, info) the propagation starts from."""
     from cari4d.object import prompt
 
@@ -79,15 +85,12 @@ def _start_mask(ctx) -> tuple[int, np.ndarray, str, dict]:
     if given and opts.object_box is None and opts.object_point is None:
         return given[0], reader.object_mask(given[0]), "mask", {}
     t = opts.object_frame
-    if t >= len(reader):
-        raise InputError(f"--object-frame {t} is beyond the video's {len(reader)} frames; give a frame index "
-                         f"between 0 and {len(reader) - 1}.")
-    rgb, person = reader.rgb(t), _person_mask(ctx, t)
+    rgb, person = reader.rgb(t), persons[t]
     if opts.object_box is not None:
-        box = _to_working(reader, opts.object_box, "--object-box")
+        box = _to_working(reader, opts.object_box)
         return t, prompt.mask_from_box(rgb, box, person, ctx.cfg.prompt), "box", {}
     if opts.object_point is not None:
-        point = _to_working(reader, opts.object_point, "--object-point")
+        point = _to_working(reader, opts.object_point)
         return t, prompt.mask_from_point(rgb, point, person, ctx.cfg.prompt), "point", {}
     sample = np.unique(np.linspace(0, len(reader) - 1, min(PROPOSAL_SAMPLES, len(reader))).round().astype(int))
     sample = np.union1d(sample, [t])
@@ -104,14 +107,15 @@ def object_masks(ctx) -> ObjectMasks:
     from cari4d.object.mask_track import propagate_masks
 
     reader = ctx.reader
-    T, (H, W) = len(reader), reader.camera.size
+    T, W = len(reader), reader.camera.width
     own = np.zeros(T, bool)
     own[reader.object_mask_frames] = True
     no_prompt = ctx.cfg.input.object_box is None and ctx.cfg.input.object_point is None
     if all(own) and no_prompt:
         return ObjectMasks(None, W, 0, "sequence")
-    start, mask, source, info = _start_mask(ctx)
-    track = propagate_masks(reader.rgb, T, start, np.asarray(mask, bool), lambda t: _person_mask(ctx, t),
+    persons = human_masks(ctx)
+    start, mask, source, info = _start_mask(ctx, persons)
+    track = propagate_masks(reader.rgb, T, start, np.asarray(mask, bool), persons.__getitem__,
                             ctx.cfg.mask_track, progress=ctx.progress)
     packed = np.array(track.masks, np.uint8)
     packed[start] = np.packbits(np.asarray(mask, bool), axis=-1)

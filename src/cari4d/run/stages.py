@@ -11,7 +11,7 @@ import numpy as np
 
 from cari4d.core.errors import InputError
 from cari4d.core.types import HOITrack, ObjectTrack
-from cari4d.run.frames import DepthFrames, HumanMaskedFrames
+from cari4d.run.frames import DepthFrames, HumanMaskedFrames, human_masks
 
 log = logging.getLogger(__name__)
 
@@ -57,24 +57,18 @@ def body_depth_frames(ctx):
     return BodyDepth(fitted_track(ctx), ctx.camera, human_masks(ctx))
 
 
-def human_masks(ctx) -> list:
-    """Per-frame (H, W) bool human masks (the sequence's own, else the estimator's), None if unknown."""
-    if ctx.reader.has_human_masks:
-        return [ctx.reader.human_mask(t) for t in range(len(ctx.reader))]
-    masks = ctx.outputs["human_observe"].person_mask
-    return [None if masks is None else masks[t] for t in range(len(ctx.reader))]
-
-
 def check_inputs(reader, cfg):
     """Start-up checks that would otherwise fail minutes into the run; returns ``cfg`` with the
     depth source (``auto`` -> ``sensor`` or ``body``) and the shape backend resolved, as run.json
     records them."""
     from cari4d.perception.depth import resolve_depth_source
+    from cari4d.run.object_masks import check_prompt
 
     cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
     if cfg.depth.backend == "body" and cfg.human_fit.w_root_depth == 0:
         # without depth the fit's own depth drifts in crouches: hold it to the PnP solve
         cfg = replace(cfg, human_fit=replace(cfg.human_fit, w_root_depth=BODY_ROOT_DEPTH_WEIGHT))
+    check_prompt(reader, cfg.input)
     if cfg.object_shape.backend == "template" and template_path_of(reader, cfg) is None:
         # no mesh given: built from frame 0's RGB-D where there is object depth, else the silhouette
         shape = "silhouette" if cfg.depth.backend == "body" else "rgbd"
