@@ -46,8 +46,9 @@ def inflation_depth(mask: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(d * (2.0 * r - d), 0.0, None)) * mask
 
 
-def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48) -> "ObjectMesh":
-    """A closed, normalised mesh inflated from ``frame.object_mask`` (see the module docstring)."""
+def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, half_thickness=None) -> "ObjectMesh":
+    """A closed, normalised mesh inflated from ``frame.object_mask`` (see the module docstring).
+    ``half_thickness`` (mask -> (H, W) pixels) replaces the round prior (benchmarks compare others)."""
     from cari4d.perception.object_mesh import ObjectMesh, closed_shell, remove_pinches
 
     if frame.object_mask is None or np.count_nonzero(frame.object_mask) < MIN_MASK_PIXELS:
@@ -55,7 +56,7 @@ def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48) -> 
                          "few to outline the object's shape; mark the object (--object-box or --object-mask) in a "
                          "frame where it is clearly visible, or give its mesh with --object-mesh.")
     mask = _largest_blob(np.asarray(frame.object_mask, bool))
-    half = inflation_depth(mask)
+    half = (half_thickness or inflation_depth)(mask)
     ys, xs = np.nonzero(mask)
     y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
     step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / grid_cells)))
