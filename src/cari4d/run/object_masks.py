@@ -25,6 +25,7 @@ from cari4d.run.frames import human_masks
 # mediapipe hand landmarks whose confidence reaches this count as a detected hand
 HAND_CONFIDENCE = 0.5
 PROPOSAL_SAMPLES = 20  # frames sampled over the video for the proposal's background model
+HAND_GROW = 0.12  # a hand's landmark hull grown by this x its size covers the hand
 
 
 @dataclass
@@ -70,6 +71,35 @@ def check_prompt(reader, opts) -> None:
                              "down from the top-left corner).")
 
 
+def hand_mask(obs, t: int, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the detected hands of frame t, each the convex hull of its landmarks grown by
+    ``HAND_GROW`` of its size (the landmarks lie on the finger bones, not on their outline)."""
+    import cv2
+
+    out = np.zeros(shape, np.uint8)
+    for s in range(obs.hands2d.shape[1]):
+        ok = obs.hands_conf[t, s] >= HAND_CONFIDENCE
+        if ok.sum() < 3:
+            continue
+        pts = obs.hands2d[t, s][ok].astype(np.float32)
+        hull = cv2.convexHull(pts).reshape(-1, 2)
+        grow = max(1, int(round(HAND_GROW * float(np.linalg.norm(np.ptp(pts, axis=0))))))
+        cv2.fillConvexPoly(out, np.round(hull).astype(np.int32), 1)
+        out = cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    return out.astype(bool)
+
+
+def occluders(ctx) -> list:
+    """Per frame, the pixels where the person may hide the object: the sequence's human masks
+    (visible pixels), else the detected hands only. mediapipe's person segmentation takes in what
+    the person holds (91 % of the box's pixels in frame 85 of synth-bench 00), so excluding it
+    would cut the object out of its own mask."""
+    if ctx.reader.has_human_masks:
+        return human_masks(ctx)
+    obs = ctx.outputs["human_observe"]
+    return [hand_mask(obs, t, ctx.reader.camera.size) for t in range(len(ctx.reader))]
+
+
 def _to_working(reader, values) -> tuple:
     """Pixel coordinates of the video as it plays -> the working frames' (``--max-size``)."""
     k = reader.camera.width / reader.original_size[0]
@@ -113,7 +143,7 @@ def object_masks(ctx) -> ObjectMasks:
     no_prompt = ctx.cfg.input.object_box is None and ctx.cfg.input.object_point is None
     if all(own) and no_prompt:
         return ObjectMasks(None, W, 0, "sequence")
-    persons = human_masks(ctx)
+    persons = occluders(ctx)
     start, mask, source, info = _start_mask(ctx, persons)
     track = propagate_masks(reader.rgb, T, start, np.asarray(mask, bool), persons.__getitem__,
                             ctx.cfg.mask_track, progress=ctx.progress)
