@@ -30,6 +30,9 @@ def _full_inputs(tmp_path):
              "selection_jumps": [{"gap_start": 1, "target": 3, "chain": 1, "backward_frames": 2}],
              "loss_log": {"contact": [1.0, 0.5, 0.25], "j2d": [3.0, 2.0, 1.5]},
              "gt_contacts": (track.contacts > 0.5).astype(float)}
+    mask = np.zeros((24, 32), bool)
+    mask[5:15, 8:20] = True
+    extra["object_mask"] = (np.full((24, 32, 3), 90, np.uint8), mask, "frame 0, from the --object-box prompt")
     return track, extra
 
 
@@ -48,13 +51,15 @@ def test_report_has_every_section_with_data(tmp_path):
     # self-contained: the only reference that is not embedded is the link to the full video
     assert not re.search(r'src="(?!data:)', page)
     assert re.findall(r'href="([^"]+)"', page) == ["overlay.mp4"]
-    # every embedded image is a valid PNG: 4 stills + 5 plots (timings, scale, selection, losses, contacts)
+    # every embedded image is a valid PNG: 4 stills + the object mask + 5 plots (timings, scale,
+    # selection, losses, contacts)
     pngs = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
-    assert len(pngs) == 4 + 5
+    assert len(pngs) == 4 + 1 + 5
     for b in pngs:
         Image.open(io.BytesIO(base64.b64decode(b))).verify()
     assert 'src="data:video/mp4;base64,' in page  # a tiny overlay video is embedded
     assert "1.1" in _section(page, "Scale search") and "chosen 1.1" in page
+    assert "from the --object-box prompt" in _section(page, "Object mask")
     timings = _section(page, "Per-stage timings")
     assert ">1.25<" in timings and ">512<" in timings and ">yes<" in timings
     assert ">0.031<" in _section(page, "Metrics")

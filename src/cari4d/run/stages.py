@@ -19,6 +19,10 @@ MESH_NAMES = ("object_mesh.obj", "object_mesh.ply", "object_mesh.glb")
 # HumanFitConfig.w_root_depth with the body depth source (measured on synth-bench: person root
 # error 12.3 % -> 8.4 % of the distance, mean of five sequences, docs/monocular.md)
 BODY_ROOT_DEPTH_WEIGHT = 1000.0
+MASK_SOURCES = {"sequence": "the sequence's own masks", "mask": "the given mask, followed through the video",
+                "box": "the --object-box prompt, followed through the video",
+                "point": "the --object-point prompt, followed through the video",
+                "proposal": "the automatic proposal, followed through the video"}
 
 
 def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
@@ -449,6 +453,12 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     extra = {"scale_curve": ctx.outputs["scale"].curve, "scale": ctx.outputs["object_metric"].scale,
              "selection_jumps": ctx.outputs["object_track"].jumps, "loss_log": ctx.outputs["joint_opt"].loss_log,
              "overlay_video": out / "overlay.mp4"}
+    masks = ctx.outputs["object_masks"]
+    start = object_mask_at(ctx, masks.frame)
+    if start is not None:
+        why = masks.info.get("why", "")
+        extra["object_mask"] = (ctx.reader.rgb(masks.frame), start, f"frame {masks.frame}, from "
+                                f"{MASK_SOURCES[masks.source]}{f' ({why})' if why else ''}")
     gt_path = ctx.reader.ground_truth_path()
     if gt_path is not None:
         from cari4d.io.results import load_result

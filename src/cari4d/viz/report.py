@@ -19,7 +19,7 @@ import numpy as np
 from cari4d.core.files import atomic_write_bytes
 from cari4d.core.types import HOITrack
 
-SECTIONS = ("Run", "Overlay", "Per-stage timings", "Scale search", "Hypothesis selection",
+SECTIONS = ("Run", "Overlay", "Object mask", "Per-stage timings", "Scale search", "Hypothesis selection",
             "Optimisation losses", "Contact timeline", "Metrics")
 EMBED_VIDEO_MAX_BYTES = 20 * 1024 * 1024
 N_STILLS = 4
@@ -136,6 +136,27 @@ def _stills(video: Path) -> str:
     finally:
         reader.close()
     return f'<div class="stills">{"".join(figs)}</div>'
+
+
+def _mask_section(first) -> str:
+    """The frame the object's masks start from, the mask tinted and outlined, and where it came from."""
+    if first is None:
+        return _na("no object mask information")
+    import cv2
+    from PIL import Image
+
+    rgb, mask, caption = first
+    img = np.array(rgb, np.uint8)
+    mask = np.asarray(mask, bool)
+    img[mask] = (0.5 * img[mask] + [0, 110, 0]).astype(np.uint8)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, (40, 255, 40), max(1, img.shape[1] // 320))
+    pil = Image.fromarray(img)
+    pil.thumbnail((640, 640))
+    buf = io.BytesIO()
+    pil.save(buf, format="PNG")
+    return (f"<figure>{_img(base64.b64encode(buf.getvalue()).decode(), 'object mask')}"
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
 def _stage_rows(stages: dict) -> list[tuple[str, float | None, float | None, bool]]:
@@ -308,6 +329,7 @@ def render_report(out_dir: str | Path, track: HOITrack, run_info: dict | None = 
     bodies = {
         "Run": _run_section(track, run_info),
         "Overlay": _overlay_section(out_dir, None if video is None else Path(video)),
+        "Object mask": _mask_section(extra.get("object_mask")),
         "Per-stage timings": _timings_section(run_info),
         "Scale search": _scale_section(extra.get("scale_curve"), extra.get("scale")),
         "Hypothesis selection": _selection_section(track, extra.get("selection_jumps")),
@@ -332,6 +354,7 @@ def write_report(out_dir: str | Path, track: HOITrack, run_info: dict | None = N
         ``versions`` and ``stages`` (stage -> {"seconds", "peak_rss_mb", "cached"} or seconds).
     metrics: metric name -> value, or row -> {metric -> value}; None = run_info["metrics"].
     extra_plots (all optional): ``scale_curve`` [(scale, score)], ``scale`` the chosen scale,
+        ``object_mask`` (rgb (H, W, 3), mask (H, W), caption) of the frame the masks start from,
         ``selection_jumps`` [dict] (frame spans ``gap_start`` -> ``target``), ``loss_log``
         {term: [values]}, ``gt_contacts`` (T, 2), ``overlay_video`` path (default out_dir/overlay.mp4;
         embedded when at most 20 MB, linked always).
