@@ -68,3 +68,26 @@ def closed_shell(cells: np.ndarray, vid: np.ndarray, front: np.ndarray, back: np
     i0, i1 = boundary[:, 0], boundary[:, 1]
     walls = np.concatenate([np.stack([i1, i0, i0 + nv], 1), np.stack([i1, i0 + nv, i1 + nv], 1)])
     return np.concatenate([front, back]), np.concatenate([tri_front, tri_back, walls])
+
+
+def image_grid(mask: np.ndarray, grid_cells: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """(rows, cols, step): grid lines at pixel centres over ``mask``'s bounding box, its longer side
+    split into ``grid_cells`` cells."""
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
+    step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / grid_cells)))
+    gy = np.arange(y0, y1 + step, step)
+    gx = np.arange(x0, x1 + step, step)
+    return gy[gy < mask.shape[0]], gx[gx < mask.shape[1]], step
+
+
+def cell_corners(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(used, vid): the grid points that are a corner of a kept cell, and their vertex numbers."""
+    used = np.zeros((cells.shape[0] + 1, cells.shape[1] + 1), bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            used[di : di + cells.shape[0], dj : dj + cells.shape[1]] |= cells
+    vid = -np.ones(used.shape, np.int64)
+    vid[used] = np.arange(used.sum())
+    return used, vid
+

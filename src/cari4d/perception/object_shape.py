@@ -32,7 +32,7 @@ import numpy as np
 from cari4d.core.errors import InputError
 from cari4d.core.types import Camera, Frame
 from cari4d.perception.hunyuan3d import Hunyuan3DConfig
-from cari4d.perception.object_mesh import ObjectMesh, closed_shell, remove_pinches
+from cari4d.perception.object_mesh import ObjectMesh, cell_corners, closed_shell, image_grid, remove_pinches
 
 
 @dataclass
@@ -156,13 +156,8 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
         support = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
     # The outline comes from the mask; depth values only from the eroded interior (no flying pixels).
     valid = _depth_scaled_erosion(support, depth, cfg.erode_px_at_1m)
-    ys, xs = np.nonzero(support)
-    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
-    step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / cfg.grid_cells)))
+    gy, gx, _ = image_grid(support, cfg.grid_cells)
     # Grid vertices at pixel centres y0 + i*step; a cell is kept when its corners have valid depth.
-    gy = np.arange(y0, y1 + step, step)
-    gx = np.arange(x0, x1 + step, step)
-    gy, gx = gy[gy < depth.shape[0]], gx[gx < depth.shape[1]]
     # Fill depth at grid points from the nearest valid pixel (edges of the mask have holes).
     idx = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
     filled = depth[idx[0], idx[1]]
@@ -180,12 +175,7 @@ def mesh_from_rgbd(frame0: Frame, camera: Camera, cfg: ObjectShapeConfig | None 
     if n > 1:
         cells = lab == (np.argmax(np.bincount(lab.ravel())[1:]) + 1)
 
-    used = np.zeros(vmask.shape, bool)
-    for di in (0, 1):
-        for dj in (0, 1):
-            used[di : di + cells.shape[0], dj : dj + cells.shape[1]] |= cells
-    vid = -np.ones(used.shape, np.int64)
-    vid[used] = np.arange(used.sum())
+    used, vid = cell_corners(cells)
     uu, vv = np.meshgrid(gx, gy)
     rays = np.stack([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, np.ones_like(uu, float)], -1)
     z_front = zf[used]

@@ -49,7 +49,7 @@ def inflation_depth(mask: np.ndarray) -> np.ndarray:
 def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, half_thickness=None) -> "ObjectMesh":
     """A closed, normalised mesh inflated from ``frame.object_mask`` (see the module docstring).
     ``half_thickness`` (mask -> (H, W) pixels) replaces the round prior (benchmarks compare others)."""
-    from cari4d.perception.object_mesh import ObjectMesh, closed_shell, remove_pinches
+    from cari4d.perception.object_mesh import ObjectMesh, cell_corners, closed_shell, image_grid, remove_pinches
 
     if frame.object_mask is None or np.count_nonzero(frame.object_mask) < MIN_MASK_PIXELS:
         raise InputError(f"The object mask of frame {frame.index} has fewer than {MIN_MASK_PIXELS} pixels, too "
@@ -57,23 +57,13 @@ def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, hal
                          "frame where it is clearly visible, or give its mesh with --object-mesh.")
     mask = _largest_blob(np.asarray(frame.object_mask, bool))
     half = (half_thickness or inflation_depth)(mask)
-    ys, xs = np.nonzero(mask)
-    y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
-    step = max(1, int(np.ceil(max(y1 - y0 + 1, x1 - x0 + 1) / grid_cells)))
-    gy = np.arange(y0, y1 + step, step)
-    gx = np.arange(x0, x1 + step, step)
-    gy, gx = gy[gy < mask.shape[0]], gx[gx < mask.shape[1]]
+    gy, gx, step = image_grid(mask, grid_cells)
     inside = mask[np.ix_(gy, gx)]
     cells = remove_pinches(inside[:-1, :-1] & inside[:-1, 1:] & inside[1:, :-1] & inside[1:, 1:])
     if cells.sum() < 2:
         raise InputError(f"The object in frame {frame.index} is too small to build a mesh from its mask; mark it in "
                          "a frame where it is larger, raise --max-size, or give --object-mesh.")
-    used = np.zeros(inside.shape, bool)
-    for di in (0, 1):
-        for dj in (0, 1):
-            used[di : di + cells.shape[0], dj : dj + cells.shape[1]] |= cells
-    vid = -np.ones(used.shape, np.int64)
-    vid[used] = np.arange(used.sum())
+    used, vid = cell_corners(cells)
     uu, vv = np.meshgrid(gx, gy)
     # On the plane z = 1 (any depth would do: the mesh is normalised below); the thickness is in
     # pixels, so it converts with the focal length, along the ray through the object's centre.
