@@ -3,6 +3,8 @@ earlier stages' outputs where they made them (`cari4d.run.stages._frames` builds
 
 from __future__ import annotations
 
+import numpy as np
+
 from cari4d.core.types import Frame
 
 
@@ -51,3 +53,22 @@ def human_masks(ctx) -> list:
         return [ctx.reader.human_mask(t) for t in range(len(ctx.reader))]
     masks = ctx.outputs["human_observe"].person_mask
     return [None if masks is None else masks[t] for t in range(len(ctx.reader))]
+
+
+def object_mask_at(ctx, t: int) -> np.ndarray | None:
+    """Frame t's object mask: the object_masks stage's, else the sequence's own."""
+    masks = ctx.outputs.get("object_masks")
+    if masks is not None and masks.packed is not None:
+        return masks.mask(t)
+    return ctx.reader.object_mask(t)
+
+
+def object_occluders(ctx) -> list:
+    """Per frame, where the person may hide the object: the human mask without the object's own
+    mask (a segmenter's person mask takes in what the person holds; pixels seen as object are not
+    hidden by the person), None where unknown."""
+    out = []
+    for t, person in enumerate(human_masks(ctx)):
+        obj = object_mask_at(ctx, t)
+        out.append(person if person is None or obj is None else person & ~obj)
+    return out

@@ -11,7 +11,7 @@ import numpy as np
 
 from cari4d.core.errors import InputError
 from cari4d.core.types import HOITrack, ObjectTrack
-from cari4d.run.frames import DepthFrames, HumanMaskedFrames, human_masks
+from cari4d.run.frames import DepthFrames, HumanMaskedFrames, human_masks, object_mask_at, object_occluders
 
 log = logging.getLogger(__name__)
 
@@ -35,14 +35,6 @@ def _frames(ctx, with_person_masks: bool = True, body_depth: bool = False):
     if not with_person_masks or "human_observe" not in ctx.outputs:
         return DepthFrames(ctx.reader, maps, body, is_body, masks)
     return HumanMaskedFrames(ctx.reader, maps, ctx.outputs["human_observe"].person_mask, body, is_body, masks)
-
-
-def object_mask_at(ctx, t: int) -> np.ndarray | None:
-    """Frame t's object mask: the object_masks stage's, else the sequence's own."""
-    masks = ctx.outputs.get("object_masks")
-    if masks is not None and masks.packed is not None:
-        return masks.mask(t)
-    return ctx.reader.object_mask(t)
 
 
 def fitted_track(ctx):
@@ -226,7 +218,7 @@ def object_track(ctx):
 
     mesh = ctx.outputs["scale"].mesh
     return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
-                               human_masks=human_masks(ctx), progress=ctx.progress)
+                               human_masks=object_occluders(ctx), progress=ctx.progress)
 
 
 @dataclass
@@ -373,7 +365,7 @@ def joint_opt(ctx) -> JointOutput:
     obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
-                         object_masks=obj_masks, human_masks=human_masks(ctx), cfg=ctx.cfg.joint_opt,
+                         object_masks=obj_masks, human_masks=object_occluders(ctx), cfg=ctx.cfg.joint_opt,
                          progress=ctx.progress)
     return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
                        res.timings, res.steps_run)
