@@ -110,7 +110,7 @@ def score(video: Path, out: Path, kind: str) -> dict:
         ref = reference_mask(kind, reader.rgb(t))
         rows.append({"mask_iou": mask_iou(masks.mask(t), ref), "box_iou": box_iou(bbox(proj[t]), bbox(ref)),
                      "ref_px": int(np.count_nonzero(ref))})
-    return {"frames": rows, "mask_iou_mean": float(np.mean([r["mask_iou"] for r in rows])),
+    return {"per_frame": rows, "mask_iou_mean": float(np.mean([r["mask_iou"] for r in rows])),
             "box_iou_mean": float(np.mean([r["box_iou"] for r in rows])),
             "box_iou_min": float(np.min([r["box_iou"] for r in rows])),
             "box_iou_at_least_0.5": float(np.mean([r["box_iou"] >= 0.5 for r in rows]))}
@@ -153,14 +153,14 @@ def run_clip(video: Path, work: Path, fast: bool, config: dict) -> dict:
     v = np.asarray(r["object_vertices"], np.float64)
     centre = np.einsum("tij,j->ti", r["object_pose"][:, :3, :3], v.mean(0)) + r["object_pose"][:, :3, 3]
     row = {"clip": video.name, "sha256": hashlib.sha256(video.read_bytes()).hexdigest(), "kind": kind,
-           "object_box_px": box, "frames": info["frames"], "cpu_seconds": cpu,
+           "object_box_px": box, "num_frames": info["frames"], "cpu_seconds": cpu,
            "object_extent_m": np.sort(np.ptp(v, 0)).tolist(), "object_distance_m_median": float(
                np.median(np.linalg.norm(centre, axis=-1))),
            "body_frames": int(np.count_nonzero(r["human_detected"])) if "human_detected" in r else None,
            "object_metric": info.get("object_metric"), "camera_source": info.get("camera_source"),
            "stage_seconds": {k: v.get("seconds") for k, v in info["stages"].items()}}
     row.update(score(video, out, kind))
-    overlay_strip(video, out, kind, work / f"{video.stem}_overlay.png")
+    overlay_strip(video, out, kind, work / f"real_{kind}_overlay.png")
     return row
 
 

@@ -155,7 +155,7 @@ def ray_batch(seqs):
     src = seqs["src"]
     # seq_b starts with the object stages and human_observe cached (their keys do not depend on
     # the body fit with sensor depth), then computes human_fit and is killed in the next stage.
-    seeded = ("depth", "human_observe", "object_shape", "scale", "object_track", "object_metric")
+    seeded = ("depth", "human_observe", "object_masks", "object_shape", "scale", "object_track", "object_metric")
     _seed_cache(seqs["ref_out"], out / "seq_b", seeded)
     watcher, killed = _kill_after_first_stage(out / "seq_b", seeded)
     console, buf = _console()
