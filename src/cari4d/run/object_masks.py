@@ -5,7 +5,8 @@ Where it starts (docs/object_from_video.md), in this order:
 1. masks the sequence has for every frame (masks/object/): used as they are, nothing computed;
 2. a mask of one frame (--object-mask, or masks/object/ for some frames): propagated to the rest;
 3. ``--object-box X0,Y0,X1,Y1`` or ``--object-point X,Y`` on frame ``--object-frame N``
-   (pixels of the video as it plays): GrabCut with the person excluded, then propagated;
+   (pixels of the video as it plays): GrabCut with the person excluded (`occluders`), then
+   propagated;
 4. nothing: an automatic proposal near the detected hands (a background model over the video);
    when nothing plausible is found, one sentence naming --object-box.
 
