@@ -135,7 +135,11 @@ def _start_mask(ctx, persons: list) -> tuple[int, np.ndarray, str, dict]:
 
 
 def object_masks(ctx) -> ObjectMasks:
+    import cv2
+
     from cari4d.object.mask_track import propagate_masks
+
+    cv2.setRNGSeed(0)  # GrabCut's colour models start from OpenCV's global generator: same input, same masks
 
     reader = ctx.reader
     T, W = len(reader), reader.camera.width
