@@ -138,6 +138,15 @@ def test_no_depth_and_no_object_mesh_builds_the_shape_from_the_silhouette(seq, t
     assert 0.5 < ratio < 2.0
 
 
+def test_the_hunyuan3d_shape_without_hy3dgen_stops_before_any_stage(seq, tmp_path):
+    from cari4d.core.errors import BackendUnavailable
+
+    with pytest.raises(BackendUnavailable, match="hy3dgen") as err:
+        run_sequence(seq, tmp_path / "out", load_config(overrides={**TINY, "object_shape": {"backend": "hunyuan3d"}}),
+                     show_progress=False, outputs=False)
+    assert "\n" not in str(err.value) and not (tmp_path / "out" / "cache" / "human_observe.npz").exists()
+
+
 def test_no_person_is_one_clear_sentence(seq, tmp_path):
     s = tmp_path / "empty"
     shutil.copytree(seq, s)

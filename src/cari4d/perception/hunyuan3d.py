@@ -177,6 +177,12 @@ def _import(module: str, what: str):
             "use (or use another object shape backend).") from err
 
 
+def require_hy3dgen() -> None:
+    """BackendUnavailable (one sentence, how to install) unless hy3dgen's shape generation imports:
+    checked when a run starts, before minutes of other stages."""
+    _import("hy3dgen.shapegen", "shape generation")
+
+
 def load_pipeline(cfg: Hunyuan3DConfig | None = None):
     """``Hunyuan3DDiTFlowMatchingPipeline.from_pretrained`` with ``cfg``'s model, subfolder, device, dtype."""
     cfg = cfg or Hunyuan3DConfig()

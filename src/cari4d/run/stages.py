@@ -69,6 +69,10 @@ def check_inputs(reader, cfg):
         # no mesh given: built from frame 0's RGB-D where there is object depth, else the silhouette
         shape = "silhouette" if cfg.depth.backend == "body" else "rgbd"
         cfg = replace(cfg, object_shape=replace(cfg.object_shape, backend=shape))
+    if cfg.object_shape.backend == "hunyuan3d":
+        from cari4d.perception.hunyuan3d import require_hy3dgen
+
+        require_hy3dgen()
     if cfg.body_model != "anny":
         from cari4d.body import load_body_model
 
