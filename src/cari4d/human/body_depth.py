@@ -20,11 +20,12 @@ than ``trust_factor`` in the median, the hands are the ruler instead of the body
 
 from __future__ import annotations
 
-import numpy as np
-
 import logging
 
+import numpy as np
+
 from cari4d.core.types import Camera, HumanTrack
+from cari4d.perception.human_pose import HAND_CONFIDENCE
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ def hand_centres(track: HumanTrack, body_model) -> np.ndarray:
                      for side in ("left", "right")], 1)
 
 
-def hand_pnp_centres(obs, camera: Camera, min_conf: float = 0.5) -> np.ndarray:
+def hand_pnp_centres(obs, camera: Camera, min_conf: float = HAND_CONFIDENCE) -> np.ndarray:
     """(T, 2, 3) each hand's centre from its own metric landmarks (mediapipe's hand world
     landmarks, hand-centred, camera-aligned) and their 2D: NaN where no confident hand was seen."""
     from cari4d.human.fit_init import ls_translation

@@ -31,6 +31,10 @@ MP_LEFT_WRIST, MP_RIGHT_WRIST = 15, 16
 MP_LEFT_HIP, MP_RIGHT_HIP = 23, 24
 
 
+# a hand landmark at least this confident counts as seen
+HAND_CONFIDENCE = 0.5
+
+
 @dataclass
 class HumanObservations:
     """Per-frame human observations of one person. Hand slot 0 = left hand, 1 = right hand.

@@ -7,7 +7,7 @@ lies ``sqrt(d (2R - d))`` pixels in front of and behind the silhouette's plane: 
 sphere, a bar seen side-on becomes a cylinder (a bottle, a cup, a stick), a rectangle seen
 face-on becomes a cylinder whose depth is its shorter side. The two surfaces are sampled on the
 same grid as the ``rgbd`` backend and stitched along the silhouette into a closed mesh coloured
-from the image (`object_shape.closed_shell`).
+from the image (`object_mesh.closed_shell`).
 
 The size is unknown too (a small near object and a large far one cast the same silhouette): the
 mesh is returned *normalised* (longest half-extent 1, centred), and the metric scale comes later
@@ -24,6 +24,7 @@ import numpy as np
 
 from cari4d.core.errors import InputError
 from cari4d.core.types import Camera, Frame
+from cari4d.perception.object_mesh import ObjectMesh, cell_corners, closed_shell, image_grid, remove_pinches
 
 MIN_MASK_PIXELS = 16  # fewer mask pixels than this do not outline a shape
 
@@ -46,10 +47,10 @@ def inflation_depth(mask: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(d * (2.0 * r - d), 0.0, None)) * mask
 
 
-def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, half_thickness=None) -> "ObjectMesh":
+def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, half_thickness=None) -> ObjectMesh:
     """A closed, normalised mesh inflated from ``frame.object_mask`` (see the module docstring).
     ``half_thickness`` (mask -> (H, W) pixels) replaces the round prior (benchmarks compare others)."""
-    from cari4d.perception.object_mesh import ObjectMesh, cell_corners, closed_shell, image_grid, remove_pinches
+    import trimesh
 
     if frame.object_mask is None or np.count_nonzero(frame.object_mask) < MIN_MASK_PIXELS:
         raise InputError(f"The object mask of frame {frame.index} has fewer than {MIN_MASK_PIXELS} pixels, too "
@@ -73,8 +74,6 @@ def mesh_from_silhouette(frame: Frame, camera: Camera, grid_cells: int = 48, hal
     h = (half[vv[used], uu[used]] / camera.fx)[:, None]
     h = np.maximum(h, 0.25 * step / camera.fx)  # the rim keeps a sliver of thickness: no zero-area walls
     vertices, faces = closed_shell(cells, vid, pts - h * axis, pts + h * axis)
-    import trimesh
-
     shell = trimesh.Trimesh(vertices, faces, process=False)
     trimesh.repair.fix_normals(shell)
     vertices, faces = np.asarray(shell.vertices), np.asarray(shell.faces, np.int64)

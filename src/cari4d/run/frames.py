@@ -63,12 +63,11 @@ def object_mask_at(ctx, t: int) -> np.ndarray | None:
     return ctx.reader.object_mask(t)
 
 
-def object_occluders(ctx) -> list:
+def object_occluders(ctx, object_masks: list | None = None) -> list:
     """Per frame, where the person may hide the object: the human mask without the object's own
-    mask (a segmenter's person mask takes in what the person holds; pixels seen as object are not
-    hidden by the person), None where unknown."""
-    out = []
-    for t, person in enumerate(human_masks(ctx)):
-        obj = object_mask_at(ctx, t)
-        out.append(person if person is None or obj is None else person & ~obj)
-    return out
+    mask (``object_masks``, else `object_mask_at`; a segmenter's person mask takes in what the
+    person holds, and pixels seen as object are not hidden by the person), None where unknown."""
+    if object_masks is None:
+        object_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
+    return [person if person is None or obj is None else person & ~obj
+            for person, obj in zip(human_masks(ctx), object_masks)]

@@ -21,10 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cari4d.core.errors import InputError
+from cari4d.perception.human_pose import HAND_CONFIDENCE
 from cari4d.run.frames import human_masks
 
-# mediapipe hand landmarks whose confidence reaches this count as a detected hand
-HAND_CONFIDENCE = 0.5
 PROPOSAL_SAMPLES = 20  # frames sampled over the video for the proposal's background model
 HAND_GROW = 0.12  # a hand's landmark hull grown by this x its size covers the hand
 
@@ -46,14 +45,19 @@ class ObjectMasks:
         return np.unpackbits(self.packed[t], axis=-1, count=self.width).astype(bool)
 
 
-def hand_points(obs, t: int) -> np.ndarray:
-    """(N, 2) pixel centres of the hands detected in frame t (mediapipe's hand landmarks)."""
-    pts = []
+def seen_hands(obs, t: int) -> list[np.ndarray]:
+    """The confident 2D landmarks, (N, 2) px, of each hand detected in frame t."""
+    out = []
     for s in range(obs.hands2d.shape[1]):
         ok = obs.hands_conf[t, s] >= HAND_CONFIDENCE
         if ok.any():
-            pts.append(obs.hands2d[t, s][ok].mean(0))
-    return np.asarray(pts, np.float64).reshape(-1, 2)
+            out.append(np.asarray(obs.hands2d[t, s][ok], np.float64))
+    return out
+
+
+def hand_points(obs, t: int) -> np.ndarray:
+    """(N, 2) pixel centres of the hands detected in frame t (mediapipe's hand landmarks)."""
+    return np.asarray([pts.mean(0) for pts in seen_hands(obs, t)], np.float64).reshape(-1, 2)
 
 
 def check_prompt(reader, opts) -> None:
@@ -77,17 +81,15 @@ def hand_mask(obs, t: int, shape: tuple[int, int]) -> np.ndarray:
     ``HAND_GROW`` of its size (the landmarks lie on the finger bones, not on their outline)."""
     import cv2
 
-    out = np.zeros(shape, np.uint8)
-    for s in range(obs.hands2d.shape[1]):
-        ok = obs.hands_conf[t, s] >= HAND_CONFIDENCE
-        if ok.sum() < 3:
+    out = np.zeros(shape, bool)
+    for pts in seen_hands(obs, t):
+        if len(pts) < 3:
             continue
-        pts = obs.hands2d[t, s][ok].astype(np.float32)
-        hull = cv2.convexHull(pts).reshape(-1, 2)
+        hand = np.zeros(shape, np.uint8)
+        cv2.fillConvexPoly(hand, np.round(cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2)).astype(np.int32), 1)
         grow = max(1, int(round(HAND_GROW * float(np.linalg.norm(np.ptp(pts, axis=0))))))
-        cv2.fillConvexPoly(out, np.round(hull).astype(np.int32), 1)
-        out = cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
-    return out.astype(bool)
+        out |= cv2.dilate(hand, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))) > 0
+    return out
 
 
 def occluders(ctx) -> list:

@@ -133,11 +133,12 @@ def depth(ctx) -> DepthOutput:
 
 def human_observe(ctx):
     from cari4d.perception.factory import make_human_estimator
+    from cari4d.perception.human_pose import HAND_CONFIDENCE
 
     est = make_human_estimator(ctx.cfg.human_backend, ctx.cfg.human if ctx.cfg.human_backend == "mediapipe" else None)
     # the human estimators read colour only: the frames as the sequence has them
     obs = est.estimate(DepthFrames(ctx.reader, None), ctx.camera, progress=ctx.progress)
-    if not obs.detected.any() and not (obs.hands_conf >= 0.5).any():
+    if not obs.detected.any() and not (obs.hands_conf >= HAND_CONFIDENCE).any():
         raise InputError(f"No person and no hand was found in any frame of {ctx.reader.path}; the method needs a "
                          "person (or at least a hand) in view interacting with the object (check the video; for "
                          "small, distant people try --max-size 0 to keep the native resolution).")
@@ -268,7 +269,7 @@ def human_fit(ctx) -> HumanOutput:
     obs = ctx.outputs["human_observe"]
     ctx.progress(0, 1)
     if not obs.detected.any():
-        from cari4d.human.placeholder import body_at_the_hand
+        from cari4d.human.arm_only import body_at_the_hand
 
         params, side = body_at_the_hand(obs, ctx.camera, ctx.body)
         log.warning("no body in view in any frame, only a hand: the result's body is a stand-in placed at the %s "
@@ -369,7 +370,7 @@ def joint_opt(ctx) -> JointOutput:
     obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
-                         object_masks=obj_masks, human_masks=object_occluders(ctx), cfg=ctx.cfg.joint_opt,
+                         object_masks=obj_masks, human_masks=object_occluders(ctx, obj_masks), cfg=ctx.cfg.joint_opt,
                          progress=ctx.progress)
     return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
                        res.timings, res.steps_run)

@@ -116,9 +116,18 @@ def _overlay_section(out_dir: Path, video: Path | None) -> str:
     return "".join(parts)
 
 
-def _stills(video: Path) -> str:
+def _image_b64(rgb: np.ndarray, side: int) -> str:
+    """An (H, W, 3) uint8 image as base64 PNG, shrunk to fit ``side`` x ``side``."""
     from PIL import Image
 
+    img = Image.fromarray(rgb)
+    img.thumbnail((side, side))
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _stills(video: Path) -> str:
     from cari4d.io.video import VideoReader
 
     reader = VideoReader(video, cache_frames=1)
@@ -127,11 +136,7 @@ def _stills(video: Path) -> str:
         picks = np.unique(np.linspace(0, n - 1, min(N_STILLS, n)).round().astype(int))
         figs = []
         for t in picks:
-            img = Image.fromarray(reader[int(t)])
-            img.thumbnail((520, 520))
-            buf = io.BytesIO()
-            img.save(buf, format="PNG")
-            figs.append(f"<figure>{_img(base64.b64encode(buf.getvalue()).decode(), f'frame {t}')}"
+            figs.append(f"<figure>{_img(_image_b64(reader[int(t)], 520), f'frame {t}')}"
                         f"<figcaption>video frame {t}</figcaption></figure>")
     finally:
         reader.close()
@@ -143,7 +148,6 @@ def _mask_section(first) -> str:
     if first is None:
         return _na("no object mask information")
     import cv2
-    from PIL import Image
 
     rgb, mask, caption = first
     img = np.array(rgb, np.uint8)
@@ -151,11 +155,7 @@ def _mask_section(first) -> str:
     img[mask] = (0.5 * img[mask] + [0, 110, 0]).astype(np.uint8)
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cv2.drawContours(img, contours, -1, (40, 255, 40), max(1, img.shape[1] // 320))
-    pil = Image.fromarray(img)
-    pil.thumbnail((640, 640))
-    buf = io.BytesIO()
-    pil.save(buf, format="PNG")
-    return (f"<figure>{_img(base64.b64encode(buf.getvalue()).decode(), 'object mask')}"
+    return (f"<figure>{_img(_image_b64(img, 640), 'object mask')}"
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 

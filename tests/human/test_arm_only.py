@@ -5,7 +5,7 @@ import pytest
 
 from cari4d.core.errors import InputError
 from cari4d.core.types import Camera
-from cari4d.human.placeholder import body_at_the_hand, fill_track, seen_hand
+from cari4d.human.arm_only import body_at_the_hand, fill_track, seen_hand
 from cari4d.perception.human_pose import HumanObservations
 
 
