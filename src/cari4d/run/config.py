@@ -23,6 +23,7 @@ from cari4d.perception.builtin_pose import BuiltinPoseConfig
 from cari4d.perception.object_shape import ObjectShapeConfig
 from cari4d.joint.contacts import ContactConfig
 from cari4d.human.alignment import HumanAlignmentConfig as AlignmentConfig
+from cari4d.human.temporal import TemporalConfig
 from cari4d.human.fit import HumanFitConfig
 from cari4d.object.selection import SelectionConfig
 from cari4d.joint.optimization import JointOptConfig
@@ -77,6 +78,7 @@ class RunConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     human_fit: HumanFitConfig = field(default_factory=HumanFitConfig)
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)  # the body's motion over time
     refine: RefineConfig = field(default_factory=RefineConfig)
     contacts: ContactConfig = field(default_factory=ContactConfig)
     joint_opt: JointOptConfig = field(default_factory=JointOptConfig)

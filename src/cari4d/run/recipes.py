@@ -28,6 +28,7 @@ def _smoke(base: RunConfig) -> RunConfig:
         base,
         joint_opt=replace(base.joint_opt, n_steps=10, n_pen_points=1000, n_contact_points=200),
         human_fit=replace(base.human_fit, steps=10, init_iters=10),
+        temporal=replace(base.temporal, fit_iters=10),
         refine=replace(base.refine, enabled=False),
         pose=replace(base.pose, n_views=6, n_inplane=2, roi_size=32, icp_refine_top=2, num_output=2,
                      rgb_refine_top=1, icp_iters=3, icp_coarse_iters=1, model_points=500, icp_points=150,

@@ -28,7 +28,7 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("human_observe", stages.human_observe, (), ("human_backend", "human"),
           "HumanObservations", "2D/3D body and hand landmarks and a person mask per frame"),
-    Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit",),
+    Stage("human_fit", stages.human_fit, ("human_observe",), ("human_fit", "temporal"),
           "HumanOutput", "whole-sequence body fit to the landmarks (metric from the world landmarks)"),
     # reads the body fit with the ``body`` source only (`inputs`): a sensor run's object stages
     # must not be recomputed when the body fit's settings change
@@ -45,7 +45,7 @@ STAGES: tuple[Stage, ...] = (
           "SelectionResult", "object pose per frame, chosen among hypotheses through occlusions"),
     Stage("object_metric", stages.object_metric, ("object_track", "scale", "depth"), ("metric",),
           "MetricObject", "the tracked object at metric scale (hands as the ruler without object depth)"),
-    Stage("human_align", stages.human_align, ("human_fit", "depth"), ("alignment",),
+    Stage("human_align", stages.human_align, ("human_fit", "depth"), ("alignment", "temporal"),
           "HumanOutput", "body aligned to the metric depth (offset and scale)"),
     Stage("refine", stages.refine, ("object_metric", "object_track", "human_align", "human_observe", "depth"),
           ("refine",), "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),

@@ -276,8 +276,17 @@ def human_fit(ctx) -> HumanOutput:
                     "hand (human_detected is False in every frame)", side)
         return HumanOutput(ctx.body.params_to_numpy(params), np.asarray(obs.detected), {"stand_in": side})
     params, _track = fit_body_to_observations(obs, ctx.camera, ctx.body, ctx.cfg.human_fit)
+    params, info = smoothed_in_time(ctx, params.detach(), obs.detected)
     ctx.progress(1, 1)
-    return HumanOutput(ctx.body.params_to_numpy(params.detach()), np.asarray(obs.detected), {})
+    return HumanOutput(ctx.body.params_to_numpy(params), np.asarray(obs.detected), info)
+
+
+def smoothed_in_time(ctx, params, detected: np.ndarray):
+    """The temporal model (`cari4d.human.temporal`) on a per-frame body estimate: frames where no
+    person was detected are bridged from their neighbours."""
+    from cari4d.human.temporal import temporal_body_fit
+
+    return temporal_body_fit(params, ctx.body, np.asarray(detected, np.float64), ctx.cfg.temporal, ctx.camera.fps)
 
 
 def body_in_view(ctx) -> bool:
@@ -295,10 +304,14 @@ def human_align(ctx) -> HumanOutput:
     params = ctx.body.params_from_numpy(fit.params)
     ctx.progress(0, 1)
     res = align_to_depth(params, ctx.body, _frames(ctx), ctx.camera, ctx.cfg.alignment)
-    ctx.progress(1, 1)
     info = {"offset_mean": np.asarray(res.offset).reshape(-1, 3).mean(0).tolist(), "scale": float(res.scale),
             "fell_back": bool(res.fell_back), "reason": res.reason}
-    return HumanOutput(ctx.body.params_to_numpy(res.params.detach()), fit.detected, info)
+    aligned = res.params.detach()
+    if not res.fell_back:  # each frame's offset and refit have their own noise
+        aligned, temporal = smoothed_in_time(ctx, aligned, fit.detected)
+        info.update(temporal)
+    ctx.progress(1, 1)
+    return HumanOutput(ctx.body.params_to_numpy(aligned), fit.detected, info)
 
 
 @dataclass
