@@ -472,6 +472,39 @@ def test_jittered_trajectory_becomes_smoother_without_drift(body):
     assert err(J1) < err(Jn)
 
 
+def test_translation_free_switch_smooths_a_jittered_root(body):
+    """optimize_transl: the body's translation moves, and its acceleration term removes the root's
+    jitter while the 2D keypoints of the smooth truth hold it in place."""
+    T = 24
+    rng = np.random.default_rng(3)
+    clean = _standing(body, T)
+    clean = replace(clean, transl=clean.transl + torch.tensor(
+        np.stack([0.01 * np.arange(T), np.zeros(T), np.zeros(T)], -1), dtype=torch.float32))
+    noisy = replace(clean, transl=clean.transl + torch.tensor(rng.normal(0, 0.015, (T, 3)), dtype=torch.float32))
+    with torch.no_grad():
+        Jc = body.forward(clean, vertices=False).joints.numpy()
+    kp_idx = np.arange(len(body.joint_names))
+    uv = CAM.project(Jc[:, kp_idx])
+    obs = Keypoints2D(uv.astype(np.float32), np.ones(uv.shape[:2], np.float32), kp_idx)
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = [1.2, 0.0, 3.0]  # a box far from the body: no contact, no penetration
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+
+    def run(free: bool):
+        cfg = JointOptConfig(n_steps=150, w_pen=0.0, optimize_transl=free)
+        return optimize_joint(noisy, body, obj, np.zeros((T, 2)), CAM, obs2d=obs, cfg=cfg).human.joints[:, 0]
+
+    def acc(x):
+        return np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean()
+
+    fixed, free = run(False), run(True)
+    assert np.allclose(fixed, noisy.transl.numpy(), atol=1e-5)  # the default keeps the translation
+    assert acc(free) < 0.5 * acc(noisy.transl.numpy())
+    err = lambda x: np.linalg.norm(x - clean.transl.numpy(), axis=-1).mean()  # noqa: E731
+    assert err(free) < 0.8 * err(noisy.transl.numpy())
+
+
 def _silhouette(cam, pose, verts):
     """(H, W) bool silhouette of a convex object: the convex hull of its projected vertices."""
     from scipy.spatial import Delaunay
