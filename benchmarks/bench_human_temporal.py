@@ -27,15 +27,11 @@ their variant).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import shutil
-import subprocess
-from datetime import date
 from pathlib import Path
 
 import numpy as np
+
+from variant_runs import run_all, run_variant, stage_seconds
 
 VARIANTS = {
     "off": {"temporal": {"enabled": False}},
@@ -60,23 +56,15 @@ def motion_scores(result: Path, gt: Path) -> dict:
             "joint_acc_gt": float(np.linalg.norm(gj[2:] - 2 * gj[1:-1] + gj[:-2], axis=-1).mean() * 100)}
 
 
-def run_variant(seq: Path, work: Path, variant: str, fast: bool) -> dict:
-    from cari4d.run.recipes import load_config
-    from cari4d.run.runner import run_sequence
-
+def row_of(seq: Path, work: Path, variant: str, fast: bool) -> dict:
     out = work / "runs" / f"{seq.name}_{variant}"
     base = work / "runs" / f"{seq.name}_{'body_on' if variant.startswith('body') else 'on'}"
-    if base != out and (base / "cache").is_dir() and not (out / "cache").exists():
-        shutil.copytree(base / "cache", out / "cache")  # the stages this variant does not change stay cached
-    cfg = load_config(None, fast=fast, overrides=VARIANTS[variant])
-    run_sequence(seq, out, cfg, show_progress=False, outputs=False)
-    info = json.loads((out / "run.json").read_text())
-    m = info["metrics"]
+    info = run_variant(seq, out, VARIANTS[variant], base, fast)
     frames = int(info["frames"])
-    secs = {k: v.get("computed_seconds", v.get("seconds")) for k, v in info["stages"].items()}
+    secs = stage_seconds(info)
     human = [secs.get(k) for k in HUMAN_STAGES]
-    return {"means": m["summary"], "camera_frame": m.get("camera_frame"), "frames": frames,
-            "motion": motion_scores(out / "result.npz", seq / "gt" / "gt.npz"),
+    return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
+            "frames": frames, "motion": motion_scores(out / "result.npz", seq / "gt" / "gt.npz"),
             "stage_seconds": secs,
             "human_seconds_per_frame": (sum(float(h) for h in human) / frames
                                         if all(isinstance(h, (int, float)) for h in human) else None)}
@@ -113,25 +101,14 @@ def main() -> None:
     from cari4d.apps.benchmark import split_sequences
 
     seqs = split_sequences("synth-bench", args.data.parent, only=args.only.split(","))
-    res_file = args.out / "human_temporal.json"
-    rows: dict = json.loads(res_file.read_text())["rows"] if res_file.is_file() else {}
-    redo = set(filter(None, args.redo.split(",")))
-    for seq in seqs:
-        for variant in args.variants.split(","):
-            if variant in rows.get(seq.name, {}) and variant not in redo:
-                continue
-            rows.setdefault(seq.name, {})[variant] = run_variant(seq, args.out, variant, not args.full)
-            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True).stdout.strip()
-            res_file.parent.mkdir(parents=True, exist_ok=True)
-            res_file.write_text(json.dumps({
-                "benchmark": "human_temporal", "commit": commit, "date": str(date.today()),
-                "machine": platform.machine(), "load_average": os.getloadavg(),
-                "preset": "default" if args.full else "fast", "variants": VARIANTS,
-                "rows": rows, "summary": summarise(rows)}, indent=2, default=str))
-            row = rows[seq.name][variant]
-            print(seq.name, variant, {k: round(float(row["means"][k]), 2) for k in ("cd_h", "acc_h", "mpjpe")},
-                  {k: round(v, 3) for k, v in row["motion"].items()}, flush=True)
+
+    def show(name, variant, row):
+        print(name, variant, {k: round(float(row["means"][k]), 2) for k in ("cd_h", "acc_h", "mpjpe")},
+              {k: round(v, 3) for k, v in row["motion"].items()}, flush=True)
+
+    run_all("human_temporal", seqs, args.variants.split(","), args.out / "human_temporal.json",
+            set(filter(None, args.redo.split(","))), lambda seq, v: row_of(seq, args.out, v, not args.full),
+            summarise, {"preset": "default" if args.full else "fast", "variants": VARIANTS}, show)
 
 
 if __name__ == "__main__":

@@ -170,7 +170,9 @@ def test_tracking_first_default_recovers_and_registers_rarely(sequence):
     tracked candidates fail the filters (flips, occlusion), at jump targets and every 30 frames."""
     cam, mesh, gt, frames, humans, frame_of = sequence
     gen = FlippingTracker(gt, frame_of)
-    res = select_object_track(frames, cam, mesh, gen, SelectionConfig(), human_masks=humans)
+    # The rest hold is off here: this tracker is exact, and at 80 x 60 px the last frame's 1-degree
+    # step leaves the mask unchanged, so a hold would be as good as the data (test_resting_...).
+    res = select_object_track(frames, cam, mesh, gen, SelectionConfig(rest_mask_iou=0), human_masks=humans)
     err = rot_err(res.poses, gt)
     visible = np.array([t not in OCC for t in range(T)])
     assert err.max() < 1e-6  # flips rejected, the gap interpolated exactly as in the paper's mode
@@ -188,7 +190,8 @@ def test_tracking_first_default_recovers_and_registers_rarely(sequence):
     assert gen.calls["register"] == 1 + 1 + 6 + 2 + 1
     # Safety net: with register_interval=4 frames 1-9 register at 4 and 8 (plus the rest as above).
     g4 = FlippingTracker(gt, frame_of)
-    r4 = select_object_track(frames, cam, mesh, g4, SelectionConfig(register_interval=4), human_masks=humans)
+    r4 = select_object_track(frames, cam, mesh, g4, SelectionConfig(register_interval=4, rest_mask_iou=0),
+                             human_masks=humans)
     assert r4.source[4] == "register" and r4.source[8] == "register" and r4.source[5] == "track"
     assert rot_err(r4.poses, gt).max() < 1e-6
 
@@ -215,6 +218,55 @@ def test_backward_tracking_keeps_the_candidate_nearest_the_pose_tracked_from(seq
     # The 2 deg/frame drift of the held pose, not 60 deg jumps.
     assert np.isclose(geodesic_angle(raw.poses[69, :3, :3], gt[70, :3, :3]), np.radians(2.0))
     assert np.isclose(geodesic_angle(raw.poses[50, :3, :3], gt[70, :3, :3]), np.radians(40.0))
+
+
+class WanderingTracker:
+    """A tracker like ICP on noisy depth: the truth plus a fresh 3 deg / 1 cm error every frame."""
+
+    name = "wandering"
+
+    def __init__(self, gt, frame_of):
+        self.gt, self.frame_of = gt, frame_of
+        self.rng = np.random.default_rng(0)
+
+    def register(self, obs, mesh, seed=0):
+        return PoseHypotheses(self.gt[self.frame_of[id(obs.rgb)]][None], np.ones(1))
+
+    def track(self, obs, mesh, previous):
+        out = self.gt[self.frame_of[id(obs.rgb)]].copy()
+        out[:3, :3] = rotvec_to_matrix(self.rng.normal(0, np.radians(3.0), 3)) @ out[:3, :3]
+        out[:3, 3] += self.rng.normal(0, 0.01, 3)
+        return PoseHypotheses(out[None], np.ones(1))
+
+
+def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
+    """The box rests for 40 frames, then slides and turns: while it rests the pose stays exactly
+    that of the first frame (no wander), from the first moving frame on it is tracked again."""
+    n, rest = 70, 40
+    cam = Camera.from_fov(320, 240, 60)
+    mesh = box_mesh()
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    R0 = rotvec_to_matrix(np.array([0.4, -0.3, 0.2]))
+    for t in range(n):
+        k = max(0, t - rest + 1)
+        gt[t, :3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(3.0 * k), 0.0])) @ R0
+        gt[t, :3, 3] = [-0.1 + 0.01 * k, 0.0, 1.5]
+    masks = render_object_poses(cam, mesh.vertices, mesh.faces, gt).instance >= 0
+    frames, frame_of = [], {}
+    for t in range(n):
+        rgb = np.where(masks[t][..., None], 180, 40).astype(np.uint8)
+        frame_of[id(rgb)] = t
+        frames.append(Frame(t, rgb, None, masks[t], np.zeros((240, 320), bool)))
+    gen = WanderingTracker(gt, frame_of)
+    res = select_object_track(frames, cam, mesh, gen, SelectionConfig(register_interval=30))
+    assert set(res.source[1:rest]) == {"rest"}
+    assert np.abs(res.poses[1:rest] - res.poses[0]).max() == 0.0  # held exactly, past the 30-frame safety net
+    moving = np.arange(rest, n)
+    assert "rest" not in set(res.source[moving])
+    assert rot_err(res.poses[moving], gt[moving]).max() < 12.0  # the tracker's own noise, not a frozen pose
+    assert np.linalg.norm(res.poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.05
+    off = select_object_track(frames, cam, mesh, WanderingTracker(gt, frame_of), SelectionConfig(rest_mask_iou=0))
+    assert rot_err(off.poses[1:rest], gt[1:rest]).mean() > 2.0  # without the hold the pose wanders
 
 
 def test_relaxed_iou_reregistration():

@@ -74,6 +74,18 @@ class SelectionConfig:
     # the synthetic estimate) and edge blur, which the median ignores. 0 disables.
     depth_gate_rel: float = 0.05
     register_interval: int = 30
+    # Rest hold (ours, issue "Object rotation"): while the image of the object is unchanged since
+    # the frame where it was last seen moving (its mask, where no person covers it in either frame,
+    # overlaps that frame's with IoU >= rest_mask_iou, and its colour differs by at most
+    # rest_rgb_diff levels on average), the pose of that frame is kept. Tracking re-ran the ICP on
+    # every frame's noisy depth and let a resting box wander by 16-18 mm (synth-bench 00, 05).
+    # The held pose must explain the frame's mask as well as it explained the anchor's, and no
+    # tracked candidate may beat it by rest_iou_margin (slow motion the image test cannot see).
+    # rest_mask_iou = 0 disables it.
+    rest_mask_iou: float = 0.95
+    rest_rgb_diff: float = 8.0
+    rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below the anchor's / a tracked pose's
+    rest_min_pixels: int = 50  # fewer unoccluded object pixels than this: no judgement, track instead
 
 
 @dataclass
@@ -147,6 +159,7 @@ class _Selector:
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
         self._frame_cache: dict[int, tuple] = {}
+        self._rest_anchor: tuple | None = None  # (frame, observation) whose pose a resting object keeps
 
     # ---- observations
     def _frame(self, t: int):
@@ -243,12 +256,37 @@ class _Selector:
             self.progress(int(self.done.sum()), self.T)
 
     # ---- steps
+    def at_rest(self, t: int, prev: int) -> int | None:
+        """The anchor frame whose pose frame t keeps because the object has not moved since, or None
+        (the object moved, or too little of it is seen: frame t becomes the new anchor)."""
+        cfg = self.cfg
+        anchor = self._rest_anchor
+        if anchor is None or anchor[0] > prev:
+            anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
+        obs, _, _ = self._frame(t)
+        if not object_unmoved(anchor[1], obs, cfg):
+            self._rest_anchor = (t, obs)
+            return None
+        self._rest_anchor = anchor
+        return anchor[0]
+
+    def rest_candidate(self, t: int, prev: int | None) -> int | None:
+        """The anchor frame whose pose frame t may keep (the object's image unchanged since), or None."""
+        if self.cfg.rest_mask_iou <= 0:
+            return None
+        return self.at_rest(t, prev)
+
     def try_track(self, t: int, prev: int | None) -> bool:
-        """The cheap path: candidates tracked from the previous frame's reliable pose."""
+        """The cheap path: candidates tracked from the previous frame's reliable pose. A resting
+        object keeps its anchor's pose unless a tracked candidate explains the masks clearly better
+        (slow real motion stays tracked)."""
         cfg = self.cfg
         if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
+            self._rest_anchor = None
             return False
-        if cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
+        anchor = self.rest_candidate(t, prev)
+        # the safety-net registration catches tracking drift, which a held pose does not have
+        if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
         obs, _, _ = self._frame(t)
         h = self.gen.track(obs, self.mesh, self.poses[prev])
@@ -256,6 +294,15 @@ class _Selector:
         gate = self.temporal_gate(t, prev)
         j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold),
                       self.poses[prev, :3, :3] if gate else None, 1)
+        if anchor is not None:
+            held = PoseHypotheses(self.poses[anchor][None], np.zeros(1), np.array(["rest"], dtype=object))
+            hi, hv = self.evaluate(t, held)
+            # held: it explains this frame's mask as well as it did the anchor's, and no tracked pose
+            # explains it clearly better
+            if hi[0] >= self.iou[anchor] - cfg.rest_iou_margin and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
+                self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
+                return True
+            self._rest_anchor = (t, obs)  # the masks say it moved after all
         if j is None:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, "track")
@@ -401,6 +448,24 @@ class _Selector:
         if self.cfg.interpolate_hidden:
             self.interpolate_hidden()
         return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source)
+
+
+def object_unmoved(before: PoseObservation, now: PoseObservation, cfg: SelectionConfig) -> bool:
+    """True when the object's image in ``now`` is that of ``before``: where no person covers it
+    in either frame, its masks overlap with IoU >= ``rest_mask_iou`` and its colour inside both
+    differs by at most ``rest_rgb_diff`` levels on average."""
+    free = np.ones(now.mask.shape, bool)
+    for o in (before, now):
+        if o.human_mask is not None:
+            free &= ~o.human_mask
+    a, b = before.mask & free, now.mask & free
+    both = a & b
+    if both.sum() < cfg.rest_min_pixels:
+        return False
+    if both.sum() / max((a | b).sum(), 1) < cfg.rest_mask_iou:
+        return False
+    diff = np.abs(now.rgb[both].astype(np.float32) - before.rgb[both].astype(np.float32)).mean()
+    return bool(diff <= cfg.rest_rgb_diff)
 
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,

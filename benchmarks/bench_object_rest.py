@@ -1,0 +1,115 @@
+"""A resting object keeps still (issue: object rotation), on synth-bench: the rest hold on and off.
+
+Variants, each a full `cari4d run` (fast preset unless --full), sharing the stages before the
+object track (``--seed-runs``: a folder of earlier runs named SEQ_on, e.g. bench_human_temporal's):
+
+- ``rest_on``: the default (`SelectionConfig.rest_mask_iou` 0.95: the pose is held while the
+  object's image is unchanged);
+- ``rest_off``: ``selection.rest_mask_iou = 0`` (every frame tracked).
+
+Per sequence and variant, over the frames where the true object has not moved yet (from frame 0
+until its true pose first changes by 0.05 deg or 0.5 mm): the largest change of the estimated
+pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
+and translation in mm); over the whole sequence the paper-protocol metrics (CD-o, rotation error
+relative to frame 0, Acc-o) and the object track's seconds per frame.
+
+    python benchmarks/bench_object_rest.py --data DATA/synth-bench --out out/bench_rest \\
+        --seed-runs out/bench_temporal/runs --only 00,02,04,05,09,10
+
+Writes OUT/object_rest.json (resumes from it).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from variant_runs import run_all, run_variant, stage_seconds
+
+VARIANTS = {"rest_on": {}, "rest_off": {"selection": {"rest_mask_iou": 0.0}}}
+
+
+def first_move(P: np.ndarray, tol_deg: float = 0.05, tol_m: float = 0.0005) -> int:
+    """Number of leading frames whose pose (T, 4, 4) equals frame 0's within the tolerances."""
+    from cari4d.eval.measures import rotation_error_deg
+
+    ang = rotation_error_deg(P[:, :3, :3], np.repeat(P[:1, :3, :3], len(P), 0))
+    moved = (ang > tol_deg) | (np.linalg.norm(P[:, :3, 3] - P[0, :3, 3], axis=-1) > tol_m)
+    return int(np.argmax(moved)) if moved.any() else len(P)
+
+
+def rest_drift(result: Path, gt: Path) -> dict:
+    """The estimate's largest pose change over the true rest frames."""
+    from cari4d.eval.measures import rotation_error_deg
+
+    r, g = np.load(result), np.load(gt)
+    n = first_move(np.asarray(g["object_pose"], np.float64))
+    if n < 2:
+        return {"rest_frames": n}
+    E = np.asarray(r["object_pose"], np.float64)[:n]
+    sym = str(g["object_symmetry"]) if "object_symmetry" in g.files else "none"
+    # the estimate's own frame is the template's here (the sequence's mesh), so its symmetry holds
+    ang = rotation_error_deg(E[:, :3, :3], np.repeat(E[:1, :3, :3], n, 0), sym)
+    d = np.linalg.norm(E[:, :3, 3] - E[0, :3, 3], axis=-1) * 1000
+    return {"rest_frames": n, "rotation_change_max_deg": float(ang.max()), "rotation_change_mean_deg": float(ang.mean()),
+            "translation_change_max_mm": float(d.max()), "translation_change_mean_mm": float(d.mean()),
+            "symmetry": sym}
+
+
+def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
+    out = work / "runs" / f"{seq.name}_{variant}"
+    seed = seeds / f"{seq.name}_on" if seeds is not None else work / "runs" / f"{seq.name}_rest_on"
+    info = run_variant(seq, out, VARIANTS[variant], seed, fast)
+    secs = stage_seconds(info)
+    frames = int(info["frames"])
+    return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
+            "frames": frames, "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz"),
+            "object_track_seconds_per_frame": float(secs["object_track"]) / frames}
+
+
+def summarise(rows: dict) -> dict:
+    out = {}
+    for v in VARIANTS:
+        got = [r[v] for r in rows.values() if v in r]
+        rest = [g["rest"] for g in got if g["rest"].get("rest_frames", 0) >= 2]
+        if not got:
+            continue
+        s = {"sequences": len(got), "sequences_with_rest": len(rest)}
+        for key in ("rotation_change_max_deg", "translation_change_max_mm"):
+            s[f"{key}_worst"] = float(max(r[key] for r in rest)) if rest else None
+            s[f"{key}_mean"] = float(np.mean([r[key] for r in rest])) if rest else None
+        for key in ("cd_o", "rot_err_rel", "acc_o"):
+            vals = [g["means"].get(key) for g in got if g["means"].get(key) is not None]
+            s[key] = float(np.mean(vals)) if vals else None
+        s["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
+        out[v] = s
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="the synth-bench folder")
+    ap.add_argument("--out", type=Path, default=Path("out/bench_rest"))
+    ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
+    ap.add_argument("--only", default="00,02,04,05,09,10")
+    ap.add_argument("--variants", default="rest_on,rest_off")
+    ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
+    ap.add_argument("--redo", default="", help="variants to rerun although the JSON has them")
+    args = ap.parse_args()
+    from cari4d.apps.benchmark import split_sequences
+
+    seqs = split_sequences("synth-bench", args.data.parent, only=args.only.split(","))
+
+    def show(name, variant, row):
+        print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rest"].items()},
+              {k: round(float(row["means"][k]), 2) for k in ("cd_o", "rot_err_rel") if k in row["means"]}, flush=True)
+
+    run_all("object_rest", seqs, args.variants.split(","), args.out / "object_rest.json",
+            set(filter(None, args.redo.split(","))), lambda seq, v: row_of(seq, args.out, args.seed_runs, v, not args.full),
+            summarise, {"preset": "default" if args.full else "fast", "variants": VARIANTS}, show)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""Shared by the ablation benchmarks: `cari4d run` of synth-bench sequences under config variants,
+sharing the stages a variant does not change, with a resumable JSON of the rows."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+from datetime import date
+from pathlib import Path
+from typing import Callable
+
+
+def run_variant(seq: Path, out: Path, overrides: dict, seed_from: Path | None, fast: bool) -> dict:
+    """Run ``seq`` into ``out`` with config ``overrides``; ``seed_from`` (another variant's run
+    folder) lends its cache, so that only the stages whose settings differ are recomputed.
+    Returns run.json."""
+    from cari4d.run.recipes import load_config
+    from cari4d.run.runner import run_sequence
+
+    if seed_from is not None and seed_from != out and (seed_from / "cache").is_dir() and not (out / "cache").exists():
+        shutil.copytree(seed_from / "cache", out / "cache")
+    cfg = load_config(None, fast=fast, overrides=overrides)
+    run_sequence(seq, out, cfg, show_progress=False, outputs=False)
+    return json.loads((out / "run.json").read_text())
+
+
+def stage_seconds(info: dict) -> dict:
+    """Seconds per stage as run.json records them (the computing run's, for a cached stage)."""
+    return {k: v.get("computed_seconds", v.get("seconds")) for k, v in info["stages"].items()}
+
+
+def run_all(name: str, seqs: list[Path], variants: list[str], res_file: Path, redo: set[str],
+            row_of: Callable[[Path, str], dict], summarise: Callable[[dict], dict], extra: dict,
+            show: Callable[[str, str, dict], None]) -> dict:
+    """Rows {sequence: {variant: row_of(seq, variant)}}, resumed from ``res_file`` (rows of the
+    variants in ``redo`` are recomputed) and written back after each row."""
+    rows: dict = json.loads(res_file.read_text())["rows"] if res_file.is_file() else {}
+    for seq in seqs:
+        for variant in variants:
+            if variant in rows.get(seq.name, {}) and variant not in redo:
+                continue
+            rows.setdefault(seq.name, {})[variant] = row_of(seq, variant)
+            commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True).stdout.strip()
+            res_file.parent.mkdir(parents=True, exist_ok=True)
+            res_file.write_text(json.dumps({
+                "benchmark": name, "commit": commit, "date": str(date.today()), "machine": platform.machine(),
+                "load_average": os.getloadavg(), **extra, "rows": rows, "summary": summarise(rows)},
+                indent=2, default=str))
+            show(seq.name, variant, rows[seq.name][variant])
+    return rows
