@@ -505,6 +505,26 @@ def test_translation_free_switch_smooths_a_jittered_root(body):
     assert err(free) < 0.8 * err(noisy.transl.numpy())
 
 
+def test_tied_frames_share_one_object_pose(body):
+    """Frames tied to one (a resting object's run) end with exactly one pose; the others move."""
+    T = 12
+    rng = np.random.default_rng(4)
+    p = _standing(body, T)
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = np.array([0.8, 0.0, 3.0]) + rng.normal(0, 0.01, (T, 3))
+    pose[:6, :3, 3] = pose[0, :3, 3]  # at rest in frames 0-5
+    box = trimesh.creation.box((0.1, 0.2, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    tied = np.r_[np.zeros(6, int), np.arange(6, T)]
+    cfg = JointOptConfig(n_steps=60, w_pen=0.0)
+    res = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, cfg=cfg, tied=tied)
+    out = res.object.pose
+    assert np.abs(out[1:6] - out[0]).max() == 0.0
+    assert np.abs(out[6:, :3, 3] - pose[6:, :3, 3]).max() > 1e-4  # the acceleration term moved the jittered frames
+    free = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, cfg=cfg).object.pose
+    assert np.abs(free[1:6, :3, 3] - free[0, :3, 3]).max() > 1e-4  # untied, its neighbours pull the rest apart
+
+
 def _silhouette(cam, pose, verts):
     """(H, W) bool silhouette of a convex object: the convex hull of its projected vertices."""
     from scipy.spatial import Delaunay

@@ -11,6 +11,7 @@ from cari4d.object.selection import (
     interleave,
     occlusion_aware_iou,
     plain_tracking,
+    rest_ties,
     select_object_track,
     top1_per_frame,
     visibility_of,
@@ -267,6 +268,11 @@ def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
     assert np.linalg.norm(res.poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.05
     off = select_object_track(frames, cam, mesh, WanderingTracker(gt, frame_of), SelectionConfig(rest_mask_iou=0))
     assert rot_err(off.poses[1:rest], gt[1:rest]).mean() > 2.0  # without the hold the pose wanders
+
+
+def test_rest_ties_point_each_rest_run_at_its_anchor():
+    src = ["register", "track", "rest", "rest", "track", "rest", "backward", "rest"]
+    assert rest_ties(src).tolist() == [0, 1, 1, 1, 4, 4, 6, 6]
 
 
 def test_relaxed_iou_reregistration():

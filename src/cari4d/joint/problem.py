@@ -74,6 +74,9 @@ class JointProblem:
     t0: Any = None
     rot: Any = None  # (T, 3) axis-angle delta, or (T, 3, 2) 6D rotation
     trans: Any = None
+    # (T,) frame whose pose variables each frame uses: frames of one rest run (the object still,
+    # untouched) share one pose, so nothing can move it inside the run; None: every frame its own
+    tie: Any = None
     symmetric: bool = False
     P_contact: Any = None
     P_pen: Any = None
@@ -105,11 +108,12 @@ class JointProblem:
         """(R (B, 3, 3), t (B, 3)) of frames [s, e)."""
         import roma
 
+        idx = slice(s, e) if self.tie is None else self.tie[s:e]
         if self.cfg.rotation_param == "rotvec":
-            R = roma.rotvec_to_rotmat(self.rot[s:e]) @ self.R0[s:e]
+            R = roma.rotvec_to_rotmat(self.rot[idx]) @ self.R0[idx]
         else:
-            R = roma.special_gramschmidt(self.rot[s:e])
-        return R, self.trans[s:e]
+            R = roma.special_gramschmidt(self.rot[idx])
+        return R, self.trans[idx]
 
     def window_joints(self, s: int, e: int):
         return self.joints_fn(self.bp.frames(slice(s, e)))
@@ -173,8 +177,10 @@ def _as_mask_list(masks, T):
     return [None if masks[t] is None else np.asarray(masks[t], bool) for t in range(T)]
 
 
-def build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg) -> JointProblem:
-    """Every fixed input of the loop, in the order that the attached points depend on."""
+def build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
+                  tied=None) -> JointProblem:
+    """Every fixed input of the loop, in the order that the attached points depend on. ``tied``
+    (T,) int: the frame whose object pose each frame shares (`JointProblem.tie`), or None."""
     import torch
 
     dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
@@ -184,6 +190,8 @@ def build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks
     pb = JointProblem(cfg, camera, dev, torch.float32, T, StepTimer(cfg.profile, dev))
     t_setup = time.perf_counter()
     _setup_object(pb, obj)
+    if tied is not None and np.any(np.asarray(tied) != np.arange(T)):
+        pb.tie = torch.as_tensor(np.asarray(tied, np.int64), device=dev)
     _setup_body(pb, params, body_model)
     _setup_hands(pb, body_model, obj, contacts)
     _setup_observations(pb, body_model, obs2d, object_masks, human_masks)

@@ -302,6 +302,11 @@ class _Selector:
             if hi[0] >= self.iou[anchor] - cfg.rest_iou_margin and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
                 return True
+            if j is not None and hi[0] >= self.iou[anchor] - cfg.rest_iou_margin:
+                # unchanged image, better pose: the whole rest run so far takes it (it did not move)
+                self.poses[anchor:t] = h.poses[j]
+                self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
+                return True
             self._rest_anchor = (t, obs)  # the masks say it moved after all
         if j is None:
             return False
@@ -466,6 +471,17 @@ def object_unmoved(before: PoseObservation, now: PoseObservation, cfg: Selection
         return False
     diff = np.abs(now.rgb[both].astype(np.float32) - before.rgb[both].astype(np.float32)).mean()
     return bool(diff <= cfg.rest_rgb_diff)
+
+
+def rest_ties(source) -> np.ndarray:
+    """(T,) for each frame the frame whose pose it keeps: the anchor (the frame before a run of
+    ``"rest"`` sources) for the frames of that run, the frame itself elsewhere."""
+    src = np.asarray(source, dtype=object)
+    tie = np.arange(len(src))
+    for t in range(1, len(src)):
+        if src[t] == "rest":
+            tie[t] = tie[t - 1]
+    return tie
 
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,

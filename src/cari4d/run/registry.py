@@ -51,7 +51,8 @@ STAGES: tuple[Stage, ...] = (
           ("refine",), "RefineOutput", "CoCoNet's pose correction and contacts (when a checkpoint is there)"),
     Stage("contacts", stages.contacts, ("refine",), ("contacts",),
           "ndarray (T, 2)", "hand contacts: CoCoNet's, else the geometric estimator's"),
-    Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe", "object_masks"), ("joint_opt",),
+    Stage("joint_opt", stages.joint_opt, ("refine", "contacts", "human_observe", "object_masks", "object_track"),
+          ("joint_opt",),
           "JointOutput", "contact-aware joint optimisation of body and object"),
 )
 NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)

@@ -384,9 +384,18 @@ def joint_opt(ctx) -> JointOutput:
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
                          object_masks=obj_masks, human_masks=object_occluders(ctx, obj_masks), cfg=ctx.cfg.joint_opt,
-                         progress=ctx.progress)
+                         progress=ctx.progress, tied=resting_ties(ctx))
     return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
                        res.timings, res.steps_run)
+
+
+def resting_ties(ctx) -> np.ndarray | None:
+    """The object track's rest runs as ties for the joint optimisation (a resting object keeps one
+    pose), or None when the track has no source record."""
+    from cari4d.object.selection import rest_ties
+
+    source = getattr(ctx.outputs["object_track"], "source", None)
+    return None if source is None else rest_ties(source)
 
 
 # --------------------------------------------------------------------------------------- result
