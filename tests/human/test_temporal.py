@@ -65,7 +65,7 @@ def test_an_outlier_frame_does_not_drag_its_neighbours():
     y = truth.copy()
     y[60, 2] += 0.5  # a depth glitch of 50 cm
     robust = smooth_series(y, None, 0.02, 3.0, 30.0)
-    plain = smooth_series(y, None, 0.02, 3.0, 30.0, robust_iters=0)
+    plain = smooth_series(y, None, 0.02, 3.0, 30.0, robust_scale=0.0)
     assert np.abs(plain[58:63, 2] - truth[58:63, 2]).max() > 0.05
     assert np.abs(robust[55:66, 2] - truth[55:66, 2]).max() < 0.01
 
@@ -115,3 +115,17 @@ def test_body_fit_smooths_the_joints_and_keeps_one_shape_and_the_fingers(body):
         assert torch.equal(out.hand_pose, noisy.hand_pose)
     same, info = temporal_body_fit(noisy, body, w, TemporalConfig(enabled=False), fps=30.0)
     assert same is noisy and not info["temporal"]
+
+
+def test_a_fast_real_movement_is_followed_not_taken_for_outliers():
+    """A hand swinging 30 cm at 1 Hz (12 m/s^2 peak) under 2 cm noise: the smoothed track stays on
+    the motion; re-weighting against the smooth curve instead of the neighbours' median would flag
+    the swing's turning points."""
+    rng = np.random.default_rng(5)
+    t = np.arange(90) / 30.0
+    truth = np.stack([0.3 * np.sin(2 * np.pi * t), np.zeros_like(t), np.full_like(t, 3.0)], -1)
+    noisy = truth + rng.normal(0, 0.02, truth.shape)
+    out = smooth_series(noisy, None, 0.03, 15.0, 30.0)
+    err = np.linalg.norm(out - truth, axis=-1)
+    assert err.mean() < 0.6 * np.linalg.norm(noisy - truth, axis=-1).mean()
+    assert err.max() < 0.045

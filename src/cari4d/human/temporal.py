@@ -12,8 +12,8 @@ motion plausibly has in one frame (given in units per second^2 and converted wit
 rate, so a 60 fps video is smoothed over the same time span as a 30 fps one). The solve is
 symmetric in time (no lag at a motion onset, unlike a causal filter), O(T) (a banded system),
 bridges frames of weight 0 (missed detections) with the minimum-acceleration curve, and
-re-weights frames whose residual is far beyond sigma_obs (Cauchy weights, a few iterations), so a
-landmark glitch does not drag its neighbours.
+down-weights frames far from the running median of their neighbours (Cauchy weights), so a
+landmark glitch does not drag its neighbours while a fast real movement keeps its weight.
 
 The body is smoothed where it is seen, in joint space (`temporal_body_fit`): every joint's
 trajectory is smoothed on its own, the translation (the root joint) is set on the smoothed root,
@@ -36,13 +36,14 @@ class TemporalConfig:
     """The temporal model of the body: noise and motion scales, and the fit to the smoothed joints."""
 
     enabled: bool = True
-    # One frame's joint estimate is good to a few cm (landmarks, depth alignment); a person's
-    # joints accelerate by a few m/s^2 in everyday motion (hands more, briefly: the robust weights
-    # keep a real fast movement once its frames agree with each other).
+    # One frame's joint estimate is good to a few cm (landmarks, depth alignment); a brisk limb
+    # movement accelerates by 10-20 m/s^2. 15 against 6 (docs/human_track.md): the same on
+    # synth-bench 00 / 04 (root-relative error 12.74 / 11.30 against 12.85 / 11.35 cm), and on the
+    # demo, whose scripted truth moves faster than a person can, 13.7 against 14.9 (13.4 without
+    # the model).
     joint_sigma: float = 0.03  # metres
-    joint_acc: float = 6.0  # metres / second^2
-    robust_iters: int = 4  # re-weighting passes (0: plain least squares)
-    robust_scale: float = 3.0  # residuals beyond this many sigma_obs lose weight (Cauchy)
+    joint_acc: float = 15.0  # metres / second^2
+    robust_scale: float = 3.0  # deviations from the 5-frame median beyond this many sigma_obs lose weight (Cauchy; 0: off)
     # The fit of the parameters to the smoothed joints (Adam, cosine schedule).
     # 100 steps at 0.03 came within 0.7-1.1 cm of the smoothed joints on synth-bench 00 / 04 (60 at
     # 0.01: 1.2-2.0 cm); an acceleration term in this fit (the smoothing is done) raised the residual.
@@ -87,9 +88,14 @@ def _solve(y: np.ndarray, w: np.ndarray, lam: float) -> np.ndarray:
 
 
 def smooth_series(y: np.ndarray, weights: np.ndarray | None, sigma_obs: float, acc: float, fps: float,
-                  robust_iters: int = 4, robust_scale: float = 3.0) -> np.ndarray:
-    """Smooth (T, ...) values over time (the first axis); frames are outliers or gaps jointly
+                  robust_scale: float = 3.0, median_window: int = 5) -> np.ndarray:
+    """Smooth (T, ...) values over time (the first axis); a frame is an outlier or a gap jointly
     over the other axes. ``weights`` (T,) in [0, 1] (0: no estimate there, the frame is bridged).
+
+    Outliers are judged against a running median of ``median_window`` frames, not against the
+    smooth curve: a spike stands out from its neighbours' median, a fast real movement does not
+    (its neighbours move with it), so the re-weighting never mistakes real motion for noise.
+    ``robust_scale`` <= 0 turns the re-weighting off.
 
     Returns an array of y's shape. With fewer than two weighted frames the weighted mean is
     returned for every frame (one estimate says nothing about motion)."""
@@ -102,19 +108,27 @@ def smooth_series(y: np.ndarray, weights: np.ndarray | None, sigma_obs: float, a
             mean = (w0[:, None] * flat).sum(0) / w0.sum()
             return np.broadcast_to(mean, flat.shape).reshape(y.shape).copy()
         return y.copy()
-    lam = smoothing_weight(sigma_obs, acc, fps)
     w = w0.copy()
-    x = _solve(flat, w, lam)
-    for _ in range(robust_iters):
-        r = np.linalg.norm(flat - x, axis=1) / (robust_scale * sigma_obs)
+    if robust_scale > 0:
+        r = np.linalg.norm(flat - _running_median(flat, w0 > 0, median_window), axis=1) / (robust_scale * sigma_obs)
         w = w0 / (1.0 + r * r)
-        x = _solve(flat, w, lam)
-    return x.reshape(y.shape)
+    return _solve(flat, w, smoothing_weight(sigma_obs, acc, fps)).reshape(y.shape)
+
+
+def _running_median(flat: np.ndarray, known: np.ndarray, window: int) -> np.ndarray:
+    """(T, C) running median over ``window`` frames, gaps (``known`` False) first filled linearly
+    from the known frames so that what a missed frame holds does not matter."""
+    from scipy.ndimage import median_filter
+
+    ts = np.arange(len(flat))
+    k = np.flatnonzero(known)
+    filled = np.stack([np.interp(ts, k, flat[k, c]) for c in range(flat.shape[1])], 1)
+    return median_filter(filled, size=(max(window, 1), 1), mode="nearest")
 
 
 def smooth_joints(joints: np.ndarray, weights: np.ndarray | None, cfg: TemporalConfig, fps: float) -> np.ndarray:
     """(T, J, 3) joint trajectories smoothed, each joint with its own outlier weights."""
-    kw = dict(fps=fps, robust_iters=cfg.robust_iters, robust_scale=cfg.robust_scale)
+    kw = dict(fps=fps, robust_scale=cfg.robust_scale)
     out = np.empty(np.shape(joints), np.float64)
     for j in range(out.shape[1]):
         out[:, j] = smooth_series(joints[:, j], weights, cfg.joint_sigma, cfg.joint_acc, **kw)

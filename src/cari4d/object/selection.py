@@ -96,7 +96,7 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    source: np.ndarray | None = None  # (T,) str: track / register / reregister:N / jump / backward / forward-track / top1 / interpolated
+    source: np.ndarray | None = None  # (T,) str: track / rest / register / reregister:N / jump / backward / forward-track / top1 / interpolated
 
 
 def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
