@@ -26,12 +26,11 @@ their variant).
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
-from variant_runs import run_all, run_variant, stage_seconds
+from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
 
 VARIANTS = {
     "off": {"temporal": {"enabled": False}},
@@ -90,13 +89,7 @@ def summarise(rows: dict) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="the synth-bench folder")
-    ap.add_argument("--out", type=Path, default=Path("out/bench_temporal"))
-    ap.add_argument("--only", default="00,02,04,05,09,10")
-    ap.add_argument("--variants", default="on,off")
-    ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
-    ap.add_argument("--redo", default="", help="variants to rerun although the JSON has them")
+    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_temporal", "on,off")
     args = ap.parse_args()
     from cari4d.apps.benchmark import split_sequences
 

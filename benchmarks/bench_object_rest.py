@@ -21,12 +21,11 @@ Writes OUT/object_rest.json (resumes from it).
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
-from variant_runs import run_all, run_variant, stage_seconds
+from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
 
 VARIANTS = {"rest_on": {}, "rest_off": {"selection": {"rest_mask_iou": 0.0}}}
 
@@ -89,14 +88,8 @@ def summarise(rows: dict) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="the synth-bench folder")
-    ap.add_argument("--out", type=Path, default=Path("out/bench_rest"))
+    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_rest", "rest_on,rest_off")
     ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
-    ap.add_argument("--only", default="00,02,04,05,09,10")
-    ap.add_argument("--variants", default="rest_on,rest_off")
-    ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
-    ap.add_argument("--redo", default="", help="variants to rerun although the JSON has them")
     args = ap.parse_args()
     from cari4d.apps.benchmark import split_sequences
 

@@ -3,6 +3,7 @@ sharing the stages a variant does not change, with a resumable JSON of the rows.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -52,3 +53,15 @@ def run_all(name: str, seqs: list[Path], variants: list[str], res_file: Path, re
                 indent=2, default=str))
             show(seq.name, variant, rows[seq.name][variant])
     return rows
+
+
+def variant_arguments(description: str, out: str, variants: str) -> argparse.ArgumentParser:
+    """The options every ablation benchmark takes (more can be added to the parser)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--data", type=Path, required=True, help="the synth-bench folder")
+    ap.add_argument("--out", type=Path, default=Path(out))
+    ap.add_argument("--only", default="00,02,04,05,09,10")
+    ap.add_argument("--variants", default=variants)
+    ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
+    ap.add_argument("--redo", default="", help="variants to rerun although the JSON has them")
+    return ap
