@@ -80,6 +80,21 @@ def test_changed_setting_recomputes_only_dependent_stages(first_run, seq, tmp_pa
     assert [s for s in STAGES if not st[s]["cached"]] == ["joint_opt"]
 
 
+def test_the_temporal_model_runs_in_both_human_stages_and_is_part_of_their_keys(first_run, seq, tmp_path):
+    from cari4d.run.cache import StageCache
+
+    cache = StageCache(first_run / "cache")
+    assert cache.read("human_fit").info["temporal"] is True
+    assert cache.read("human_align").info["temporal"] is True
+    out = tmp_path / "out"
+    shutil.copytree(first_run, out)
+    run_sequence(seq, out, load_config(overrides={**TINY, "temporal": {"enabled": False}}), show_progress=False,
+                 outputs=False)
+    st = _stages(out)
+    assert [s for s in STAGES if not st[s]["cached"]] == ["human_fit", "human_align", "refine", "contacts", "joint_opt"]
+    assert StageCache(out / "cache").read("human_fit").info["temporal"] is False
+
+
 def test_from_stage_recomputes_that_stage_and_later(first_run, seq, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(first_run, out)
