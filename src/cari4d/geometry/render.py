@@ -166,7 +166,7 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3), (F, 3) -> (V, 3) float32 area-weighted unit vertex normals."""
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area: area weighting
@@ -235,7 +235,7 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
         w = np.stack([1.0 - u[hit] - v[hit], u[hit], v[hit]], -1)[..., None]  # embree's barycentrics
         corners = geo.faces[face]
     if smooth:
-        n = (_vertex_normals(geo.vertices, geo.faces)[corners] * w).sum(1)
+        n = (vertex_normals(geo.vertices, geo.faces)[corners] * w).sum(1)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)
     else:
         n = _face_normals(geo.vertices, geo.faces)[face]

@@ -28,6 +28,7 @@ import numpy as np
 
 from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.core.types import HOITrack
+from cari4d.geometry.render import vertex_normals
 from cari4d.viz._common import (
     CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, object_colors,
 )
@@ -46,13 +47,6 @@ def _import_rerun():
         raise BackendUnavailable(f"rerun-sdk is installed but cannot be imported ({exc}); reinstall it "
                                  "with pip install 'cari4d[viz]' (numpy < 2 needs pyarrow < 26).") from None
     return rr
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3), (F, 3) -> (V, 3) unit normals (trimesh's area-weighted vertex normals)."""
-    import trimesh
-
-    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, np.float32)
 
 
 def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECORDING_NAME, stride: int = 1,
@@ -94,7 +88,7 @@ def _log_static(rr, rec, track: HOITrack, camera) -> None:
     o = track.object
     rec.log("world/object", rr.Mesh3D(vertex_positions=np.asarray(o.vertices, np.float32),
                                       triangle_indices=np.asarray(o.faces, np.uint32),
-                                      vertex_normals=_vertex_normals(o.vertices, o.faces),
+                                      vertex_normals=vertex_normals(o.vertices, o.faces),
                                       vertex_colors=object_colors(track)), static=True)
     # The body's triangles and colour never change: logged once, only positions/normals per frame.
     rec.log("world/human", rr.Mesh3D.from_fields(triangle_indices=np.asarray(track.human.faces, np.uint32),
@@ -114,7 +108,7 @@ def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_
         if reader is not None:
             _log_inputs(rr, rec, reader[t], jpeg_quality)
         rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
-                                                     vertex_normals=_vertex_normals(h.vertices[i], h.faces)))
+                                                     vertex_normals=vertex_normals(h.vertices[i], h.faces)))
         rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
         for s, side in enumerate(SIDES):
             p = float(track.contacts[i, s])
