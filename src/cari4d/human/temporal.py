@@ -43,7 +43,8 @@ class TemporalConfig:
     # the model).
     joint_sigma: float = 0.03  # metres
     joint_acc: float = 15.0  # metres / second^2
-    robust_scale: float = 3.0  # deviations from the 5-frame median beyond this many sigma_obs lose weight (Cauchy; 0: off)
+    # deviations from the 5-frame running median beyond this many joint_sigma lose weight (Cauchy; 0: off)
+    robust_scale: float = 3.0
     # The fit of the parameters to the smoothed joints (Adam, cosine schedule).
     # 100 steps at 0.03 came within 0.7-1.1 cm of the smoothed joints on synth-bench 00 / 04 (60 at
     # 0.01: 1.2-2.0 cm); an acceleration term in this fit (the smoothing is done) raised the residual.

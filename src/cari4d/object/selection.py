@@ -96,7 +96,8 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    source: np.ndarray | None = None  # (T,) str: track / rest / register / reregister:N / jump / backward / forward-track / top1 / interpolated
+    # (T,) str: track / rest / register / reregister:N / jump / backward / forward-track / top1 / interpolated
+    source: np.ndarray | None = None
 
 
 def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
@@ -299,10 +300,11 @@ class _Selector:
             hi, hv = self.evaluate(t, held)
             # held: it explains this frame's mask as well as it did the anchor's, and no tracked pose
             # explains it clearly better
-            if hi[0] >= self.iou[anchor] - cfg.rest_iou_margin and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
+            as_good = hi[0] >= self.iou[anchor] - cfg.rest_iou_margin
+            if as_good and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
                 return True
-            if j is not None and hi[0] >= self.iou[anchor] - cfg.rest_iou_margin:
+            if j is not None and as_good:
                 # unchanged image, better pose: the whole rest run so far takes it (it did not move)
                 self.poses[anchor:t] = h.poses[j]
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
