@@ -11,12 +11,12 @@ from cari4d.object.selection import (
     interleave,
     occlusion_aware_iou,
     plain_tracking,
-    rest_ties,
     select_object_track,
     top1_per_frame,
     visibility_of,
 )
 from cari4d.core.types import Camera, Frame
+from cari4d.object.rest import rest_ties
 
 T = 100
 OCC = range(30, 70)  # 40 frames in which the human hides the object completely

@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from cari4d.object.rest import object_unmoved
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
 
@@ -455,35 +456,6 @@ class _Selector:
         if self.cfg.interpolate_hidden:
             self.interpolate_hidden()
         return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source)
-
-
-def object_unmoved(before: PoseObservation, now: PoseObservation, cfg: SelectionConfig) -> bool:
-    """True when the object's image in ``now`` is that of ``before``: where no person covers it
-    in either frame, its masks overlap with IoU >= ``rest_mask_iou`` and its colour inside both
-    differs by at most ``rest_rgb_diff`` levels on average."""
-    free = np.ones(now.mask.shape, bool)
-    for o in (before, now):
-        if o.human_mask is not None:
-            free &= ~o.human_mask
-    a, b = before.mask & free, now.mask & free
-    both = a & b
-    if both.sum() < cfg.rest_min_pixels:
-        return False
-    if both.sum() / max((a | b).sum(), 1) < cfg.rest_mask_iou:
-        return False
-    diff = np.abs(now.rgb[both].astype(np.float32) - before.rgb[both].astype(np.float32)).mean()
-    return bool(diff <= cfg.rest_rgb_diff)
-
-
-def rest_ties(source) -> np.ndarray:
-    """(T,) for each frame the frame whose pose it keeps: the anchor (the frame before a run of
-    ``"rest"`` sources) for the frames of that run, the frame itself elsewhere."""
-    src = np.asarray(source, dtype=object)
-    tie = np.arange(len(src))
-    for t in range(1, len(src)):
-        if src[t] == "rest":
-            tie[t] = tie[t - 1]
-    return tie
 
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,

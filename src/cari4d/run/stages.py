@@ -392,7 +392,7 @@ def joint_opt(ctx) -> JointOutput:
 def resting_ties(ctx) -> np.ndarray | None:
     """The object track's rest runs as ties for the joint optimisation (a resting object keeps one
     pose), or None when the track has no source record."""
-    from cari4d.object.selection import rest_ties
+    from cari4d.object.rest import rest_ties
 
     source = getattr(ctx.outputs["object_track"], "source", None)
     return None if source is None else rest_ties(source)
