@@ -162,6 +162,21 @@ def test_the_hunyuan3d_shape_without_hy3dgen_stops_before_any_stage(seq, tmp_pat
     assert "\n" not in str(err.value) and not (tmp_path / "out" / "cache" / "human_observe.npz").exists()
 
 
+def test_cuda_asked_for_but_absent_stops_before_any_stage(seq, tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(InputError, match="--device cpu"):
+        run_sequence(seq, tmp_path / "out", load_config(overrides={**TINY, "device": "cuda"}), show_progress=False,
+                     outputs=False)
+    assert not (tmp_path / "out" / "cache").exists() or not any((tmp_path / "out" / "cache").glob("*.npz"))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(InputError, match="cuda:0 to cuda:0"):
+        run_sequence(seq, tmp_path / "out2", load_config(overrides={**TINY, "device": "cuda:3"}), show_progress=False,
+                     outputs=False)
+
+
 def test_no_person_is_one_clear_sentence(seq, tmp_path):
     s = tmp_path / "empty"
     shutil.copytree(seq, s)

@@ -60,6 +60,7 @@ def check_inputs(reader, cfg):
     from cari4d.perception.depth import resolve_depth_source
     from cari4d.run.object_masks import check_prompt
 
+    check_device(cfg.device)
     cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
     if cfg.depth.backend == "body" and cfg.human_fit.w_root_depth == 0:
         # without depth the fit's own depth drifts in crouches: hold it to the PnP solve
@@ -78,6 +79,22 @@ def check_inputs(reader, cfg):
 
         load_body_model(cfg.body_model)  # raises BackendUnavailable with the expected path
     return cfg
+
+
+def check_device(device: str) -> None:
+    """A CUDA device that is asked for must exist before the first stage runs (torch otherwise
+    fails deep inside the body model, minutes in)."""
+    if not str(device).startswith("cuda"):
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise InputError(f"--device {device} was asked for, but this torch sees no CUDA device (a CPU build, or "
+                         "no GPU or driver): run with --device cpu, or install a CUDA build of torch.")
+    index = torch.device(device).index
+    if index is not None and index >= torch.cuda.device_count():
+        raise InputError(f"--device {device} was asked for, but this machine has {torch.cuda.device_count()} CUDA "
+                         f"device(s): pick cuda:0 to cuda:{torch.cuda.device_count() - 1}.")
 
 
 # --------------------------------------------------------------------------------------- stages
