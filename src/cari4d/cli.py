@@ -96,12 +96,15 @@ def run(
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
     fast: bool = typer.Option(False, help="fewer optimisation steps (for quick looks)"),
     outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html"),
+    rrd_depth: bool = typer.Option(False, "--rrd-depth", help="recording.rrd also holds each frame's depth map "
+                                                              "(several times larger)"),
 ) -> None:
     """Reconstruct one sequence."""
     run_cli = _entry("cari4d.apps.run", "run_cli", "run")
     run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast, outputs=outputs,
             depth=depth, fov=fov, fx=fx, max_size=max_size, object_mask=object_mask, object_mesh=object_mesh,
-            object_box=object_box, object_point=object_point, object_frame=object_frame, shape=shape)
+            object_box=object_box, object_point=object_point, object_frame=object_frame, shape=shape,
+            rrd_depth=rrd_depth)
 
 
 @app.command()

@@ -33,7 +33,7 @@ def _table(path):
 def test_recording_holds_inputs_meshes_and_contacts(tmp_path):
     _rerun()
     track, reader = make_track(T=4), make_reader(T=4)
-    path = rerun_log.write_rerun_recording(track, reader, tmp_path / "recording.rrd")
+    path = rerun_log.write_rerun_recording(track, reader, tmp_path / "recording.rrd", depth=True)
     assert path.stat().st_size > 10_000
     assert [p.name for p in tmp_path.iterdir()] == ["recording.rrd"]  # no temporary file left
     tab = _table(path)
@@ -54,6 +54,17 @@ def test_recording_holds_inputs_meshes_and_contacts(tmp_path):
     assert (depth == 2500).all() and tab["/world/camera/depth:DepthMeter"].to_pylist()[1] == [1000.0]  # mm
     faces = np.asarray(tab["/world/human:TriangleIndices"].to_pylist()[3])
     np.testing.assert_array_equal(faces, track.human.faces)  # logged once (static), valid in every frame
+
+
+def test_depth_maps_only_when_asked(tmp_path):
+    _rerun()
+    track, reader = make_track(T=3), make_reader(T=3)
+    plain = rerun_log.write_rerun_recording(track, reader, tmp_path / "plain.rrd")
+    names = _table(plain).column_names
+    assert "/world/camera/depth:ImageBuffer" not in names
+    assert "/world/camera/image:Blob" in names and "/world/camera/masks:ImageBuffer" in names
+    with_depth = rerun_log.write_rerun_recording(track, reader, tmp_path / "depth.rrd", depth=True)
+    assert "/world/camera/depth:ImageBuffer" in _table(with_depth).column_names
 
 
 def test_view_without_display_writes_recording_from_result_and_explains(tmp_path, monkeypatch, capsys):

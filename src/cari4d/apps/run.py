@@ -10,7 +10,7 @@ from cari4d.run.runner import run_sequence
 
 
 def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=None, object_mesh=None,
-                   object_box=None, object_point=None, object_frame=None, shape=None) -> dict:
+                   object_box=None, object_point=None, object_frame=None, shape=None, rrd_depth=False) -> dict:
     """The nested config overrides of the input flags that were given (a flag left out keeps the
     config file's value); `apply_overrides` checks the depth source's and the shape's names."""
     from dataclasses import replace
@@ -31,6 +31,8 @@ def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=Non
         out["object_template"] = str(object_mesh)
     if shape is not None:
         out["object_shape"] = {"backend": shape}
+    if rrd_depth:
+        out["rrd_depth"] = True
     return out
 
 

@@ -62,6 +62,7 @@ class RunConfig:
     pose_backend: Literal["builtin", "foundationpose"] = "builtin"
     object_template: str | None = None  # path; default: SEQ/object_mesh.* when present, else rgbd
     overlay_stride: int = 1  # every n-th frame in overlay.mp4 and recording.rrd
+    rrd_depth: bool = False  # recording.rrd also holds each frame's depth map (most of its size)
     # torch threads for a CPU run (None: torch's default, one per core). The stages' tensors are
     # small: on the 2-core machine one thread made the demo's human fit 3.4x and the depth
     # alignment 2.5x faster than two (docs/decisions.md).

@@ -482,7 +482,8 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     try:
         from cari4d.viz.rerun_log import write_rerun_recording
 
-        write_rerun_recording(track, ctx.reader, out / "recording.rrd", stride=ctx.cfg.overlay_stride)
+        write_rerun_recording(track, ctx.reader, out / "recording.rrd", stride=ctx.cfg.overlay_stride,
+                              depth=ctx.cfg.rrd_depth)
     except BackendUnavailable as exc:
         (out / "recording.rrd.txt").write_text(f"{exc}\n")
     ctx.progress(3, steps)

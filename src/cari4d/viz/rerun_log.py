@@ -50,11 +50,12 @@ def _import_rerun():
 
 
 def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECORDING_NAME, stride: int = 1,
-                          fps: float | None = None, jpeg_quality: int = 85) -> Path:
+                          fps: float | None = None, jpeg_quality: int = 85, depth: bool = False) -> Path:
     """Write the rerun recording of ``track`` (entities in the module docstring) and return its path.
 
     ``reader`` (a SequenceReader, or a list of Frames with ``.camera``) adds the input images,
-    depth, masks and the camera; without it only the 3D tracks and the contact plots are logged.
+    masks and the camera (and each frame's depth map with ``depth``: it is most of the file's size);
+    without it only the 3D tracks and the contact plots are logged.
     Frames ``0, stride, ...`` of the track are logged. ``fps`` defaults to the camera's (else 30).
     The file is written under a temporary name and renamed when complete.
     """
@@ -68,7 +69,7 @@ def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECOR
     try:
         rec.save(str(tmp))
         _log_static(rr, rec, track, camera)
-        _log_frames(rr, rec, track, reader, max(1, int(stride)), fps, jpeg_quality)
+        _log_frames(rr, rec, track, reader, max(1, int(stride)), fps, jpeg_quality, depth)
         rec.flush(blocking=True)
         rr.disconnect(recording=rec)
         os.replace(tmp, path)
@@ -97,7 +98,7 @@ def _log_static(rr, rec, track: HOITrack, camera) -> None:
         rec.log(f"contacts/{side}", rr.SeriesLine(name=f"{side} hand contact"), static=True)
 
 
-def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_quality: int) -> None:
+def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_quality: int, depth: bool) -> None:
     h, o = track.human, track.object
     hands = hand_positions(track)
     times = frame_times(track, fps)
@@ -106,7 +107,7 @@ def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_
         rec.set_time_sequence("frame", t)
         rec.set_time_seconds("time", float(times[i]))
         if reader is not None:
-            _log_inputs(rr, rec, reader[t], jpeg_quality)
+            _log_inputs(rr, rec, reader[t], jpeg_quality, depth)
         rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
                                                      vertex_normals=vertex_normals(h.vertices[i], h.faces)))
         rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
@@ -120,9 +121,9 @@ def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_
             rec.log("object/visibility", rr.Scalar(float(o.visibility[i])))
 
 
-def _log_inputs(rr, rec, frame, jpeg_quality: int) -> None:
+def _log_inputs(rr, rec, frame, jpeg_quality: int, depth: bool) -> None:
     rec.log("world/camera/image", rr.Image(frame.rgb).compress(jpeg_quality=jpeg_quality))
-    if frame.depth is not None:
+    if depth and frame.depth is not None:
         # millimetres as uint16, like the input's depth PNGs: half the size of float32 metres
         mm = np.clip(np.nan_to_num(frame.depth) * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
         rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
