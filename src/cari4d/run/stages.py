@@ -57,6 +57,7 @@ def check_inputs(reader, cfg):
     """Start-up checks that would otherwise fail minutes into the run; returns ``cfg`` with the
     depth source (``auto`` -> ``sensor`` or ``body``) and the shape backend resolved, as run.json
     records them."""
+    from cari4d.core.device import check_device
     from cari4d.perception.depth import resolve_depth_source
     from cari4d.run.object_masks import check_prompt
 
@@ -79,22 +80,6 @@ def check_inputs(reader, cfg):
 
         load_body_model(cfg.body_model)  # raises BackendUnavailable with the expected path
     return cfg
-
-
-def check_device(device: str) -> None:
-    """A CUDA device that is asked for must exist before the first stage runs (torch otherwise
-    fails deep inside the body model, minutes in)."""
-    if not str(device).startswith("cuda"):
-        return
-    import torch
-
-    if not torch.cuda.is_available():
-        raise InputError(f"--device {device} was asked for, but this torch sees no CUDA device (a CPU build, or "
-                         "no GPU or driver): run with --device cpu, or install a CUDA build of torch.")
-    index = torch.device(device).index
-    if index is not None and index >= torch.cuda.device_count():
-        raise InputError(f"--device {device} was asked for, but this machine has {torch.cuda.device_count()} CUDA "
-                         f"device(s): pick cuda:0 to cuda:{torch.cuda.device_count() - 1}.")
 
 
 # --------------------------------------------------------------------------------------- stages
