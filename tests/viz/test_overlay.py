@@ -70,6 +70,23 @@ def test_overlay_frame_count_size_and_colours(tmp_path):
         assert in_contact == (t % 2 == 1), (t, (r, g, b))
 
 
+def test_the_object_is_tinted_over_the_input_whatever_its_own_colours(tmp_path):
+    """An object coloured like the input (black on black) still shows in orange over the input, and
+    in its own colour in the side view."""
+    from dataclasses import replace
+
+    track, reader = make_track(T=2), make_reader(T=2, w=63, h=47)
+    black = np.zeros((len(track.object.vertices), 3), np.uint8)
+    track = replace(track, object=replace(track.object, vertex_colors=black))
+    cam = reader.camera
+    video = VideoReader(write_overlay_video(track, reader, tmp_path / "overlay.mp4"))
+    img = video[0]
+    obj = render(cam, [MeshInstance(track.object.posed_vertices(0), track.object.faces)]).mask(0)[0]
+    ys, xs = np.nonzero(obj)
+    assert _is_orange(img[int(np.median(ys)), int(np.median(xs))])
+    assert not any(_is_orange(p) for p in img[:47, 63:126].reshape(-1, 3))
+
+
 def test_overlay_stride(tmp_path):
     track, reader = make_track(T=5), make_reader(T=5)
     path = write_overlay_video(track, reader, tmp_path / "o.mp4", stride=2)

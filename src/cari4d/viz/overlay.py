@@ -1,7 +1,8 @@
 """overlay.mp4: each input frame with the reconstruction drawn over it and a side view beside it.
 
-Left half: the input frame, the body (blue) and the object (orange, or its own colours) rendered
-from the input camera and blended over it. Right half: the same meshes from a virtual camera that
+Left half: the input frame, the body (blue) and the object (orange, whatever its own colours, so
+that it stands out from the real one) rendered from the input camera and blended over it. Right
+half: the same meshes (the object in its own colours) from a virtual camera that
 orbits 90 degrees about the vertical (camera y) axis through the scene centre, at a distance that
 keeps the whole track in view. Green dots mark the hands whose contact probability exceeds the
 threshold, in both views.
@@ -17,7 +18,7 @@ import numpy as np
 
 from cari4d.core.types import Camera, Frame, HOITrack
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, hand_positions, object_colors, pad_even, solid_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, hand_positions, object_colors, pad_even, solid_colors,
 )
 
 
@@ -96,7 +97,7 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
                   cfg: OverlayConfig | None = None) -> np.ndarray:
     """One overlay frame (H, 2W, 3) uint8 (before even-size padding).
 
-    human_vertices (V, 3) and object_vertices (M, 3) camera frame; object_rgb (M, 3) uint8;
+    human_vertices (V, 3) and object_vertices (M, 3) camera frame; object_rgb (M, 3) uint8 (the side view's);
     hands (2, 3) left/right marker points; contacts (2,) probabilities.
     """
     from cari4d.geometry.render import MeshInstance, render
@@ -105,9 +106,12 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     H, W = camera.height, camera.width
     radius = max(2.0, cfg.marker_radius_frac * float(np.hypot(H, W)))
     human_rgb = solid_colors(len(human_vertices), HUMAN_COLOR)
-    meshes = [MeshInstance(human_vertices, human_faces, human_rgb),
-              MeshInstance(object_vertices, object_faces, object_rgb)]
-    front = _composite(np.asarray(rgb, np.uint8), render(camera, meshes, smooth=True), cfg.alpha)
+    # Over the input the object is tinted in one colour: in its own colours a misplaced object
+    # would blend into the real one and the alignment could not be judged.
+    tinted = [MeshInstance(human_vertices, human_faces, human_rgb),
+              MeshInstance(object_vertices, object_faces, solid_colors(len(object_vertices), OBJECT_COLOR))]
+    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True), cfg.alpha)
+    meshes = [tinted[0], MeshInstance(object_vertices, object_faces, object_rgb)]
     front = _markers(front, _contact_uv(camera, hands, contacts, cfg.contact_threshold), radius)
     side_meshes = [MeshInstance(view.apply(m.vertices), m.faces, m.vertex_colors) for m in meshes]
     side_r = render(camera, side_meshes, smooth=True)
