@@ -109,7 +109,7 @@ def smooth_series(y: np.ndarray, weights: np.ndarray | None, sigma_obs: float, a
             mean = (w0[:, None] * flat).sum(0) / w0.sum()
             return np.broadcast_to(mean, flat.shape).reshape(y.shape).copy()
         return y.copy()
-    w = w0.copy()
+    w = w0
     if robust_scale > 0:
         r = np.linalg.norm(flat - _running_median(flat, w0 > 0, median_window), axis=1) / (robust_scale * sigma_obs)
         w = w0 / (1.0 + r * r)

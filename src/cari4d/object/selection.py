@@ -259,9 +259,12 @@ class _Selector:
 
     # ---- steps
     def at_rest(self, t: int, prev: int) -> int | None:
-        """The anchor frame whose pose frame t keeps because the object has not moved since, or None
-        (the object moved, or too little of it is seen: frame t becomes the new anchor)."""
+        """The anchor frame whose pose frame t may keep because the object has not moved since, or
+        None (the hold is off, the object moved, or too little of it is seen: frame t becomes the
+        new anchor)."""
         cfg = self.cfg
+        if cfg.rest_mask_iou <= 0:
+            return None
         anchor = self._rest_anchor
         if anchor is None or anchor[0] > prev:
             anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
@@ -272,12 +275,6 @@ class _Selector:
         self._rest_anchor = anchor
         return anchor[0]
 
-    def rest_candidate(self, t: int, prev: int | None) -> int | None:
-        """The anchor frame whose pose frame t may keep (the object's image unchanged since), or None."""
-        if self.cfg.rest_mask_iou <= 0:
-            return None
-        return self.at_rest(t, prev)
-
     def try_track(self, t: int, prev: int | None) -> bool:
         """The cheap path: candidates tracked from the previous frame's reliable pose. A resting
         object keeps its anchor's pose unless a tracked candidate explains the masks clearly better
@@ -286,7 +283,7 @@ class _Selector:
         if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
             self._rest_anchor = None
             return False
-        anchor = self.rest_candidate(t, prev)
+        anchor = self.at_rest(t, prev)
         # the safety-net registration catches tracking drift, which a held pose does not have
         if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
