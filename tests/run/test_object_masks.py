@@ -19,9 +19,14 @@ from cari4d.run.object_masks import check_prompt, object_masks
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
     from cari4d.synth import generate_sequence
+    from cari4d.synth.appearance import SensorConfig
+    from cari4d.synth.generate import SynthConfig
 
+    # 12 frames play a whole interaction, ten times faster per frame than a real video: the
+    # sensor's motion blur (a blend with the previous frame) would leave ghosts, not smears.
+    cfg = SynthConfig(sensor=SensorConfig(blur=(0.0, 0.0)))
     return generate_sequence(tmp_path_factory.mktemp("seq") / "s", frames=12, seed=4, width=320, height=240,
-                             template="metric")
+                             template="metric", family="box", interaction="lift_carry", cfg=cfg)
 
 
 def _view(seq, dst, object_masks=()):

@@ -209,7 +209,7 @@ class _Geometry:
 
 def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndarray, t: np.ndarray,
           u: np.ndarray, v: np.ndarray, dirs: np.ndarray, dirs_cam: np.ndarray, smooth: bool,
-          ambient: float, maps: frozenset) -> None:
+          ambient: float, maps: frozenset, light: tuple[np.ndarray, float] | None = None) -> None:
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
     face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
@@ -243,8 +243,13 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
         out.normal.reshape(-1, 3)[idx] = n
     if "rgb" in maps:
         d = dirs[hit]
-        cos = np.abs((n * d).sum(-1)) / np.maximum(np.linalg.norm(d, axis=-1), 1e-20)
-        shade = (ambient + (1.0 - ambient) * cos)[:, None]
+        if light is None:
+            cos = np.abs((n * d).sum(-1)) / np.maximum(np.linalg.norm(d, axis=-1), 1e-20)
+            gain = 1.0
+        else:
+            facing = np.where((n * d).sum(-1, keepdims=True) > 0, -n, n)  # the side the ray sees
+            cos, gain = np.maximum((facing * np.asarray(light[0], n.dtype)).sum(-1), 0.0), float(light[1])
+        shade = (ambient + (1.0 - ambient) * cos)[:, None] * gain
         col = np.float32(GREY) if geo.colors is None else (geo.colors[corners] * w).sum(1)
         out.rgb.reshape(-1, 3)[idx] = np.clip(col * shade + 0.5, 0, 255).astype(np.uint8)
 
@@ -263,13 +268,15 @@ def _ray_scene(vertices: np.ndarray, faces: np.ndarray, device: str, quality: st
 
 
 def render(camera: Camera, meshes: list[MeshInstance], smooth: bool = False, ambient: float = 0.3,
-           maps=None, device: str = "cpu") -> RenderOutput:
+           maps=None, device: str = "cpu", light: tuple[np.ndarray, float] | None = None) -> RenderOutput:
     """Render camera-frame meshes into one frame with mutual occlusion -> RenderOutput with B = 1.
 
     ``smooth`` interpolates area-weighted vertex normals (normals and shading) instead of face
     normals; ``ambient`` is the shading floor (fraction of the vertex colour on grazing surfaces);
     ``maps`` (a subset of ``MAPS``, None = all) skips the maps not asked for (left as background);
-    ``device="cuda"`` casts the rays with warp on the GPU (embree on the CPU otherwise).
+    ``device="cuda"`` casts the rays with warp on the GPU (embree on the CPU otherwise);
+    ``light`` (camera-frame unit direction towards a directional light, intensity) replaces the
+    default light at the camera.
     """
     maps = _check_maps(maps)
 
@@ -284,7 +291,7 @@ def render(camera: Camera, meshes: list[MeshInstance], smooth: bool = False, amb
     scene = _ray_scene(geo.vertices, geo.faces[kept], device, quality="low")
     face, t, u, v = scene.first_hit(np.zeros_like(dirs), dirs)
     face = np.where(face >= 0, kept[face.clip(0)], -1)
-    _fill(out, sel, geo, face, t, u, v, dirs, dirs, smooth, ambient, maps)
+    _fill(out, sel, geo, face, t, u, v, dirs, dirs, smooth, ambient, maps, light)
     return out
 
 

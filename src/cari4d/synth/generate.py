@@ -15,9 +15,13 @@ from typing import Callable
 
 import numpy as np
 
+from cari4d.synth.appearance import SensorConfig
 from cari4d.synth.motion import FAMILY_INTERACTIONS, MotionConfig
 from cari4d.synth.objects import FAMILIES
 from cari4d.synth.render import CameraConfig, DepthNoiseConfig, MaskNoiseConfig
+
+# Bumped whenever the generator's output changes for a given seed (recorded in gt/gt.npz).
+GENERATOR_VERSION = 2
 
 
 @dataclass
@@ -26,6 +30,7 @@ class SynthConfig:
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     mask_noise: MaskNoiseConfig = field(default_factory=MaskNoiseConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
     body_chunk: int = 50  # frames skinned per batch
 
 
@@ -62,8 +67,12 @@ def _apply(P: np.ndarray, v: np.ndarray) -> np.ndarray:
 def build_scene(frames: int, seed: int, family: str | None, interaction: str | None,
                 cfg: SynthConfig):
     """Everything but the pixels: object, motion, camera, camera-frame GT arrays."""
+    from dataclasses import replace
+
+    from cari4d.synth.appearance import Lighting, Sensor
     from cari4d.synth.motion import animate
     from cari4d.synth.objects import make_object
+    from cari4d.synth.people import draw_shape
     from cari4d.synth.render import Background, place_camera
 
     rng = np.random.default_rng(seed)
@@ -71,14 +80,17 @@ def build_scene(frames: int, seed: int, family: str | None, interaction: str | N
     inter = interaction or str(rng.choice(FAMILY_INTERACTIONS[fam]))
     obj = make_object(fam, rng)
     body = _body_model()
-    mot = animate(obj, body, inter, frames, rng, cfg.motion)
+    shape, stature = draw_shape(body, rng)
+    mot = animate(obj, body, inter, frames, rng, replace(cfg.motion, fps=cfg.camera.fps), shape=shape)
     # Camera looks at the middle of the person's and the object's path at the grasp.
     obj_c = mot.object_pose[:, :3, 3]
     pel = mot.joints[:, 0]
     centre = np.r_[0.5 * (obj_c[:, :2].mean(0) + pel[:, :2].mean(0)), 0.0]
     d0 = obj_c[0, :2] - pel[0, :2]
     facing = float(np.arctan2(d0[1], d0[0]))  # the person initially faces the object
-    cam, ext = place_camera(rng, centre, facing, frames, cfg.camera)
+    held = np.flatnonzero(mot.contacts.any(1))
+    focus = obj_c[held].mean(0) if len(held) else obj_c.mean(0)
+    cam, ext, cam_motion = place_camera(rng, centre, facing, frames, cfg.camera, focus)
     eye = -ext[0, :3, :3].T @ ext[0, :3, 3]
     look = np.arctan2(centre[1] - eye[1], centre[0] - eye[0])
     background = Background.draw(rng, centre, float(look))
@@ -90,14 +102,16 @@ def build_scene(frames: int, seed: int, family: str | None, interaction: str | N
     body_cols = clothing_colors(body.vertex_part_labels(), list(body.part_names), rng)
     return dict(rng=rng, family=fam, interaction=inter, obj=obj, body=body, motion=mot, camera=cam,
                 ext=ext, statics=statics, background=background, params_c=params_c, obj_pose_c=obj_pose_c,
-                body_colors=body_cols)
+                body_colors=body_cols, stature=stature, camera_motion=cam_motion, view=cfg.camera.view,
+                lighting=Lighting.draw(rng), sensor=Sensor.draw(rng, cfg.sensor))
 
 
 def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | None = None,
                       interaction: str | None = None, width: int = 640, height: int = 480,
                       depth: str = "estimate", imperfect_masks: bool = False,
                       progress: Callable[[int, int], None] | None = None,
-                      cfg: SynthConfig | None = None, template: str = "normalized") -> Path:
+                      cfg: SynthConfig | None = None, template: str = "normalized",
+                      view: str | None = None) -> Path:
     """Generate one synthetic sequence folder at ``out_dir``; deterministic per ``seed``.
 
     ``depth``: ``"estimate"`` writes the simulated monocular estimate to depth/ (true depth always
@@ -105,9 +119,10 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     object_mesh.ply — ``"normalized"`` (default: the object scaled so that its longest half-extent
     is 1, as an image-to-3D model would give it, so the metric scale must be recovered),
     ``"metric"`` (the true mesh) or ``"none"`` (no template: the object is built from frame 0).
-    ``progress(done, total)`` is called after every frame.
+    ``view`` ("full", "upper", "arm"; default the config's) frames the whole person, the upper
+    body or only the hand and the object. ``progress(done, total)`` is called after every frame.
     """
-    from cari4d.geometry.render import MeshInstance, render, render_object_poses
+    from cari4d.geometry.render import render_object_poses
     from cari4d.io.images import write_depth
     from cari4d.io.results import save_result
     from cari4d.io.sequence import write_sequence
@@ -121,13 +136,16 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     from dataclasses import replace
 
     cfg = cfg or SynthConfig()
-    cfg = replace(cfg, camera=replace(cfg.camera, width=int(width), height=int(height)))
+    cfg = replace(cfg, camera=replace(cfg.camera, width=int(width), height=int(height),
+                                      view=view or cfg.camera.view))
     sc = build_scene(frames, seed, family, interaction, cfg)
     rng, obj, body, cam, ext = sc["rng"], sc["obj"], sc["body"], sc["camera"], sc["ext"]
     T = frames
     noise = DepthNoise.draw(rng, cfg.depth_noise)
     noise_rng = np.random.default_rng([seed, 1])
     mask_rng = np.random.default_rng([seed, 2])
+    sensor_rng = np.random.default_rng([seed, 3])
+    light, sensor = sc["lighting"], sc["sensor"]
     out_dir = Path(out_dir)
 
     verts, joints = _skin(body, sc["params_c"], T, cfg.body_chunk)
@@ -140,18 +158,17 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     moving = not np.allclose(ext, ext[:1])
 
     def frame_iter():
+        previous = None
         for t in range(T):
-            meshes = [MeshInstance(verts[t], body.faces, sc["body_colors"]),
-                      MeshInstance(_apply(obj_pose[t], obj.vertices), obj.faces, obj.vertex_colors)]
-            for v, f, c in sc["statics"]:
-                meshes.append(MeshInstance(_apply(ext[t], v), f, c))
-            r = render(cam, meshes, smooth=True, maps=("instance", "depth", "rgb"))
+            r = _render_scene(sc, t, verts[t])
             hm, om = r.instance[0] == 0, r.instance[0] == 1
             visibility[t] = om.sum() / max(n_alone[t], 1)
             if t == 0 or moving:
-                bg = sc["background"].render(cam, ext[t])
+                bg = sc["background"].render(cam, ext[t], light)
             fg = r.instance[0] >= 0
-            rgb = np.where(fg[..., None], r.rgb[0], bg[0])
+            clean = np.where(fg[..., None], r.rgb[0], bg[0])
+            rgb = sensor.apply(clean, previous, sensor_rng)
+            previous = clean
             d_true = np.where(fg, r.depth[0], bg[1])
             write_depth(out_dir / "gt" / "depth" / f"{t:06d}.png", d_true)
             d_out = d_true if depth == "true" else estimate_depth(d_true, noise, cfg.depth_noise, noise_rng)
@@ -167,6 +184,20 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
     write_sequence(out_dir, cam, frame_iter(), gt=None, object_mesh=_template_mesh(obj, template))
     save_result(out_dir / "gt" / "gt.npz", _ground_truth(sc, verts, joints, visibility, noise, depth))
     return out_dir
+
+
+def _render_scene(sc: dict, t: int, vertices: np.ndarray):
+    """Frame ``t`` of the person (camera-frame ``vertices``), the object and the static props under
+    the scene's light: a RenderOutput (instance 0 = person, 1 = object)."""
+    from cari4d.geometry.render import MeshInstance, render
+
+    obj, light = sc["obj"], sc["lighting"]
+    meshes = [MeshInstance(vertices, sc["body"].faces, sc["body_colors"]),
+              MeshInstance(_apply(sc["obj_pose_c"][t], obj.vertices), obj.faces, obj.vertex_colors)]
+    for v, f, c in sc["statics"]:
+        meshes.append(MeshInstance(_apply(sc["ext"][t], v), f, c))
+    return render(sc["camera"], meshes, smooth=True, maps=("instance", "depth", "rgb"), ambient=light.ambient,
+                  light=(light.direction, light.intensity))
 
 
 def _skin(body, params, T: int, chunk: int):
@@ -208,11 +239,14 @@ def _ground_truth(sc: dict, verts, joints, visibility, noise, depth: str):
         extras={"interaction": np.asarray(sc["interaction"]),
                 "object_family": np.asarray(sc["family"]), "depth_scale": np.asarray(noise.scale),
                 "depth_offset": np.asarray(noise.offset), "hand_object_distance": mot.hand_dist,
-                "camera_extrinsics_world": sc["ext"], "depth_source": np.asarray(depth)},
+                "camera_extrinsics_world": sc["ext"], "depth_source": np.asarray(depth),
+                "camera_motion": np.asarray(sc["camera_motion"]), "camera_view": np.asarray(sc["view"]),
+                "stature_m": np.asarray(sc["stature"]), "generator_version": np.asarray(GENERATOR_VERSION)},
     )
 
 
-# Fixed benchmark split: every family and every interaction appears; seeds fixed.
+# Fixed benchmark split: every family and every interaction appears; seeds fixed. Generator
+# version 2 (recorded motion, photographs, varied people, cameras and sensors) added 12 and 13.
 SPLITS: dict[str, list[dict]] = {
     "synth-bench": [
         {"name": f"{i:02d}_{fam}_{inter}", "seed": 1000 + i, "family": fam, "interaction": inter,
@@ -222,6 +256,12 @@ SPLITS: dict[str, list[dict]] = {
             ("stool", "rotate"), ("chair", "push"), ("table", "push"), ("board", "lift_carry"),
             ("ball", "one_hand"), ("bucket", "lift_carry"), ("irregular", "rotate"), ("box", "push"),
         ])
+    ] + [
+        # Partial views: only the upper body, or only the arm and the object, in the frame.
+        {"name": "12_box_lift_carry_upper", "seed": 1012, "family": "box", "interaction": "lift_carry",
+         "frames": 150, "view": "upper"},
+        {"name": "13_bottle_one_hand_arm", "seed": 1013, "family": "bottle", "interaction": "one_hand",
+         "frames": 150, "view": "arm"},
     ],
 }
 
@@ -235,6 +275,8 @@ def generate_split(name: str, out_dir, progress: Callable[[str, int, int], None]
     for spec in SPLITS[name]:
         cb = None if progress is None else (lambda d, n, s=spec["name"]: progress(s, d, n))
         kw = {"frames": spec["frames"], **kwargs}
+        if "view" in spec:
+            kw["view"] = spec["view"]
         out.append(generate_sequence(Path(out_dir) / spec["name"], seed=spec["seed"], family=spec["family"],
                                      interaction=spec["interaction"], progress=cb, **kw))
     return out

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cari4d.core.errors import InputError
+from cari4d.synth import mocap
 from cari4d.synth.objects import SynthObject
 from cari4d.synth.script import Timeline, body_world_rotation, pose_matrix, script, transform
 
@@ -46,6 +47,8 @@ class MotionConfig:
     ik_iters: int = 7
     ik_keyframe_step: int = 2  # solve IK every n-th frame of a contact/reach phase, interpolate between
     ik_damping: float = 0.05
+    ik_smooth_frames: float = 1.0  # Gaussian sigma over time of the solved IK bones
+    ik_polish_iters: int = 3  # Gauss-Newton iterations after the smoothing
     ik_reg: float = 0.02  # pull towards the scripted arm pose (per radian)
     ik_normal_weight: float = 0.04  # palm normal against the surface normal
     fd_eps: float = 1e-3
@@ -53,6 +56,7 @@ class MotionConfig:
     stride: float = 1.3  # metres per gait cycle (two steps)
     pedestal_below: float = 0.3  # objects lower than this start on a pedestal (m)
     grasp_curl: float = 0.45  # finger curl (rad) while gripping
+    fps: float = 30.0  # the video's frame rate (the recorded gait plays in real time)
 
 
 @dataclass
@@ -68,6 +72,7 @@ class Motion:
     interaction: str = ""
     ik_residual: np.ndarray | None = None  # (T, 2) palm-to-target distance where a target was set
     attached: np.ndarray | None = None  # (T,) bool, object carried by the hands (rigid grip)
+    gait_amplitude: np.ndarray | None = None  # (T,) in [0, 1.2]: how much of the recorded walk plays
 
 
 # ------------------------------------------------------------------------------ body helpers
@@ -138,31 +143,62 @@ def _mat_to_rotvec(R: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------ poses
 
 
-def _base_pose(rig: _Rig, tl: Timeline, rng) -> np.ndarray:
-    """(T, P, 3) scripted pose: relaxed arms, gait from the root path, crouch."""
-    T, P = tl.T, rig.P
-    pose = np.zeros((T, P, 3))
-    ix = rig.pidx
-    arm_down = rng.uniform(0.9, 1.15)
-    pose[:, ix["upperarm01.L"], 2] = arm_down
-    pose[:, ix["upperarm01.R"], 2] = -arm_down
-    pose[:, ix["lowerarm01.L"], 0] = -0.25
-    pose[:, ix["lowerarm01.R"], 0] = -0.25
-    # Gait phase from the distance walked plus heading changes (turning in place steps too).
+def _gait_drive(tl: Timeline, cycle, scale: float, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(phase (T,) in gait cycles, amplitude (T,) in [0, 1.2]) of the walking clip along the
+    script's root path. Below the clip's own speed the amplitude follows the speed and the cadence
+    stays the clip's, so the steps shorten instead of sliding as the person slows; above it stride
+    and cadence both grow with the square root of the speed, as people's do (the stride by
+    extrapolating the recorded rotations, up to 1.2 times)."""
+    T = tl.T
     step = np.r_[0.0, np.linalg.norm(np.diff(tl.root_xy, axis=0), axis=1)]
-    step += np.r_[0.0, np.abs(np.diff(tl.heading))] * 0.25
-    phase = 2 * np.pi * np.cumsum(step) / 1.3
-    # "full" then centre-crop: "same" returns the kernel's length when T < 5.
-    speed = np.convolve(step, np.ones(5) / 5, "full")[2:2 + T] * 30.0
-    amp = np.clip(speed / 0.8, 0, 1) * 0.42
-    sphi = np.sin(phase)
-    pose[:, ix["upperleg01.L"], 0] = -amp * sphi
-    pose[:, ix["upperleg01.R"], 0] = amp * sphi
-    pose[:, ix["lowerleg01.L"], 0] = amp * 1.4 * np.maximum(0, np.sin(phase - 0.9))
-    pose[:, ix["lowerleg01.R"], 0] = amp * 1.4 * np.maximum(0, np.sin(phase + np.pi - 0.9))
-    pose[:, ix["upperarm01.L"], 0] += 0.6 * amp * sphi
-    pose[:, ix["upperarm01.R"], 0] -= 0.6 * amp * sphi
-    c = tl.crouch
+    turn = (np.diff(tl.heading) + np.pi) % (2 * np.pi) - np.pi  # the script's heading may wrap
+    step += np.r_[0.0, np.abs(turn)] * 0.25  # turning in place steps too
+    stride = cycle.stride * scale
+    clip_speed = stride * cycle.fps / len(cycle.root_offset)
+    k = 9
+    # "full" then centre-crop: "same" returns the kernel's length when T < k.
+    speed = np.convolve(step, np.ones(k) / k, "full")[k // 2:k // 2 + T] * fps
+    rel = speed / clip_speed
+    amp = np.clip(np.where(rel <= 1.0, rel, np.sqrt(rel)), 0.0, 1.2)
+    phase = np.cumsum(step / (stride * np.maximum(amp, 0.35)))
+    return phase, amp
+
+
+def _base_pose(rig: _Rig, tl: Timeline, rng, fps: float):
+    """The recorded locomotion under the script: (global orientation (T, 3) rotation vectors,
+    pose (T, P, 3), pelvis translation (T, 3), gait amplitude (T,)), with the script's crouch added."""
+    from scipy.ndimage import gaussian_filter1d
+
+    T = tl.T
+    cycle = mocap.gait_cycle(str(rng.choice(mocap.LOCOMOTION)))
+    z3 = np.zeros((1, 3))
+    rest = rig.joints(z3, np.zeros((1, rig.P, 3)), z3)[0]
+    retarget = mocap.Retarget(rig.body.joint_names, rig.body.pose_joint_names, rest,
+                              abduction=rng.uniform(0.08, 0.2))
+    phase, amp = _gait_drive(tl, cycle, retarget.leg_scale, fps)
+    rot, offset = mocap.gait(cycle, phase, amp)
+    pose, root = retarget(rot)
+    still, _ = retarget(mocap.gait(cycle, phase, np.zeros(T))[0])
+    for p in (pose, still):
+        _add_crouch(rig, p, tl.crouch)
+    go = _mat_to_rotvec(body_world_rotation(tl.heading) @ root)
+    go_still = _mat_to_rotvec(body_world_rotation(tl.heading))
+    # Height: the lowest foot point on the floor (the gait's share smoothed over the change of
+    # supporting foot);
+    # position: the feet of the still pose over the root path, plus the recording's sway and bob.
+    J = rig.joints(go, pose, np.zeros((T, 3)))
+    Js = rig.joints(go_still, still, np.zeros((T, 3)))
+    transl = np.zeros((T, 3))
+    low, low_still = J[:, rig.feet, 2].min(1), Js[:, rig.feet, 2].min(1)
+    transl[:, 2] = -low_still - gaussian_filter1d(low - low_still, 1.0, mode="nearest")
+    world_offset = np.einsum("tij,tj->ti", body_world_rotation(tl.heading), offset @ (mocap.C.T)) \
+        * retarget.leg_scale
+    transl[:, :2] = tl.root_xy - Js[:, rig.feet, :2].mean(1) + world_offset[:, :2]
+    return go, pose, transl, amp
+
+
+def _add_crouch(rig: _Rig, pose: np.ndarray, c: np.ndarray) -> None:
+    ix = rig.pidx
     for s in ("L", "R"):
         pose[:, ix[f"upperleg01.{s}"], 0] += -1.25 * c
         pose[:, ix[f"lowerleg01.{s}"], 0] += 1.7 * c
@@ -170,20 +206,6 @@ def _base_pose(rig: _Rig, tl: Timeline, rng) -> np.ndarray:
     pose[:, ix["spine05"], 0] += 0.35 * c
     pose[:, ix["spine03"], 0] += 0.2 * c
     pose[:, ix["neck01"], 0] += -0.2 * c
-    return pose
-
-
-def _ground(rig: _Rig, go, pose, root_xy) -> np.ndarray:
-    """(T, 3) pelvis translations that put the lowest foot point on the floor and the feet's mean
-    on ``root_xy`` (T, 2)."""
-    T = len(go)
-    J = rig.joints(go, pose, np.zeros((T, 3)))
-    feet = J[:, rig.feet]
-    tr = np.zeros((T, 3))
-    tr[:, 2] = -feet[..., 2].min(1)
-    # The root path is where the feet are: the pelvis moves back over them when crouching.
-    tr[:, :2] = root_xy - feet[..., :2].mean(1)
-    return tr
 
 
 def _lm(rig: _Rig, go, pose, transl, hand_pose, targets, normals, weights, frames, x0, cfg):
@@ -229,13 +251,18 @@ def _lm(rig: _Rig, go, pose, transl, hand_pose, targets, normals, weights, frame
 
 def _solve_ik(rig: _Rig, go, pose, transl, hand_pose, targets, normals, weights, cfg: MotionConfig,
               must: np.ndarray | None = None):
-    """IK on the arm and upper-spine bones of every frame with an active target.
+    """IK on the arm and upper-spine bones of every frame where a hand has a target, blended in.
 
+    Each active hand's target is solved at full weight, then the solution is blended into the
+    recorded pose by the hand's weight (spine bones by the larger one): a reach then starts from
+    the recorded arm and ends on the target as smoothly as the weight ramps, instead of the arm
+    snapping to the target as soon as any weight appears.
     Solves keyframes (every ``ik_keyframe_step``-th active frame, run ends and ``must`` frames),
     interpolates between them, then re-solves any frame whose palm misses its target by more than
     3 mm (neighbouring keyframes may sit on different arm configurations).
     targets/normals (T, 2, 3) world, weights (T, 2). Returns the updated (T, P, 3) pose."""
-    active = np.flatnonzero(weights.max(1) > 1e-3)
+    full = (weights > 1e-3).astype(float)
+    active = np.flatnonzero(full.max(1) > 0)
     if len(active) == 0:
         return pose
     runs = np.split(active, np.flatnonzero(np.diff(active) > 1) + 1)
@@ -245,7 +272,7 @@ def _solve_ik(rig: _Rig, go, pose, transl, hand_pose, targets, normals, weights,
     keys = np.unique(keys)
     cols = rig.ik_cols
     n = len(cols) * 3
-    x = _lm(rig, go, pose, transl, hand_pose, targets, normals, weights, keys,
+    x = _lm(rig, go, pose, transl, hand_pose, targets, normals, full, keys,
             pose[keys][:, cols].reshape(len(keys), n), cfg)
     out = pose.copy()
     solved = x.reshape(len(keys), len(cols), 3)
@@ -256,13 +283,27 @@ def _solve_ik(rig: _Rig, go, pose, transl, hand_pose, targets, normals, weights,
                 out[r_, c, a] = np.interp(r_, keys[sel], solved[sel, ci, a])
     J = rig.joints(go[active], out[active], transl[active], None if hand_pose is None else hand_pose[active])
     palms, _, _ = rig.palm_frames(J)
-    err = (np.linalg.norm(palms - targets[active], axis=-1) * (weights[active] > 0.5)).max(1)
+    err = (np.linalg.norm(palms - targets[active], axis=-1) * full[active]).max(1)
     bad = active[err > 0.003]
     if len(bad):
-        # Start from the better of the interpolated and the scripted pose.
-        x2 = _lm(rig, go, pose, transl, hand_pose, targets, normals, weights, bad,
+        x2 = _lm(rig, go, pose, transl, hand_pose, targets, normals, full, bad,
                  out[bad][:, cols].reshape(len(bad), n), cfg)
         out[bad[:, None], cols[None]] = x2.reshape(len(bad), len(cols), 3)
+    # Neighbouring frames may still sit on different arm/spine configurations: a light temporal
+    # smoothing turns such a switch into a movement, and a short polish from the smoothed pose puts
+    # the palms back on their targets without leaving its configuration.
+    from dataclasses import replace
+
+    from scipy.ndimage import gaussian_filter1d
+
+    for r_ in runs:
+        out[r_[:, None], cols[None]] = gaussian_filter1d(out[r_][:, cols], cfg.ik_smooth_frames, axis=0, mode="nearest")
+    x3 = _lm(rig, go, pose, transl, hand_pose, targets, normals, full, active,
+             out[active][:, cols].reshape(len(active), n), replace(cfg, ik_iters=cfg.ik_polish_iters))
+    out[active[:, None], cols[None]] = x3.reshape(len(active), len(cols), 3)
+    side = np.array([0 if n_.endswith(".L") else 1 if n_.endswith(".R") else -1 for n_ in IK_BONES])
+    w = np.where(side[None] >= 0, weights[:, np.maximum(side, 0)], weights.max(1)[:, None])  # (T, bones)
+    out[:, cols] = pose[:, cols] + w[..., None] * (out[:, cols] - pose[:, cols])
     return out
 
 
@@ -343,10 +384,7 @@ def animate(obj: SynthObject, body, interaction: str | None = None, frames: int 
                          f"pass --frames {MIN_FRAMES} or more.")
     rig = _Rig(body, shape)
     tl = script(obj, interaction, T, rng, cfg)
-    R_wb = body_world_rotation(tl.heading)
-    go = _mat_to_rotvec(R_wb)
-    pose = _base_pose(rig, tl, rng)
-    transl = _ground(rig, go, pose, tl.root_xy)
+    go, pose, transl, amp = _base_pose(rig, tl, rng, cfg.fps)
 
     curl = np.zeros((T, 2, 5))
     grip = tl.weight * (1 - tl.approach[:, None])
@@ -381,8 +419,8 @@ def animate(obj: SynthObject, body, interaction: str | None = None, frames: int 
     Tn, _, N, _ = hp.shape
     dist = _contact_dist(obj, obj_pose, hp.reshape(Tn, 2 * N, 3)).reshape(Tn, 2, N).min(-1)
     contacts = dist < cfg.contact_threshold
-    act = tl.weight * (1 - tl.approach[:, None]) > 0.5
+    act = (tl.weight > 1 - 1e-9) & (1 - tl.approach[:, None] > 0.5)  # targets fully blended in
     resid = np.where(act, np.linalg.norm(palms - targets, axis=-1), np.nan)
     params = rig.params(go, pose, transl, hand_pose)
     return Motion(params, J, obj_pose, contacts, dist, tl.statics, interaction, resid,
-                  np.isin(tl.attach, (1, 2)))
+                  np.isin(tl.attach, (1, 2)), amp)

@@ -383,6 +383,11 @@ def make_object(family: str | None = None, seed: int | np.random.Generator = 0) 
     if mesh.volume < 0:
         mesh.invert()
     two, n2, one, n1 = _annotate_grasps(mesh, family, handles)
-    cols = procedural_colors(mesh.vertices, rng)
+    if rng.random() < 0.4:  # printed with a photograph, as labels and packaging are
+        from cari4d.synth.appearance import photo_vertex_colors
+
+        cols = photo_vertex_colors(np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), rng)
+    else:
+        cols = procedural_colors(mesh.vertices, rng)
     return SynthObject(family, np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64),
                        cols, sym, two, one, n2, n1, seat_height=seat, params=params)

@@ -1,4 +1,4 @@
-"""Camera placement, scene dressing (floor, wall, clothing colours) and sensor simulation.
+"""Camera placement, scene dressing (floor, wall, clothing colours) and depth/mask simulation.
 
 Depth estimate model (``DepthNoiseConfig``), applied to the true z-depth D of a frame:
     D_est = s * (D + warp(u, v) * D) + o, blurred across edges, with holes (0 = invalid),
@@ -24,10 +24,19 @@ class CameraConfig:
     height: int = 480
     fps: float = 30.0
     hfov_deg: tuple[float, float] = (45.0, 75.0)
-    distance: tuple[float, float] = (1.5, 4.0)  # from the interaction centre, metres
-    height_m: tuple[float, float] = (0.9, 1.7)
-    move_prob: float = 0.4  # chance of a slowly moving (dolly) camera
+    distance: tuple[float, float] = (1.5, 5.0)  # from the interaction centre, metres (full view)
+    height_m: tuple[float, float] = (0.8, 2.0)
+    move_prob: float = 0.25  # chance of a slowly moving (dolly) camera
     move_max: float = 0.4  # metres over the sequence
+    handheld_prob: float = 0.25  # chance of a handheld camera: slow sway of position and aim
+    handheld_m: float = 0.03  # its position sway (metres, per axis, at most)
+    handheld_deg: float = 1.5  # its aim sway (degrees, at most)
+    view: str = "full"  # "full" (the whole person), "upper" (upper body) or "arm" (hand and object)
+
+
+VIEWS = ("full", "upper", "arm")
+# Height of the band each view keeps in the vertical field of view (metres) and its aim height.
+_VIEW_BAND = {"full": (2.2, 0.9), "upper": (1.1, None), "arm": (0.55, None)}
 
 
 @dataclass
@@ -63,28 +72,55 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
-def place_camera(rng, centre: np.ndarray, facing: float, T: int, cfg: CameraConfig):
-    """Intrinsics and (T, 4, 4) world->camera extrinsics looking at ``centre`` from the side the
-    person faces (``facing``: heading of the person at the interaction) within +-60 degrees."""
+def place_camera(rng, centre: np.ndarray, facing: float, T: int, cfg: CameraConfig,
+                 focus: np.ndarray | None = None):
+    """Intrinsics, (T, 4, 4) world->camera extrinsics and the camera's motion ("static", "dolly",
+    "handheld"), looking at ``centre`` from the side the person faces (``facing``: heading of the
+    person at the interaction) within +-60 degrees. ``focus`` (3,): the point a partial view
+    ("upper", "arm") frames (the hands at the grasp)."""
+    if cfg.view not in VIEWS:
+        raise ValueError(f"camera view must be one of {', '.join(VIEWS)}, got {cfg.view!r}")
     cam = Camera.from_fov(cfg.width, cfg.height, rng.uniform(*cfg.hfov_deg), cfg.fps)
     az = facing + rng.uniform(-1.05, 1.05)  # in front of the person, the object in between
-    # Narrow fields of view need more distance to keep the person in frame.
+    band, aim = _VIEW_BAND[cfg.view]
+    # Distance at which the view's band fills the vertical field of view; farther and mediapipe
+    # starts missing the (then < 200 px tall) person.
     hfov = 2 * np.arctan(cfg.width / 2 / cam.fx)
-    # Distance at which a 2.2 m tall band (person plus margin) fills the vertical field of view;
-    # farther and mediapipe starts missing the (then < 200 px tall) person.
-    need = 1.1 / np.tan(min(hfov, 2 * np.arctan(cfg.height / 2 / cam.fy)) / 2)
-    dist = float(np.clip(need * rng.uniform(1.0, 1.25), *cfg.distance))
-    h = rng.uniform(*cfg.height_m)
-    eye0 = centre + dist * np.array([np.cos(az), np.sin(az), 0.0])
-    eye0[2] = h
+    need = band / 2 / np.tan(min(hfov, 2 * np.arctan(cfg.height / 2 / cam.fy)) / 2)
+    lo, hi = cfg.distance if cfg.view == "full" else (0.5, cfg.distance[1])
+    dist = float(np.clip(need * rng.uniform(1.0, 1.25), lo, hi))
     target = np.array([centre[0], centre[1], 0.9])
-    move = np.zeros(3)
-    if rng.random() < cfg.move_prob:
+    if cfg.view != "full" and focus is not None:
+        target = np.asarray(focus, float).copy()
+    h = rng.uniform(*cfg.height_m) if cfg.view == "full" else target[2] + rng.uniform(0.1, 0.5)
+    eye0 = target + dist * np.array([np.cos(az), np.sin(az), 0.0])
+    eye0[2] = h
+    s = np.linspace(0, 1, T)[:, None]
+    eyes, targets, motion = eye0 + 0 * s, target + 0 * s, "static"
+    u = rng.random()
+    if u < cfg.move_prob:
         a = rng.uniform(0, 2 * np.pi)
-        move = rng.uniform(0.1, cfg.move_max) * np.array([np.cos(a), np.sin(a), 0.0])
-    s = np.linspace(0, 1, T)
-    ext = np.stack([look_at(eye0 + move * si, target) for si in s])
-    return cam, ext
+        eyes = eye0 + s * rng.uniform(0.1, cfg.move_max) * np.array([np.cos(a), np.sin(a), 0.0])
+        motion = "dolly"
+    elif u < cfg.move_prob + cfg.handheld_prob:
+        t = np.arange(T)[:, None] / cfg.fps
+        eyes = eye0 + _sway(rng, t, cfg.handheld_m)
+        # Aim sway as a shift of the target at its distance.
+        targets = target + _sway(rng, t, np.tan(np.radians(cfg.handheld_deg)) * dist)
+        motion = "handheld"
+    ext = np.stack([look_at(e, g) for e, g in zip(eyes, targets)])
+    return cam, ext, motion
+
+
+def _sway(rng, t: np.ndarray, amp: float) -> np.ndarray:
+    """(T, 3) smooth random displacement of at most ``amp`` per axis: a few slow sines (0.1-0.6
+    Hz, how a hand holding a phone drifts)."""
+    k = 3
+    f = rng.uniform(0.1, 0.6, (k, 3))
+    ph = rng.uniform(0, 2 * np.pi, (k, 3))
+    a = rng.uniform(0.3, 1.0, (k, 3))
+    a *= amp / a.sum(0)
+    return (a[None] * np.sin(2 * np.pi * f[None] * t[:, :, None] + ph[None])).sum(1)
 
 
 def clothing_colors(part_labels: np.ndarray, part_names: list[str], rng) -> np.ndarray:
@@ -116,18 +152,16 @@ def clothing_colors(part_labels: np.ndarray, part_names: list[str], rng) -> np.n
 
 @dataclass
 class Background:
-    """A tiled floor (z = 0, a ``size`` m square around ``centre``) and a back wall, ray-cast in
-    closed form: they fill most of the image, and intersecting two planes per pixel is far cheaper
-    than putting them into the BVH (the mesh renderer then only casts the person's and objects'
-    bounding window)."""
+    """A floor (z = 0, a ``size`` m square around ``centre``) and a back wall, textured with tiled
+    photographs and ray-cast in closed form: they fill most of the image, and intersecting two
+    planes per pixel is far cheaper than putting them into the BVH (the mesh renderer then only
+    casts the person's and objects' bounding window)."""
 
     centre: np.ndarray  # (3,) world
-    floor_a: np.ndarray  # (3,) float colours of the two tile kinds
-    floor_b: np.ndarray
-    tile: float  # tile size, metres (inf = plain floor)
+    floor: "Texture"
+    wall: "Texture"
     wall_point: np.ndarray  # (3,) a point of the wall plane (world)
     wall_dir: np.ndarray  # (3,) horizontal unit normal pointing away from the scene
-    wall_color: np.ndarray  # (3,)
     size: float = 16.0
     wall_width: float = 12.0
     wall_height: float = 6.0
@@ -135,16 +169,16 @@ class Background:
 
     @classmethod
     def draw(cls, rng, centre: np.ndarray, view_dir: float) -> "Background":
-        """Random colours and wall distance; ``view_dir``: horizontal angle camera -> centre."""
-        c1, c2 = rng.uniform(60, 200, 3), rng.uniform(60, 200, 3)
-        tiled = rng.random() < 0.5
-        d = np.array([np.cos(view_dir), np.sin(view_dir), 0.0])
-        return cls(np.asarray(centre, float), c1, 0.5 * c1 + 0.5 * c2 if tiled else c1,
-                   rng.uniform(0.4, 0.8) if tiled else np.inf, centre + d * rng.uniform(2.5, 4.0), d,
-                   rng.uniform(90, 230, 3))
+        """Random photographs and wall distance; ``view_dir``: horizontal angle camera -> centre."""
+        from cari4d.synth.appearance import Texture
 
-    def render(self, camera: Camera, world_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 shaded colour and (H, W) float32 z-depth (0 where nothing is hit)."""
+        d = np.array([np.cos(view_dir), np.sin(view_dir), 0.0])
+        return cls(np.asarray(centre, float), Texture.draw(rng, "floor"), Texture.draw(rng, "wall"),
+                   centre + d * rng.uniform(2.5, 4.0), d)
+
+    def render(self, camera: Camera, world_to_cam: np.ndarray, light=None) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 shaded colour and (H, W) float32 z-depth (0 where nothing is hit);
+        ``light``: an ``appearance.Lighting`` (default: the light at the camera)."""
         R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
         eye = (-R.T @ t).astype(np.float32)
         d = _rays32(camera) @ R.astype(np.float32)  # world directions; z-depth = ray parameter
@@ -166,15 +200,16 @@ class Background:
         floor = t_f <= t_w
         depth = np.minimum(t_f, t_w)
         hit = np.isfinite(depth)
-        if np.isfinite(self.tile):
-            k = ((np.floor(np.nan_to_num(fx) / self.tile) + np.floor(np.nan_to_num(fy) / self.tile)) % 2) > 0.5
-        else:
-            k = np.zeros(depth.shape, bool)
-        col = np.where(floor[..., None], np.where(k[..., None], self.floor_b, self.floor_a), self.wall_color)
-        # Lambert with the light at the camera, as the mesh renderer shades.
+        col = np.where(floor[..., None], self.floor.sample(fx, fy), self.wall.sample(rel, wz - self.wall_height))
         norm = np.sqrt(dx * dx + dy * dy + dz * dz)
-        cos = np.where(floor, np.abs(dz), np.abs(denom)) / norm
-        rgb = col * (self.ambient + (1 - self.ambient) * cos)[..., None]
+        if light is None:  # Lambert with the light at the camera, as the mesh renderer shades
+            cos, gain, amb = np.where(floor, np.abs(dz), np.abs(denom)) / norm, 1.0, self.ambient
+        else:
+            to_light = R.T @ np.asarray(light.direction, float)  # world frame
+            n_floor, n_wall = np.array([0.0, 0.0, 1.0]), -self.wall_dir
+            cos = np.where(floor, max(float(n_floor @ to_light), 0.0), max(float(n_wall @ to_light), 0.0))
+            gain, amb = light.intensity, light.ambient
+        rgb = col * ((amb + (1 - amb) * cos) * gain)[..., None]
         rgb = np.where(hit[..., None], np.clip(rgb + 0.5, 0, 255), 0).astype(np.uint8)
         return rgb, np.where(hit, depth, 0.0).astype(np.float32)
 

@@ -13,8 +13,9 @@ from cari4d.synth.objects import SynthObject
 
 
 def smooth(x: np.ndarray) -> np.ndarray:
+    """0 -> 1 with zero velocity and acceleration at both ends (the minimum-jerk profile)."""
     x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
+    return x * x * x * (10 - 15 * x + 6 * x * x)
 
 
 def ramp(t: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -146,7 +147,9 @@ def script(obj: SynthObject, interaction: str, T: int, rng, cfg) -> Timeline:
     if not one and interaction != "push":  # room for the body in front of a wide object
         stand_d = max(stand_d, ext[1] / 2 + 0.25)
     stand = -f0 * stand_d
-    start = stand - f0 * rng.uniform(0.5, 1.1) + np.array([-f0[1], f0[0]]) * rng.uniform(-0.4, 0.4)
+    # Short walks: the phases are about a second long, and a person covers about a metre per
+    # second (longer walks would need a cadence beyond the recording's).
+    start = stand - f0 * rng.uniform(0.4, 0.8) + np.array([-f0[1], f0[0]]) * rng.uniform(-0.25, 0.25)
     tr = _Tracks(np.zeros((T, 2)), np.full(T, heading0), np.zeros(T), np.zeros((T, 2)), np.ones(T),
                  np.zeros(T, int), np.repeat(rest0[None], T, 0))
     st = _Setting(t, obj, interaction, one, heading0, f0, rest0, stand, stand_d, grasp, [1] if one else [0, 1])
@@ -192,8 +195,8 @@ def _approach(tr: _Tracks, st: _Setting, start) -> None:
     st.low = float(np.clip((1.05 - st.grasp_z) / 0.75, 0.0, 1.0))  # crouch needed to reach this height
     r0, r1 = a_end, a_end + 0.12  # reach
     tr.crouch += st.low * ramp(t, r0, r1)
-    for h in st.hands:
-        tr.weight[:, h] = ramp(t, r0, r0 + 0.05)
+    for h in st.hands:  # the arm leaves its swing over about half a second, before the approach ends
+        tr.weight[:, h] = ramp(t, r0 - 0.06, r0 + 0.06)
     tr.approach[:] = 1 - ramp(t, r0 + 0.02, r1)
     st.g0 = r1  # grasp frame
 
@@ -203,7 +206,7 @@ def _carry(tr: _Tracks, st: _Setting, rng, l1: float) -> float:
     t, heading0 = st.t, st.heading0
     c0, c1 = l1, 0.72
     turn = rng.choice([-1, 1]) * rng.uniform(0.5, 1.6)
-    dist = rng.uniform(0.6, 1.4)
+    dist = rng.uniform(0.4, 0.9)
     sc = _seg(t, c0, c1)
     u = smooth((t[sc] - c0) / (c1 - c0))
     tr.heading[sc] = heading0 + turn * u
@@ -289,7 +292,7 @@ def _release(tr: _Tracks, st: _Setting, rel_end: float) -> None:
     t = st.t
     tr.attach[t > rel_end] = 0
     for h in st.hands:
-        tr.weight[:, h] *= 1 - ramp(t, rel_end, rel_end + 0.06)
+        tr.weight[:, h] *= 1 - ramp(t, rel_end, rel_end + 0.12)
     tr.approach = np.maximum(tr.approach, ramp(t, rel_end, rel_end + 0.06))
 
 
