@@ -2,6 +2,7 @@
 
     PYTHONPATH=src python benchmarks/bench_synth.py --frames 300 --out benchmarks/results/synth.json
     PYTHONPATH=src python benchmarks/bench_synth.py --contact-sheet docs/img/synth_contact_sheet.png
+    PYTHONPATH=src python benchmarks/bench_synth.py --split-dir DATA/synth-bench --out benchmarks/results/synth_detection.json
 
 Writes JSON: total seconds, seconds before the first frame (object + motion/IK + skinning setup),
 seconds per rendered+written frame, and the fraction of frames in which mediapipe's pose detector
@@ -45,21 +46,42 @@ def detection_rate(seq_dir: Path, max_frames: int | None = None) -> dict:
             "seconds_per_frame": (time.perf_counter() - t0) / max(n, 1)}
 
 
+def split_detection(split_dir: Path) -> dict:
+    """mediapipe's detection rate on every sequence of a generated split folder."""
+    rows = {}
+    for seq in sorted(p for p in split_dir.iterdir() if (p / "gt" / "gt.npz").exists()):
+        r = detection_rate(seq)
+        r["view"] = str(np.load(seq / "gt" / "gt.npz")["camera_view"])
+        rows[seq.name] = r
+        print(seq.name, r)
+    full = [r for r in rows.values() if r["view"] == "full"]
+    return {"benchmark": "synth_detection", "split_dir": split_dir.name, "sequences": rows,
+            "full_view_rate": sum(r["detected"] for r in full) / max(sum(r["frames"] for r in full), 1),
+            "model_complexity": 1}
+
+
 def contact_sheet(path: Path, seeds=((101, "crate", "lift_carry"), (102, "bottle", "one_hand"),
                                      (103, "chair", "push"), (104, "stool", "rotate"),
                                      (105, "bucket", "lift_carry"), (106, "irregular", "one_hand")),
-                  frames: int = 40, size=(320, 240)) -> None:
+                  frames: int = 40, size=(320, 240), split_dir: Path | None = None) -> None:
+    """Rows of frames at 0 / 33 / 50 / 75 %, the depth estimate and the masks: of new 40-frame
+    sequences, or (``split_dir``) of sequences of a generated split, every other one."""
     from PIL import Image
 
     from cari4d.synth import generate_sequence
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for seed, fam, inter in seeds:
-            p = generate_sequence(Path(tmp) / str(seed), frames=frames, seed=seed, family=fam,
-                                  interaction=inter, width=size[0], height=size[1])
+        if split_dir is not None:
+            seqs = sorted(p for p in split_dir.iterdir() if (p / "gt" / "gt.npz").exists())[::2]
+        else:
+            seqs = [generate_sequence(Path(tmp) / str(seed), frames=frames, seed=seed, family=fam,
+                                      interaction=inter, width=size[0], height=size[1])
+                    for seed, fam, inter in seeds]
+        for p in seqs:
+            n = len(list((p / "rgb").glob("*.png")))
             # Start, reach/grasp, held, late: the phases of every interaction script.
-            pick = (np.array([0.0, 0.33, 0.5, 0.75]) * (frames - 1)).round().astype(int)
+            pick = (np.array([0.0, 0.33, 0.5, 0.75]) * (n - 1)).round().astype(int)
             ims = [np.array(Image.open(p / "rgb" / f"{t:06d}.png")) for t in pick]
             d = np.array(Image.open(p / "depth" / f"{pick[2]:06d}.png")).astype(float)
             d = (255 * (1 - d / max(d.max(), 1))).astype(np.uint8)
@@ -71,7 +93,8 @@ def contact_sheet(path: Path, seeds=((101, "crate", "lift_carry"), (102, "bottle
             rows.append(np.concatenate(ims, 1))
     sheet = np.concatenate(rows, 0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(sheet).resize((sheet.shape[1] // 2, sheet.shape[0] // 2), Image.LANCZOS).save(path)
+    k = 2 if split_dir is None else 4
+    Image.fromarray(sheet).resize((sheet.shape[1] // k, sheet.shape[0] // k), Image.LANCZOS).save(path)
 
 
 def main() -> None:
@@ -88,10 +111,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/synth.json"))
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated sequence here")
     ap.add_argument("--contact-sheet", type=Path, default=None, help="only render the docs contact sheet")
+    ap.add_argument("--split-dir", type=Path, default=None,
+                    help="a generated split: the contact sheet from its sequences, or (alone) mediapipe's "
+                         "detection rate on each of them")
     args = ap.parse_args()
     if args.contact_sheet is not None:
-        contact_sheet(args.contact_sheet)
+        contact_sheet(args.contact_sheet, split_dir=args.split_dir)
         print(f"wrote {args.contact_sheet}")
+        return
+    if args.split_dir is not None:
+        res = split_detection(args.split_dir)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=2))
+        print(json.dumps({"full_view_rate": res["full_view_rate"]}))
         return
 
     from cari4d.synth import generate_sequence

@@ -111,7 +111,7 @@ def run(
 @_user_errors
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="output folder"),
-    frames: int = typer.Option(60, help="length of the synthetic demo sequence"),
+    frames: int = typer.Option(120, help="length of the synthetic demo sequence (a whole interaction in 4 s at 30 fps; fewer frames play it faster than a person moves)"),
     seed: int = typer.Option(0, help="seed of the synthetic sequence"),
 ) -> None:
     """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""

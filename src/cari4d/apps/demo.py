@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def run_demo(out: Path, frames: int = 60, seed: int = 0, fast: bool = True) -> dict:
+def run_demo(out: Path, frames: int = 120, seed: int = 0, fast: bool = True) -> dict:
     """Generate (or reuse) ``out/sequence``, reconstruct it into ``out/result`` and print metrics."""
     from rich.console import Console
 

@@ -23,6 +23,9 @@ from importlib import resources
 
 import numpy as np
 
+from cari4d.synth.script import rotvec_to_mat as exp_map
+from cari4d.synth.script import rz as _rz
+
 CLIPS = ("walk", "walk_forward", "turn_left", "turn_right")
 LOCOMOTION = ("walk", "walk_forward")
 
@@ -54,13 +57,6 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
                      2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
 
 
-def _rz(a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros(np.shape(a) + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
-    return R
-
-
 def _ry(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     R = np.zeros(np.shape(a) + (3, 3))
@@ -73,13 +69,6 @@ def log_map(R: np.ndarray) -> np.ndarray:
     import torch
 
     return roma.rotmat_to_rotvec(torch.as_tensor(R, dtype=torch.float64)).numpy()
-
-
-def exp_map(r: np.ndarray) -> np.ndarray:
-    import roma
-    import torch
-
-    return roma.rotvec_to_rotmat(torch.as_tensor(r, dtype=torch.float64)).numpy()
 
 
 @lru_cache(maxsize=None)

@@ -133,11 +133,7 @@ class _Rig:
         return palms, n, R
 
 
-def _mat_to_rotvec(R: np.ndarray) -> np.ndarray:
-    import roma
-    import torch
-
-    return roma.rotmat_to_rotvec(torch.as_tensor(R, dtype=torch.float64)).numpy()
+_mat_to_rotvec = mocap.log_map
 
 
 # ------------------------------------------------------------------------------ poses
