@@ -97,7 +97,7 @@ class Cycle:
 
 @lru_cache(maxsize=None)
 def gait_cycle(name: str) -> Cycle:
-    """The clip's frames 0..N-2 as a cycle: the mismatch between the last frame and the first is
+    """All but the clip's last frame as a cycle: the mismatch between the last frame and the first is
     spread linearly over the cycle (per joint, on the rotation's log), so phase 1 meets phase 0."""
     clip = load_clip(name)
     N = len(clip.root_pos) - 1

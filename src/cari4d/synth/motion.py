@@ -5,7 +5,8 @@ World frame: metres, z up, floor at z = 0. The body model is posed directly in t
 the camera frame with one rigid transform, which the model's convention allows exactly.
 
 An interaction is a timeline of per-frame quantities (root path, heading, crouch, scripted object
-pose, hand targets). Arms and upper spine are then solved per frame by damped Gauss-Newton on
+pose, hand targets). A recorded walk (``cari4d.synth.mocap``) plays along the root path; arms and
+upper spine are then solved per frame, and blended in, by damped Gauss-Newton on
 finite-difference Jacobians (one batched joints-only forward per iteration: the model's per-call
 overhead dominates, so a few big batches beat hundreds of small Adam steps). During a grasp the
 object is rigidly attached to the hand frame measured at the grasp frame, so the GT object motion
@@ -52,8 +53,6 @@ class MotionConfig:
     ik_reg: float = 0.02  # pull towards the scripted arm pose (per radian)
     ik_normal_weight: float = 0.04  # palm normal against the surface normal
     fd_eps: float = 1e-3
-    walk_speed: float = 1.0  # m/s
-    stride: float = 1.3  # metres per gait cycle (two steps)
     pedestal_below: float = 0.3  # objects lower than this start on a pedestal (m)
     grasp_curl: float = 0.45  # finger curl (rad) while gripping
     fps: float = 30.0  # the video's frame rate (the recorded gait plays in real time)
@@ -180,8 +179,8 @@ def _base_pose(rig: _Rig, tl: Timeline, rng, fps: float):
     go = _mat_to_rotvec(body_world_rotation(tl.heading) @ root)
     go_still = _mat_to_rotvec(body_world_rotation(tl.heading))
     # Height: the lowest foot point on the floor (the gait's share smoothed over the change of
-    # supporting foot);
-    # position: the feet of the still pose over the root path, plus the recording's sway and bob.
+    # supporting foot). Position: the feet of the still pose over the root path, plus the
+    # recording's sway.
     J = rig.joints(go, pose, np.zeros((T, 3)))
     Js = rig.joints(go_still, still, np.zeros((T, 3)))
     transl = np.zeros((T, 3))
