@@ -6,7 +6,7 @@ For every synth-bench sequence (its scene only: no pixels), the joint-accelerati
 (cm/frame^2 at 30 fps, all joints of the body model: mean, 95th percentile, worst frame's mean)
 of the generated motion, over all frames and over the frames that play the recorded walk at full
 amplitude; and the same statistics of each shipped motion-capture clip played as recorded
-(three loops) on the same person. The ratios compare pooled frames of the whole split.
+on the same person. The ratios compare pooled frames of the whole split.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def clip_accelerations(body, shape) -> dict:
     rt = mocap.Retarget(body.joint_names, body.pose_joint_names, rest)
     out = {}
     for name in mocap.CLIPS:
-        go, pose, pos = mocap.play(mocap.load_clip(name), rt, loops=3)
+        go, pose, pos = mocap.play(mocap.load_clip(name), rt)
         out[name] = _acc(rig.joints(_mat_to_rotvec(go), pose, pos))
     return out
 

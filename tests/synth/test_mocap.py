@@ -68,7 +68,7 @@ def test_generated_interaction_accelerates_like_the_recording(body, rig):
     m = animate(make_object("box", 7), body, "lift_carry", 150, seed=7, shape=rig.shape.numpy())
     gen = mocap.joint_acceleration_stats(m.joints)
     rt = mocap.Retarget(body.joint_names, body.pose_joint_names, _rest(rig))
-    go, pose, pos = mocap.play(mocap.load_clip("walk"), rt, loops=3)
+    go, pose, pos = mocap.play(mocap.load_clip("walk"), rt)
     ref = mocap.joint_acceleration_stats(rig.joints(_mat_to_rotvec(go), pose, pos))
     assert 0.6 < ref["mean"] < 1.5  # cm/frame^2 at 30 fps: everyday walking
     assert ref["mean"] / 1.5 < gen["mean"] < ref["mean"] * 1.5, (gen, ref)

@@ -208,16 +208,12 @@ for _s in ("L", "R"):
                     f"foot.{_s}": f"lowerleg01.{_s}"})
 
 
-def play(clip: Clip, retarget: Retarget, loops: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The clip as recorded (``loops`` times end to end, each continuing from where the last
-    ended): (global orientation (T, 3, 3) world, pose (T, P, 3), root position (T, 3) world, on
-    the body model's scale)."""
-    rot = {j: np.concatenate([R] * loops) for j, R in clip.rot.items()}
-    disp = clip.root_pos[-1] - clip.root_pos[0]
-    pos = np.concatenate([clip.root_pos + k * np.r_[disp[0], 0.0, disp[2]] for k in range(loops)])
-    pose, _ = retarget(rot)
-    go = W @ rot["root"] @ C.T
-    return go, pose, pos @ W.T * retarget.leg_scale
+def play(clip: Clip, retarget: Retarget) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The clip as recorded: (global orientation (T, 3, 3) world, pose (T, P, 3), root position
+    (T, 3) world, on the body model's scale)."""
+    pose, _ = retarget(clip.rot)
+    go = W @ clip.rot["root"] @ C.T
+    return go, pose, clip.root_pos @ W.T * retarget.leg_scale
 
 
 def joint_acceleration_stats(joints: np.ndarray) -> dict:
