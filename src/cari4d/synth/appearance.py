@@ -44,10 +44,10 @@ class Texture:
 
     @classmethod
     def draw(cls, rng, kind: str) -> "Texture":
-        """``kind``: "floor" (a surface tiled every 1.2-3 m: bricks or stones of a few cm to a
-        few dm), "wall" (the same, or a scene photograph 2.5-5 m wide)."""
-        if kind == "wall" and rng.random() < 0.5:
-            return cls(str(rng.choice(SCENES)), float(rng.uniform(2.5, 5.0)), np.ones(3))
+        """``kind``: "floor" or "wall" (a surface tiled every 1.2-3 m: bricks or stones of a few
+        cm to a few dm), "poster" (a scene photograph; its size is the caller's)."""
+        if kind == "poster":
+            return cls(str(rng.choice(SCENES)), 1.0, np.ones(3))
         tint = rng.uniform(0.45, 1.0, 3)
         return cls(str(rng.choice(SURFACES)), float(rng.uniform(1.2, 3.0)), tint / tint.max())
 

@@ -153,7 +153,10 @@ def clothing_colors(part_labels: np.ndarray, part_names: list[str], rng) -> np.n
 @dataclass
 class Background:
     """A floor (z = 0, a ``size`` m square around ``centre``) and a back wall, textured with tiled
-    photographs and ray-cast in closed form: they fill most of the image, and intersecting two
+    photographs (the wall perhaps with a framed photograph, ``poster``: a scene texture and its
+    rectangle u0, v0, u1, v1 in wall metres), slightly out of focus (``defocus_px``, the Gaussian
+    sigma: the camera focuses on the person), and ray-cast in closed form: they fill most of the
+    image, and intersecting two
     planes per pixel is far cheaper than putting them into the BVH (the mesh renderer then only
     casts the person's and objects' bounding window)."""
 
@@ -162,6 +165,9 @@ class Background:
     wall: "Texture"
     wall_point: np.ndarray  # (3,) a point of the wall plane (world)
     wall_dir: np.ndarray  # (3,) horizontal unit normal pointing away from the scene
+    poster: "Texture | None" = None
+    poster_rect: tuple = (0.0, 0.0, 0.0, 0.0)
+    defocus_px: float = 0.0
     size: float = 16.0
     wall_width: float = 12.0
     wall_height: float = 6.0
@@ -173,8 +179,16 @@ class Background:
         from cari4d.synth.appearance import Texture
 
         d = np.array([np.cos(view_dir), np.sin(view_dir), 0.0])
-        return cls(np.asarray(centre, float), Texture.draw(rng, "floor"), Texture.draw(rng, "wall"),
-                   centre + d * rng.uniform(2.5, 4.0), d)
+        floor, wall = Texture.draw(rng, "floor"), Texture.draw(rng, "wall")
+        poster, rect = None, (0.0, 0.0, 0.0, 0.0)
+        if rng.random() < 0.5:
+            poster = Texture.draw(rng, "poster")
+            w = rng.uniform(1.0, 2.0)
+            u0, v0 = rng.uniform(-3.0, 3.0 - w), rng.uniform(0.8, 1.3)
+            rect = (u0, v0, u0 + w, v0 + w * 0.7)
+            poster.period = w
+        return cls(np.asarray(centre, float), floor, wall, centre + d * rng.uniform(2.5, 4.0), d, poster=poster,
+                   poster_rect=rect, defocus_px=float(rng.uniform(0.5, 1.5)))
 
     def render(self, camera: Camera, world_to_cam: np.ndarray, light=None) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 3) uint8 shaded colour and (H, W) float32 z-depth (0 where nothing is hit);
@@ -201,6 +215,10 @@ class Background:
         depth = np.minimum(t_f, t_w)
         hit = np.isfinite(depth)
         col = np.where(floor[..., None], self.floor.sample(fx, fy), self.wall.sample(rel, wz - self.wall_height))
+        if self.poster is not None:
+            u0, v0, u1, v1 = self.poster_rect
+            on = ~floor & (rel >= u0) & (rel <= u1) & (wz >= v0) & (wz <= v1)
+            col = np.where(on[..., None], self.poster.sample(rel - u0, wz - v1), col)
         norm = np.sqrt(dx * dx + dy * dy + dz * dz)
         if light is None:  # Lambert with the light at the camera, as the mesh renderer shades
             cos, gain, amb = np.where(floor, np.abs(dz), np.abs(denom)) / norm, 1.0, self.ambient
@@ -211,6 +229,10 @@ class Background:
             gain, amb = light.intensity, light.ambient
         rgb = col * ((amb + (1 - amb) * cos) * gain)[..., None]
         rgb = np.where(hit[..., None], np.clip(rgb + 0.5, 0, 255), 0).astype(np.uint8)
+        if self.defocus_px > 0:
+            import cv2
+
+            rgb = cv2.GaussianBlur(rgb, (0, 0), self.defocus_px)
         return rgb, np.where(hit, depth, 0.0).astype(np.float32)
 
 
