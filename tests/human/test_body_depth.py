@@ -80,3 +80,18 @@ def test_an_arm_alone_makes_the_hands_the_ruler():
     ruler, ratio = choose_ruler(hands * 5.6, hands)  # a skeleton squeezed into the arm
     assert ruler == "hands" and ratio == pytest.approx(5.6)
     assert choose_ruler(hands[:2] * 5.6, hands[:2])[0] == "body"  # too few hand-frames to judge
+    # The legs in view: not an arm alone, whatever the hands' own landmarks say.
+    assert choose_ruler(hands * 5.6, hands, legs=0.9) == ("body", pytest.approx(5.6))
+    assert choose_ruler(hands * 5.6, hands, legs=0.2)[0] == "hands"
+
+
+def test_legs_seen_counts_frames_with_hips_knees_and_ankles():
+    from cari4d.human.body_depth import legs_seen
+
+    conf = np.zeros((4, 33))
+    conf[:3] = 0.9  # three frames with a person, the last without
+    conf[1, 27] = 0.2  # an ankle missed
+    conf[2, :23] = 0.9
+    conf[2, 23:] = 0.1  # the upper body only (an arm or a torso in view)
+    assert legs_seen(conf) == pytest.approx(1 / 3)
+    assert legs_seen(np.zeros((3, 33))) == 0.0

@@ -59,14 +59,33 @@ def hand_pnp_centres(obs, camera: Camera, min_conf: float = HAND_CONFIDENCE) -> 
     return out
 
 
+LEG_LANDMARKS = (23, 24, 25, 26, 27, 28)  # mediapipe's hips, knees, ankles
+
+
+def legs_seen(pose_conf: np.ndarray, min_conf: float = 0.5) -> float:
+    """Fraction of the frames with a detected person whose hips, knees and ankles are all seen."""
+    conf = np.asarray(pose_conf, np.float64)
+    detected = conf.max(1) > 0
+    if not detected.any():
+        return 0.0
+    return float((conf[detected][:, LEG_LANDMARKS] > min_conf).all(1).mean())
+
+
 def choose_ruler(body_hands: np.ndarray, pnp_hands: np.ndarray, trust_factor: float = 3.0,
-                 min_frames: int = 5) -> tuple[str, float]:
+                 min_frames: int = 5, legs: float = 0.0, legs_min: float = 0.5) -> tuple[str, float]:
     """("body" or "hands", median depth ratio fitted body / hands alone) over the hand-frames
-    where both are known; "body" when fewer than ``min_frames`` such hand-frames exist."""
+    where both are known; "body" when fewer than ``min_frames`` such hand-frames exist, or when
+    the legs are seen (``legs``, a ``legs_seen`` fraction, of at least ``legs_min``): a view that
+    shows the legs is not an arm alone, and small hands far away make their own landmarks the
+    worse ruler."""
     both = np.isfinite(body_hands[..., 2]) & np.isfinite(pnp_hands[..., 2]) & (pnp_hands[..., 2] > 0)
     if both.sum() < min_frames:
         return "body", float("nan")
     ratio = float(np.median(body_hands[..., 2][both] / pnp_hands[..., 2][both]))
+    if max(ratio, 1.0 / ratio) > trust_factor and legs >= legs_min:
+        log.info("the body fit puts the hands %.1fx as far as their own size says, but the legs are in view: "
+                 "the body stays the metric ruler", ratio)
+        return "body", ratio
     if max(ratio, 1.0 / ratio) > trust_factor:
         log.warning("the body fit puts the hands %.1fx as far as their own size says: probably only an arm and "
                     "a hand are in view, so the hands are the metric ruler", ratio)

@@ -98,13 +98,14 @@ class DepthOutput:
 def body_rulers(ctx) -> DepthOutput:
     """The ``body`` source's rulers: the fitted body's hands and depth, or, when the fit's hands
     contradict the hands' own metric landmarks (an arm alone in view), the hands alone."""
-    from cari4d.human.body_depth import choose_ruler, hand_centres, hand_pnp_centres
+    from cari4d.human.body_depth import choose_ruler, hand_centres, hand_pnp_centres, legs_seen
 
     track = fitted_track(ctx)
     hands = hand_centres(track, ctx.body)
     person = np.median(np.asarray(track.vertices)[..., 2], axis=1).astype(np.float64)
-    pnp = hand_pnp_centres(ctx.outputs["human_observe"], ctx.camera)
-    ruler, ratio = choose_ruler(hands, pnp, ctx.cfg.depth.body_hands_trust)
+    obs = ctx.outputs["human_observe"]
+    pnp = hand_pnp_centres(obs, ctx.camera)
+    ruler, ratio = choose_ruler(hands, pnp, ctx.cfg.depth.body_hands_trust, legs=legs_seen(obs.pose_conf))
     if ruler == "hands":
         hands = pnp
         known = np.isfinite(pnp[..., 2]).any(axis=1)
