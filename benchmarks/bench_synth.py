@@ -1,7 +1,7 @@
 """Synthetic data benchmark: generation time of one sequence and mediapipe's detection rate on it.
 
     PYTHONPATH=src python benchmarks/bench_synth.py --frames 300 --out benchmarks/results/synth.json
-    PYTHONPATH=src python benchmarks/bench_synth.py --contact-sheet docs/img/synth_contact_sheet.png
+    PYTHONPATH=src python benchmarks/bench_synth.py --contact-sheet docs/img/synth_contact_sheet.jpg --split-dir DATA/synth-bench
     PYTHONPATH=src python benchmarks/bench_synth.py --split-dir DATA/synth-bench --out benchmarks/results/synth_detection.json
 
 Writes JSON: total seconds, seconds before the first frame (object + motion/IK + skinning setup),
