@@ -35,9 +35,7 @@ def clip_accelerations(body, shape) -> dict:
     from cari4d.synth.motion import _mat_to_rotvec, _Rig
 
     rig = _Rig(body, shape)
-    z = np.zeros((1, 3))
-    rest = rig.joints(z, np.zeros((1, rig.P, 3)), z)[0]
-    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, rest)
+    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, rig.rest_joints())
     out = {}
     for name in mocap.CLIPS:
         go, pose, pos = mocap.play(mocap.load_clip(name), rt)

@@ -21,15 +21,10 @@ def rig(body):
     return _Rig(body, np.array([[0.5, 0.6, 0.5, 0.5, 0.5, 0.5]]))
 
 
-def _rest(rig):
-    z = np.zeros((1, 3))
-    return rig.joints(z, np.zeros((1, rig.P, 3)), z)[0]
-
-
 def test_retargeted_bones_point_where_the_clip_bones_point(body, rig):
     from cari4d.synth.motion import _mat_to_rotvec
 
-    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, _rest(rig), abduction=0.0)
+    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, rig.rest_joints(), abduction=0.0)
     clip = mocap.load_clip("walk")
     go, pose, pos = mocap.play(clip, rt)
     J = rig.joints(_mat_to_rotvec(go), pose, pos)
@@ -67,7 +62,7 @@ def test_generated_interaction_accelerates_like_the_recording(body, rig):
 
     m = animate(make_object("box", 7), body, "lift_carry", 150, seed=7, shape=rig.shape.numpy())
     gen = mocap.joint_acceleration_stats(m.joints)
-    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, _rest(rig))
+    rt = mocap.Retarget(body.joint_names, body.pose_joint_names, rig.rest_joints())
     go, pose, pos = mocap.play(mocap.load_clip("walk"), rt)
     ref = mocap.joint_acceleration_stats(rig.joints(_mat_to_rotvec(go), pose, pos))
     assert 0.6 < ref["mean"] < 1.5  # cm/frame^2 at 30 fps: everyday walking

@@ -82,15 +82,15 @@ def choose_ruler(body_hands: np.ndarray, pnp_hands: np.ndarray, trust_factor: fl
     if both.sum() < min_frames:
         return "body", float("nan")
     ratio = float(np.median(body_hands[..., 2][both] / pnp_hands[..., 2][both]))
-    if max(ratio, 1.0 / ratio) > trust_factor and legs >= legs_min:
+    if max(ratio, 1.0 / ratio) <= trust_factor:
+        return "body", ratio
+    if legs >= legs_min:
         log.info("the body fit puts the hands %.1fx as far as their own size says, but the legs are in view: "
                  "the body stays the metric ruler", ratio)
         return "body", ratio
-    if max(ratio, 1.0 / ratio) > trust_factor:
-        log.warning("the body fit puts the hands %.1fx as far as their own size says: probably only an arm and "
-                    "a hand are in view, so the hands are the metric ruler", ratio)
-        return "hands", ratio
-    return "body", ratio
+    log.warning("the body fit puts the hands %.1fx as far as their own size says: probably only an arm and "
+                "a hand are in view, so the hands are the metric ruler", ratio)
+    return "hands", ratio
 
 
 def render_body_depth(vertices: np.ndarray, faces: np.ndarray, camera: Camera,

@@ -188,7 +188,7 @@ class Retarget:
         eye = np.broadcast_to(np.eye(3), (T, 3, 3))
         pose = np.zeros((T, len(self.pose_names), 3))
         for i, n in enumerate(self.pose_names):
-            parent = A.get(_PARENT[n], eye) if _PARENT[n] != "root" else eye
+            parent = A.get(_PARENT[n], eye)  # the root's is the identity
             pose[:, i] = log_map(np.swapaxes(parent, -1, -2) @ A[n])
         return pose, conv(rot["root"])
 

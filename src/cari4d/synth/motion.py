@@ -98,6 +98,11 @@ class _Rig:
         self.feet = [self.j[n] for n in ("kp_heel.L", "kp_heel.R", "kp_foot_index.L", "kp_foot_index.R")]
         self.shoulders = [self.j["upperarm01.L"], self.j["upperarm01.R"]]
 
+    def rest_joints(self) -> np.ndarray:
+        """(J, 3) joints of the unposed body in the canonical frame."""
+        z = np.zeros((1, 3))
+        return self.joints(z, np.zeros((1, self.P, 3)), z)[0]
+
     def params(self, go, pose, transl, hand_pose=None):
         from cari4d.body.base import BodyParams
 
@@ -166,9 +171,7 @@ def _base_pose(rig: _Rig, tl: Timeline, rng, fps: float):
 
     T = tl.T
     cycle = mocap.gait_cycle(str(rng.choice(mocap.LOCOMOTION)))
-    z3 = np.zeros((1, 3))
-    rest = rig.joints(z3, np.zeros((1, rig.P, 3)), z3)[0]
-    retarget = mocap.Retarget(rig.body.joint_names, rig.body.pose_joint_names, rest,
+    retarget = mocap.Retarget(rig.body.joint_names, rig.body.pose_joint_names, rig.rest_joints(),
                               abduction=rng.uniform(0.08, 0.2))
     phase, amp = _gait_drive(tl, cycle, retarget.leg_scale, fps)
     rot, offset = mocap.gait(cycle, phase, amp)
