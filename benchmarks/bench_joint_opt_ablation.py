@@ -50,7 +50,8 @@ VARIANTS: dict[str, dict] = {
 }
 METRICS = ("cd_h", "cd_o", "cd_c", "acc_h", "acc_o", "contact_f1_both", "pen_mean", "pen_max", "pen_inside",
            "mpjpe", "trans_err", "rot_err")
-NEEDED = ("human_observe", "scale", "object_track", "human_fit", "refine", "contacts")
+NEEDED = ("human_observe", "human_fit", "depth", "object_masks", "object_shape", "scale", "object_track",
+          "object_metric", "human_align", "refine", "contacts")
 GT_CONTACT_DISTANCE = 0.015  # metres: the synthetic ground truth's contact label
 
 

@@ -150,7 +150,7 @@ def apply_per_frame(points: np.ndarray, sims: list[Similarity]) -> np.ndarray:
     s = np.array([x.s for x in sims])[:, None, None]
     R = np.stack([x.R for x in sims])
     t = np.stack([x.t for x in sims])[:, None]
-    return s * np.einsum("tij,tnj->tni", R, np.asarray(points, np.float64)) + t
+    return s * (np.asarray(points, np.float64) @ R.transpose(0, 2, 1)) + t  # matmul: ~8x einsum here
 
 
 def human_correspondence(pred: HOITrack, gt: HOITrack, joint_map: dict[str, str] | None = None,

@@ -162,8 +162,10 @@ def contact_metrics(pred_contacts: np.ndarray, gt_contacts: np.ndarray, threshol
 def hand_object_contact(hand_points: np.ndarray, object_points: np.ndarray, distance: float) -> np.ndarray:
     """(T, 2, 3) one point per hand, (T, n, 3) object surface samples -> (T, 2) bool: the hand point
     lies within ``distance`` (m) of the samples."""
-    d2 = ((hand_points[:, :, None] - object_points[:, None]) ** 2).sum(-1).min(-1)  # (T, 2)
-    return d2 < distance * distance
+    # |h - o|^2 expanded: one batched product instead of a (T, 2, n, 3) difference array.
+    h, o = np.asarray(hand_points, np.float64), np.asarray(object_points, np.float64)
+    d2 = (h * h).sum(-1)[:, :, None] - 2.0 * (h @ o.transpose(0, 2, 1)) + (o * o).sum(-1)[:, None]
+    return d2.min(-1) < distance * distance
 
 
 def penetration_cm(object_points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,

@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,7 @@ from cari4d.eval.measures import (acceleration, acceleration_error, binary_score
                                   contact_metrics, contact_metrics_from_counts, hand_object_contact,
                                   joint_errors_cm, parse_symmetry, penetration_cm,
                                   relative_rotation_error_deg, rotation_error_deg)
-from cari4d.eval.surface import M_TO_CM, TrackSamples, chamfer_views, draw_samples, moved_samples
+from cari4d.eval.surface import M_TO_CM, TrackSamples, chamfer_views, draw_samples
 from cari4d.core.types import HOITrack
 
 # Units of every metric, for tables and JSON.
@@ -169,9 +170,9 @@ def _geometric_contacts(track: HOITrack, object_points: np.ndarray, positions: n
 
 
 def _view_metrics(pred: HOITrack, gt: HOITrack, frames: np.ndarray, sims: list[Similarity],
-                  ps: TrackSamples, gs: TrackSamples, pos: np.ndarray, cfg: EvalConfig) -> dict[str, np.ndarray]:
+                  pred_object: np.ndarray, gs: TrackSamples, pos: np.ndarray, cfg: EvalConfig) -> dict[str, np.ndarray]:
     """The alignment-dependent per-frame metrics besides the chamfers, of `pred` moved by ``sims``
-    (``ps``: the prediction's samples moved likewise)."""
+    (``pred_object``: the prediction's object samples at ``pos`` moved likewise)."""
     T = len(frames)
     out = {}
     jp, jg = evaluated_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
@@ -192,12 +193,18 @@ def _view_metrics(pred: HOITrack, gt: HOITrack, frames: np.ndarray, sims: list[S
     if same_topology(pred.object.faces, gt.object.faces, len(pred.object.vertices), len(gt.object.vertices)):
         out["rot_err"] = rotation_error_deg(R_pred, R_gt, gt.object.symmetry)
     out["rot_err_rel"] = relative_rotation_error_deg(R_pred, R_gt, gt.object.symmetry)
-    cp = _geometric_contacts(pred, ps.object, pos, sims, cfg.contact_distance)
+    cp = _geometric_contacts(pred, pred_object, pos, sims, cfg.contact_distance)
     cg = _geometric_contacts(gt, gs.object, pos, [IDENTITY] * T, cfg.contact_distance)
     if cp is not None and cg is not None:
         out["contact_acc_geom"] = np.full(T, np.nan)
         out["contact_acc_geom"][pos] = (cp == cg).mean(1)
     return out
+
+
+def _penetration(pred: HOITrack, ps: TrackSamples, pos: np.ndarray, T: int, cfg: EvalConfig):
+    step = max(1, cfg.n_samples // max(1, cfg.penetration_samples))
+    return penetration_cm(ps.object[:, ::step], np.asarray(pred.human.vertices, np.float64)[pos],
+                          pred.human.faces, pos, T)
 
 
 def _nanmean(x: np.ndarray) -> float:
@@ -217,16 +224,18 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
     views = {"aligned": sims}
     if cfg.camera_frame and cfg.alignment != "none":
         views["camera"] = [IDENTITY] * T
-    chamfers = chamfer_views(pred, gt, ps_camera, gs, pos, views)
-    per_frame = {**chamfers["aligned"],
-                 **_view_metrics(pred, gt, frames, sims, moved_samples(ps_camera, sims, pos), gs, pos, cfg)}
-    camera = {}
-    if "camera" in views:
-        camera = {**chamfers["camera"], **_view_metrics(pred, gt, frames, views["camera"], ps_camera, gs, pos, cfg)}
-    if cfg.penetration:
-        step = max(1, cfg.n_samples // max(1, cfg.penetration_samples))
-        per_frame["pen_max"], per_frame["pen_mean"], per_frame["pen_inside"] = penetration_cm(
-            ps_camera.object[:, ::step], np.asarray(pred.human.vertices, np.float64)[pos], pred.human.faces, pos, T)
+    with ThreadPoolExecutor(1) as side:  # the penetration's BVH queries overlap the chamfers' KD-tree queries
+        penetration = side.submit(_penetration, pred, ps_camera, pos, T, cfg) if cfg.penetration else None
+        chamfers = chamfer_views(pred, gt, ps_camera, gs, pos, views)
+        per_frame = {**chamfers["aligned"],
+                     **_view_metrics(pred, gt, frames, sims, apply_per_frame(ps_camera.object, [sims[i] for i in pos]),
+                                     gs, pos, cfg)}
+        camera = {}
+        if "camera" in views:
+            camera = {**chamfers["camera"],
+                      **_view_metrics(pred, gt, frames, views["camera"], ps_camera.object, gs, pos, cfg)}
+        if penetration is not None:
+            per_frame["pen_max"], per_frame["pen_mean"], per_frame["pen_inside"] = penetration.result()
 
     means = {k: _nanmean(v) for k, v in per_frame.items()}
     counts = {k: int(np.isfinite(v).sum()) for k, v in per_frame.items()}

@@ -166,6 +166,25 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
 
 
+_OBJECT_NORMALS: dict[bytes, np.ndarray] = {}  # mesh digest -> face normals, a few meshes at most
+
+
+def _object_face_normals(geo: "_Geometry") -> np.ndarray:
+    """Face normals of an object-frame mesh, computed once per mesh: the tracker renders one object
+    thousands of times (8 ms per call on a 40k-face mesh, against ~1 ms for the digest)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(geo.vertices).tobytes())
+    h.update(np.ascontiguousarray(geo.faces).tobytes())
+    key = h.digest()
+    if key not in _OBJECT_NORMALS:
+        if len(_OBJECT_NORMALS) >= 4:
+            _OBJECT_NORMALS.pop(next(iter(_OBJECT_NORMALS)))
+        _OBJECT_NORMALS[key] = _face_normals(geo.vertices, geo.faces)
+    return _OBJECT_NORMALS[key]
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3), (F, 3) -> (V, 3) float32 area-weighted unit vertex normals."""
     tri = vertices[faces]
@@ -209,7 +228,8 @@ class _Geometry:
 
 def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndarray, t: np.ndarray,
           u: np.ndarray, v: np.ndarray, dirs: np.ndarray, dirs_cam: np.ndarray, smooth: bool,
-          ambient: float, maps: frozenset, light: tuple[np.ndarray, float] | None = None) -> None:
+          ambient: float, maps: frozenset, light: tuple[np.ndarray, float] | None = None,
+          face_normals: np.ndarray | None = None) -> None:
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
     face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
@@ -238,7 +258,7 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
         n = (vertex_normals(geo.vertices, geo.faces)[corners] * w).sum(1)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)
     else:
-        n = _face_normals(geo.vertices, geo.faces)[face]
+        n = (_face_normals(geo.vertices, geo.faces) if face_normals is None else face_normals)[face]
     if "normal" in maps:
         out.normal.reshape(-1, 3)[idx] = n
     if "rgb" in maps:
@@ -330,13 +350,15 @@ def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray,
     origins_k = -np.einsum("kji,kj->ki", R, tr).astype(np.float32)
     scene = _ray_scene(geo.vertices, geo.faces, device, "medium")
     chunk = max(1, max_rays // (H * W))  # bounds the (chunk, H*W, 3) ray arrays
+    normals = _object_face_normals(geo) if not smooth and maps & {"normal", "rgb"} else None
     for k0 in range(0, K, chunk):
         k_idx, pix = np.nonzero(_window_mask(camera, windows[k0:k0 + chunk]))
         k_idx += k0
         dirs = np.matmul(_rays(camera)[None], R32[k0:k0 + chunk])  # row d @ R = (R^T d)^T
         dirs = dirs[k_idx - k0, pix]
         face, t, u, v = scene.first_hit(origins_k[k_idx], dirs)
-        _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs, _rays(camera)[pix], smooth, ambient, maps)
+        _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs, _rays(camera)[pix], smooth, ambient, maps,
+              face_normals=normals)
     if "normal" in maps:
         out.normal = np.matmul(out.normal.reshape(K, H * W, 3), R32.transpose(0, 2, 1)).reshape(K, H, W, 3)
     return out

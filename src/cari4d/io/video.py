@@ -180,7 +180,7 @@ class VideoReader:
 class VideoWriter:
     """H.264 (yuv420p) mp4 writer; frames are (H, W, 3) uint8 RGB with even sizes."""
 
-    def __init__(self, path: str | Path, fps: float = 30.0, crf: int = 18):
+    def __init__(self, path: str | Path, fps: float = 30.0, crf: int = 18, preset: str = "medium"):
         import av
 
         self.path = Path(path)
@@ -188,6 +188,7 @@ class VideoWriter:
         self._container = av.open(str(self.path), mode="w")
         self._fps = fps
         self._crf = crf
+        self._preset = preset  # libx264's speed / size trade-off
         self._stream = None
 
     def write(self, rgb: np.ndarray) -> None:
@@ -200,7 +201,7 @@ class VideoWriter:
             self._stream = self._container.add_stream("libx264", rate=Fraction(self._fps).limit_denominator(1001))
             self._stream.width, self._stream.height = w - w % 2, h - h % 2
             self._stream.pix_fmt = "yuv420p"
-            self._stream.options = {"crf": str(self._crf)}
+            self._stream.options = {"crf": str(self._crf), "preset": self._preset}
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb[: h - h % 2, : w - w % 2]), format="rgb24")
         for packet in self._stream.encode(frame):
             self._container.mux(packet)

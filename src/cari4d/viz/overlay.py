@@ -31,6 +31,9 @@ class OverlayConfig:
     side_margin: float = 0.8  # the scene spans at most this fraction of the side view
     side_background: tuple[int, int, int] = (40, 40, 48)
     crf: int = 20  # H.264 quality (lower = better, larger)
+    # libx264 "veryfast": 2.8x less encoding CPU than its default "medium" on our overlays, and no
+    # larger at this crf (measured on the demo: 0.85 vs 2.41 s, 332 vs 480 kB for 60 frames).
+    preset: str = "veryfast"
 
 
 @dataclass(frozen=True)
@@ -121,6 +124,13 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     return np.concatenate([front, side], axis=1)
 
 
+def _input_rgb(reader, t: int) -> np.ndarray:
+    """Frame t's colour image; a sequence reader decodes only the colour (``reader[t]`` also reads
+    the depth and mask images, ~10 % of the overlay's time)."""
+    rgb = getattr(reader, "rgb", None)
+    return rgb(t) if callable(rgb) else reader[t].rgb
+
+
 def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Path, stride: int = 1,
                         progress: Callable[[int, int], None] | None = None,
                         cfg: OverlayConfig | None = None, camera: Camera | None = None) -> Path:
@@ -148,10 +158,9 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     obj_rgb = object_colors(track)
     tmp = path.with_name(path.stem + ".partial" + path.suffix)
     try:
-        with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf) as writer:
+        with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
             for done, i in enumerate(picks, 1):
-                frame = reader[int(track.frames[i])]
-                img = overlay_frame(camera, frame.rgb, track.human.vertices[i], track.human.faces, obj_v[i],
+                img = overlay_frame(camera, _input_rgb(reader, int(track.frames[i])), track.human.vertices[i], track.human.faces, obj_v[i],
                                     obj.faces, obj_rgb, hands[i], track.contacts[i], view, cfg)
                 writer.write(pad_even(img))
                 if progress is not None:
