@@ -54,11 +54,24 @@ def test_ply_export_writes_every_frame_with_the_track_vertices(tmp_path):
 def test_glb_export(tmp_path):
     from cari4d.viz.glb import read_glb
 
-    save_result(tmp_path / "result.npz", _track(T=3))
+    track = _track(T=3)
+    save_result(tmp_path / "result.npz", track)
     (path,) = export_cli(tmp_path / "result.npz", tmp_path / "out", "glb")
     assert path == tmp_path / "out" / "scene.glb"
-    gltf, _ = read_glb(path)
-    assert [n["name"] for n in gltf["nodes"] if n["name"].startswith("body_")] == ["body_000000", "body_000002", "body_000004"]
+    gltf, binary = read_glb(path)
+    # one body node whose mesh has the first frame as its base and a morph target per later frame
+    assert [n["name"] for n in gltf["nodes"]] == ["cari4d", "object", "body"]
+    (prim,) = gltf["meshes"][gltf["nodes"][2]["mesh"]]["primitives"]
+    assert gltf["meshes"][gltf["nodes"][2]["mesh"]]["extras"]["targetNames"] == ["frame_000002", "frame_000004"]
+
+    def floats(acc):
+        a, v = gltf["accessors"][acc], gltf["bufferViews"][gltf["accessors"][acc]["bufferView"]]
+        return np.frombuffer(binary, np.float32, a["count"] * 3, v["byteOffset"]).reshape(-1, 3)
+
+    base = floats(prim["attributes"]["POSITION"])
+    np.testing.assert_allclose(base, track.human.vertices[0], atol=1e-6)
+    for k, t in enumerate(prim["targets"]):
+        np.testing.assert_allclose(base + floats(t["POSITION"]), track.human.vertices[k + 1], atol=1e-5)
     times = gltf["accessors"][gltf["animations"][0]["samplers"][0]["input"]]
     assert times["max"] == [pytest.approx(4 / 30.0)]
 

@@ -29,69 +29,126 @@ def _step_value(times, values, t):
     return values[max(0, np.searchsorted(times, t, side="right") - 1)]
 
 
+def _quat_to_matrix(q):
+    x, y, z, w = np.asarray(q, np.float64).T
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _world_rotation(gltf, node):
+    """The rotation from node ``node``'s frame to the glTF world (the file has no scale or translation
+    above the animated nodes)."""
+    parent = {c: i for i, n in enumerate(gltf["nodes"]) for c in n.get("children", [])}
+    R = np.eye(3)
+    while node is not None:
+        n = gltf["nodes"][node]
+        assert "scale" not in n and "matrix" not in n and ("translation" not in n or n["name"] == "object")
+        R = _quat_to_matrix(n.get("rotation", [0, 0, 0, 1])) @ R
+        node = parent.get(node)
+    return R
+
+
+def _wobbly_track(T):
+    """The test scene with a body that changes shape (not only moves) from frame to frame."""
+    track = make_track(T=T)
+    rng = np.random.default_rng(1)
+    track.human.vertices = track.human.vertices + rng.normal(0, 0.05, track.human.vertices.shape).astype(np.float32)
+    return track
+
+
+def _animation(gltf):
+    anim = gltf["animations"][0]
+    return {(gltf["nodes"][c["target"]["node"]]["name"], c["target"]["path"]): anim["samplers"][c["sampler"]]
+            for c in anim["channels"]}
+
+
 def test_glb_round_trip(tmp_path):
-    track = make_track(T=5)
+    track = _wobbly_track(5)
     cam = make_reader().camera
     path = write_animated_glb(track, tmp_path / "scene.glb", fps=10.0, stride=1, camera=cam)
     umask = os.umask(0)
     os.umask(umask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # as a normal file (mkstemp alone gives 0600)
     gltf, binary = read_glb(path)
-    names = [n["name"] for n in gltf["nodes"]]
-    assert names == ["cari4d", "object"] + [f"body_{t:06d}" for t in range(5)] + ["camera"]
+    assert [n["name"] for n in gltf["nodes"]] == ["cari4d", "object", "body", "camera"]
     assert gltf["nodes"][0]["rotation"] == [1.0, 0.0, 0.0, 0.0]
-    # every POSITION accessor holds the track's vertices and its min/max are theirs
-    for k in range(5):
-        acc = gltf["meshes"][1 + k]["primitives"][0]["attributes"]["POSITION"]
-        pos = _accessor(gltf, binary, acc)
-        np.testing.assert_allclose(pos, track.human.vertices[k], atol=1e-7)
-        np.testing.assert_allclose(gltf["accessors"][acc]["min"], pos.min(0), atol=0)
-        np.testing.assert_allclose(gltf["accessors"][acc]["max"], pos.max(0), atol=0)
-    faces = _accessor(gltf, binary, gltf["meshes"][1]["primitives"][0]["indices"]).reshape(-1, 3)
+    body = gltf["nodes"][2]
+    mesh = gltf["meshes"][body["mesh"]]
+    (prim,) = mesh["primitives"]
+    # base = frame 0 and base + target k = frame k + 1, in the file's world (y and z flipped)
+    R = _world_rotation(gltf, 2)
+    np.testing.assert_allclose(R, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    base = _accessor(gltf, binary, prim["attributes"]["POSITION"]).astype(np.float64)
+    np.testing.assert_allclose(base @ R.T, track.human.vertices[0] * [1, -1, -1], atol=1e-7)
+    assert len(prim["targets"]) == 4 and set(prim["targets"][0]) == {"POSITION"}
+    for k, target in enumerate(prim["targets"]):
+        acc = target["POSITION"]
+        delta = _accessor(gltf, binary, acc)
+        np.testing.assert_allclose(gltf["accessors"][acc]["min"], delta.min(0), atol=0)  # required for targets
+        np.testing.assert_allclose(gltf["accessors"][acc]["max"], delta.max(0), atol=0)
+        np.testing.assert_allclose((base + delta) @ R.T, track.human.vertices[k + 1] * [1, -1, -1], atol=1e-5)
+        np.testing.assert_allclose(base + delta, track.human.vertices[k + 1], atol=1e-6)
+    assert mesh["weights"] == [0.0] * 4  # at rest (no animation): the first frame
+    assert mesh["extras"]["targetNames"] == [f"frame_{t:06d}" for t in range(1, 5)]
+    faces = _accessor(gltf, binary, prim["indices"]).reshape(-1, 3)
     np.testing.assert_array_equal(faces, track.human.faces)
     np.testing.assert_allclose(_accessor(gltf, binary, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"]),
                                track.object.vertices, atol=1e-7)
-    # object animation: translation and rotation reproduce the poses; times are frames / fps
-    anim = gltf["animations"][0]
-    by_path = {(c["target"]["node"], c["target"]["path"]): anim["samplers"][c["sampler"]] for c in anim["channels"]}
-    s_t, s_r = by_path[(1, "translation")], by_path[(1, "rotation")]
-    np.testing.assert_allclose(_accessor(gltf, binary, s_t["input"]), np.arange(5) / 10.0, atol=1e-7)
+    by_path = _animation(gltf)
+    assert set(by_path) == {("object", "translation"), ("object", "rotation"), ("body", "weights")}
+    assert all(s["interpolation"] == "STEP" for s in by_path.values())
+    # body: one keyframe per kept frame at frame / fps, one-hot weights (all zero at frame 0)
+    s_w = by_path[("body", "weights")]
+    np.testing.assert_allclose(_accessor(gltf, binary, s_w["input"]), np.arange(5) / 10.0, atol=1e-7)
+    w = _accessor(gltf, binary, s_w["output"]).reshape(5, 4)
+    np.testing.assert_array_equal(w, np.eye(5, 4, -1))
+    for j in range(5):  # between keys the weights hold (STEP): frame j's shape during [t_j, t_j+1)
+        np.testing.assert_array_equal(_step_value(np.arange(5) / 10.0, w, j / 10.0 + 0.05), np.eye(5, 4, -1)[j])
+    # object animation (as before): translation and rotation reproduce the poses at the same times
+    s_t, s_r = by_path[("object", "translation")], by_path[("object", "rotation")]
+    assert s_t["input"] == s_r["input"] == s_w["input"]
     np.testing.assert_allclose(_accessor(gltf, binary, s_t["output"]), track.object.pose[:, :3, 3], atol=1e-6)
-    q = _accessor(gltf, binary, s_r["output"]).astype(np.float64)  # (x, y, z, w)
-    x, y, z, w = q.T
-    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-                  np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-                  np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
-    np.testing.assert_allclose(R, track.object.pose[:, :3, :3], atol=1e-6)
-    # body visibility: node of frame k has scale 1 exactly on [t_k, t_{k+1})
-    for k in range(5):
-        s = by_path[(2 + k, "scale")]
-        assert s["interpolation"] == "STEP"
-        t_in = _accessor(gltf, binary, s["input"])
-        sc = _accessor(gltf, binary, s["output"])[:, 0]
-        visible = [_step_value(t_in, sc, j / 10.0 + 1e-4) for j in range(5)]
-        assert visible == [1.0 if j == k else 0.0 for j in range(5)], (k, visible)
+    R_obj = _quat_to_matrix(_accessor(gltf, binary, s_r["output"]))
+    np.testing.assert_allclose(R_obj, track.object.pose[:, :3, :3], atol=1e-6)
+    assert gltf["nodes"][1]["translation"] == pytest.approx(list(track.object.pose[0, :3, 3]))
     # camera field of view
     assert gltf["cameras"][0]["perspective"]["yfov"] == pytest.approx(2 * np.arctan(24 / cam.fy))
-    # and a general-purpose reader agrees: trimesh loads every mesh
+    # and a general-purpose reader agrees: trimesh loads both meshes, the body at its base shape
     import trimesh
 
     scene = trimesh.load(path)
-    assert len(scene.geometry) == 6
-    assert sum(len(g.vertices) for g in scene.geometry.values()) == 8 + 5 * 8
+    assert len(scene.geometry) == 2
+    np.testing.assert_allclose(scene.geometry["body"].vertices, track.human.vertices[0], atol=1e-6)
+    assert len(scene.geometry["object"].vertices) == 8
+
+
+def test_glb_of_one_frame_has_no_targets(tmp_path):
+    gltf, binary = read_glb(write_animated_glb(make_track(T=1), tmp_path / "one.glb"))
+    (prim,) = gltf["meshes"][1]["primitives"]
+    assert "targets" not in prim and "weights" not in gltf["meshes"][1]
+    assert set(_animation(gltf)) == {("object", "translation"), ("object", "rotation")}
+    np.testing.assert_allclose(_accessor(gltf, binary, prim["attributes"]["POSITION"]), make_track(T=1).human.vertices[0])
 
 
 def test_glb_stride_keeps_file_small(tmp_path):
-    # anny: 13 718 vertices x 12 bytes = 164.6 kB per frame, 303 frames fit in 50 MB
+    # anny: 13 718 vertices x 12 bytes = 164.6 kB per frame (base or target), 303 frames fit in 50 MB
     assert glb_stride(300, 13718, 50.0) == 1
     assert glb_stride(304, 13718, 50.0) == 2
     assert glb_stride(1000, 13718, 50.0) == 4
     assert glb_stride(10, 100, 50.0) == 1
-    track = make_track(T=9)
+    track = _wobbly_track(9)
     path = write_animated_glb(track, tmp_path / "s.glb", fps=30.0, max_mb=8 * 12 * 3 / 1e6)
-    gltf, _ = read_glb(path)
-    assert sum(n["name"].startswith("body_") for n in gltf["nodes"]) == 3  # 3 frames fit: stride 3
-    assert [n["name"] for n in gltf["nodes"] if n["name"].startswith("body_")] == ["body_000000", "body_000003", "body_000006"]
+    gltf, binary = read_glb(path)  # 3 frames fit: stride 3, frames 0, 3, 6 -> base + 2 targets
+    (prim,) = gltf["meshes"][1]["primitives"]
+    assert gltf["meshes"][1]["extras"]["targetNames"] == ["frame_000003", "frame_000006"]
+    base = _accessor(gltf, binary, prim["attributes"]["POSITION"])
+    for k, t in enumerate((3, 6)):
+        np.testing.assert_allclose(base + _accessor(gltf, binary, prim["targets"][k]["POSITION"]),
+                                   track.human.vertices[t], atol=1e-6)
+    s_w = _animation(gltf)[("body", "weights")]
+    np.testing.assert_allclose(_accessor(gltf, binary, s_w["input"]), [0.0, 0.1, 0.2], atol=1e-7)
+    np.testing.assert_array_equal(_accessor(gltf, binary, s_w["output"]).reshape(3, 2), np.eye(3, 2, -1))
 
 
 _VALIDATOR_DIR = Path(os.environ.get("CARI4D_GLTF_VALIDATOR_DIR", "/tmp/gltfval"))  # npm install --prefix DIR gltf-validator
@@ -105,8 +162,9 @@ validator.validateBytes(asset).then((r) => console.log(JSON.stringify({errors: r
 
 @pytest.mark.skipif(shutil.which("node") is None or not (_VALIDATOR_DIR / "node_modules" / "gltf-validator").is_dir(),
                     reason="Khronos glTF validator not installed (npm install --prefix /tmp/gltfval gltf-validator)")
-def test_glb_passes_khronos_validator(tmp_path):
-    path = write_animated_glb(make_track(T=4), tmp_path / "scene.glb", fps=30.0, camera=make_reader().camera)
+@pytest.mark.parametrize("T", [4, 1])
+def test_glb_passes_khronos_validator(tmp_path, T):
+    path = write_animated_glb(_wobbly_track(T), tmp_path / "scene.glb", fps=30.0, camera=make_reader().camera)
     script = tmp_path / "validate.js"
     script.write_text(_VALIDATE_JS)
     env = {**os.environ, "NODE_PATH": str(_VALIDATOR_DIR / "node_modules")}

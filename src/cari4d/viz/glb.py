@@ -5,17 +5,23 @@ forward): a root node ``cari4d`` rotated 180 degrees about x holds everything in
 coordinates, so the input camera sits at the origin looking along -z of the glTF world.
 
 - ``object``: one mesh in the object frame; the node's translation/rotation are animated with the
-  object pose (STEP interpolation, the same keyframes as the body).
-- ``body_NNNNNN``: one node per kept frame with that frame's body mesh (all share one index
-  buffer); a STEP scale animation switches each node on (1) during its frame and off (0) at
-  other times. Nodes other than the first have scale 0 at rest, so viewers without animation show
-  the first frame.
+  object pose (STEP interpolation, the same keyframes as the body's weights).
+- ``body``: one node with one mesh whose shape changes over time through glTF morph targets. The
+  base positions are the first kept frame's vertices; kept frame k (k >= 1) is morph target k - 1,
+  holding POSITION deltas (frame k minus the base, float32). A ``weights`` channel (STEP, one
+  keyframe per kept frame) sets exactly one weight to 1 from that frame's time on (all 0 at the
+  first frame), so ``base + target`` is the frame's mesh. The mesh's default weights are 0 (viewers
+  that do not play animations show the first frame); ``mesh.extras.targetNames`` names the
+  targets ``frame_NNNNNN`` (three.js's morph target names, Blender's shape key names).
 - ``camera``: the input camera (perspective, its vertical field of view).
 
 Body positions dominate the size (12 bytes per vertex per kept frame: 13 718 anny vertices make
-165 kB per frame), so frames are subsampled with a stride that keeps the file under ``max_mb``
-(50 MB by default: about 300 anny frames at stride 1). No normals are stored: viewers compute flat
-normals (glTF 2.0 spec, meshes without NORMAL), which keeps the file half the size.
+165 kB per frame), so frames are subsampled with a stride that keeps them under ``max_mb``
+(50 MB by default: about 300 anny frames at stride 1, i.e. at most about 300 morph targets). No
+normals are stored: viewers compute flat normals (glTF 2.0 spec, meshes without NORMAL), which
+keeps the file half the size. Deltas are stored dense and in float32: every vertex of a moving
+person moves, so sparse accessors save nothing, and quantized deltas (KHR_mesh_quantization) would
+cost accuracy and an extension (measurements in docs/outputs.md).
 """
 
 from __future__ import annotations
@@ -98,13 +104,38 @@ def _material(name: str, rgb) -> dict:
             "pbrMetallicRoughness": {"baseColorFactor": [r, g, b, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}}
 
 
+def _body_mesh(b: _Builder, track: HOITrack, picks: np.ndarray) -> dict:
+    """The body as one mesh: kept frame 0 as the base, one POSITION morph target per later kept frame."""
+    h = track.human
+    idx = b.accessor(np.asarray(h.faces, np.uint32).reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER, bounds=False)
+    base = np.asarray(h.vertices[picks[0]], np.float32)
+    prim = {"attributes": {"POSITION": b.accessor(base, "VEC3", _FLOAT, _ARRAY_BUFFER)}, "indices": idx, "material": 0}
+    mesh = {"name": "body", "primitives": [prim]}
+    if len(picks) > 1:
+        # Deltas in float32 (12 bytes per vertex, as absolute positions would be): base + delta
+        # is within one float32 rounding (about 1e-7 m) of the frame's vertices.
+        prim["targets"] = [{"POSITION": b.accessor(np.asarray(h.vertices[i], np.float32) - base, "VEC3", _FLOAT,
+                                                   _ARRAY_BUFFER)} for i in picks[1:]]
+        mesh["weights"] = [0.0] * (len(picks) - 1)
+        # Target names: three.js's morphTargetDictionary and Blender's shape key names.
+        mesh["extras"] = {"targetNames": [f"frame_{int(track.frames[i]):06d}" for i in picks[1:]]}
+    return mesh
+
+
+def _one_hot_weights(num_keys: int) -> np.ndarray:
+    """(num_keys * (num_keys - 1),) STEP weights: key 0 all zero (the base), key k target k - 1 at 1."""
+    w = np.zeros((num_keys, num_keys - 1), np.float32)
+    w[np.arange(1, num_keys), np.arange(num_keys - 1)] = 1.0
+    return w.reshape(-1)
+
+
 def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None = None,
                aspect: float | None = None) -> tuple[dict, bytes]:
     """The glTF JSON dict and binary buffer of the animated scene (frames 0, stride, ...)."""
     b = _Builder()
     picks = np.arange(0, track.num_frames, max(1, int(stride)))
     times = frame_times(track, fps)[picks].astype(np.float32)
-    h, o = track.human, track.object
+    o = track.object
 
     # Object: one mesh, vertex colours when it has them (multiplied by a white base colour).
     o_pos = b.accessor(np.asarray(o.vertices, np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER)
@@ -114,25 +145,15 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     o_col = b.accessor(rgba, "VEC4", _UBYTE, _ARRAY_BUFFER, normalized=True, bounds=False)
     materials = [_material("body", HUMAN_COLOR), _material("object", (255, 255, 255))]
     meshes = [{"name": "object", "primitives": [
-        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 1}]}]
-
-    # Body: one mesh per kept frame, one shared index buffer.
-    b_idx = b.accessor(np.asarray(h.faces, np.uint32).reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER, bounds=False)
-    for i in picks:
-        pos = b.accessor(np.asarray(h.vertices[i], np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER)
-        meshes.append({"name": f"body_{int(track.frames[i]):06d}",
-                       "primitives": [{"attributes": {"POSITION": pos}, "indices": b_idx, "material": 0}]})
+        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 1}]},
+        _body_mesh(b, track, picks)]
 
     nodes: list[dict] = [{"name": "cari4d", "rotation": _ROOT_ROTATION, "children": []}]
     quat = _quaternions(o.pose[picks, :3, :3]).astype(np.float32)
     trans = np.asarray(o.pose[picks, :3, 3], np.float32)
     nodes.append({"name": "object", "mesh": 0, "translation": [float(x) for x in trans[0]],
                   "rotation": [float(x) for x in quat[0]]})
-    body_nodes = []
-    for k, i in enumerate(picks):
-        body_nodes.append(len(nodes))
-        nodes.append({"name": f"body_{int(track.frames[i]):06d}", "mesh": 1 + k,
-                      **({} if k == 0 else {"scale": [0.0, 0.0, 0.0]})})
+    nodes.append({"name": "body", "mesh": 1})
     cameras = []
     if yfov is not None:
         cameras.append({"type": "perspective", "name": "input_camera",
@@ -142,24 +163,13 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
         nodes.append({"name": "camera", "camera": 0, "rotation": _ROOT_ROTATION})
     nodes[0]["children"] = list(range(1, len(nodes)))
 
-    samplers, channels = [], []
     t_all = b.accessor(times, "SCALAR", _FLOAT)
-    samplers.append({"input": t_all, "output": b.accessor(trans, "VEC3", _FLOAT, bounds=False), "interpolation": "STEP"})
-    channels.append({"sampler": 0, "target": {"node": 1, "path": "translation"}})
-    samplers.append({"input": t_all, "output": b.accessor(quat, "VEC4", _FLOAT, bounds=False), "interpolation": "STEP"})
-    channels.append({"sampler": 1, "target": {"node": 1, "path": "rotation"}})
-    if len(picks) > 1:
-        for k, node in enumerate(body_nodes):
-            # Off before the frame (from time 0), on at its time, off at the next kept frame's.
-            key_t = [times[k]] if k == 0 else [times[0], times[k]]
-            key_s = [1.0] if k == 0 else [0.0, 1.0]
-            if k + 1 < len(picks):
-                key_t.append(times[k + 1])
-                key_s.append(0.0)
-            inp = b.accessor(np.asarray(key_t, np.float32), "SCALAR", _FLOAT)
-            out = b.accessor(np.repeat(np.asarray(key_s, np.float32)[:, None], 3, 1), "VEC3", _FLOAT, bounds=False)
-            samplers.append({"input": inp, "output": out, "interpolation": "STEP"})
-            channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": "scale"}})
+    outputs = [(1, "translation", b.accessor(trans, "VEC3", _FLOAT, bounds=False)),
+               (1, "rotation", b.accessor(quat, "VEC4", _FLOAT, bounds=False))]
+    if len(picks) > 1:  # one keyframe per kept frame, one-hot weights (all zero at the base frame)
+        outputs.append((2, "weights", b.accessor(_one_hot_weights(len(picks)), "SCALAR", _FLOAT, bounds=False)))
+    samplers = [{"input": t_all, "output": out, "interpolation": "STEP"} for _, _, out in outputs]
+    channels = [{"sampler": k, "target": {"node": node, "path": path}} for k, (node, path, _) in enumerate(outputs)]
 
     binary = b.binary()
     gltf = {
@@ -200,8 +210,8 @@ def write_animated_glb(track: HOITrack, path: str | Path, fps: float = 30.0, str
                        max_mb: float = 50.0, camera=None) -> Path:
     """Write scene.glb (layout in the module docstring) atomically and return its path.
 
-    ``stride=None`` picks the smallest stride that keeps the body positions under ``max_mb`` MB
-    (`glb_stride`); ``fps`` maps frame indices to animation seconds; ``camera`` (a Camera) adds the
+    ``stride=None`` picks the smallest stride that keeps the body positions (base and morph
+    target deltas) under ``max_mb`` MB (`glb_stride`); ``fps`` maps frame indices to animation seconds; ``camera`` (a Camera) adds the
     input camera to the scene.
     """
     if stride is None:
