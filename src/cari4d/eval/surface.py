@@ -9,6 +9,10 @@ synthetic data are not flattered by a shared draw.
 CD-c is the chamfer between the unions of the human and object samples (n + n points each).
 Every nearest neighbour into a union is the nearer of the neighbours into its two parts, so the
 three distances come from the same part-to-part queries.
+
+Speed (the protocol is unchanged by it): samples are stored in Morton order, so that the KD-tree
+queries walk memory in order; the frames' queries run on threads (pykdtree releases the GIL) and
+the two tracks are sampled on two threads.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ import re
 
 import numpy as np
 
-from cari4d.core.types import HOITrack
+from cari4d.core.types import Frame, HOITrack
 
 HUMAN_COLOR = (80, 150, 235)  # blue
 OBJECT_COLOR = (245, 130, 40)  # orange
@@ -73,3 +73,17 @@ def pad_even(img: np.ndarray) -> np.ndarray:
     if h % 2 == 0 and w % 2 == 0:
         return img
     return np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+
+def input_frame(reader, t: int, depth: bool = True) -> Frame:
+    """Frame t of the input. Without ``depth``, a sequence reader decodes only the colour and the
+    masks (``reader[t]`` also decodes the 16-bit depth PNG, which the viewers do not always show)."""
+    if depth or not all(callable(getattr(reader, a, None)) for a in ("rgb", "object_mask", "human_mask")):
+        return reader[t]
+    return Frame(index=t, rgb=reader.rgb(t), object_mask=reader.object_mask(t), human_mask=reader.human_mask(t))
+
+
+def input_rgb(reader, t: int) -> np.ndarray:
+    """Frame t's colour image, decoding nothing else when the reader allows it."""
+    rgb = getattr(reader, "rgb", None)
+    return rgb(t) if callable(rgb) else reader[t].rgb

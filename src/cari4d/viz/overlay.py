@@ -18,7 +18,7 @@ import numpy as np
 
 from cari4d.core.types import Camera, Frame, HOITrack
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, hand_positions, object_colors, pad_even, solid_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, hand_positions, input_rgb, object_colors, pad_even, solid_colors,
 )
 
 
@@ -124,13 +124,6 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     return np.concatenate([front, side], axis=1)
 
 
-def _input_rgb(reader, t: int) -> np.ndarray:
-    """Frame t's colour image; a sequence reader decodes only the colour (``reader[t]`` also reads
-    the depth and mask images, ~10 % of the overlay's time)."""
-    rgb = getattr(reader, "rgb", None)
-    return rgb(t) if callable(rgb) else reader[t].rgb
-
-
 def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Path, stride: int = 1,
                         progress: Callable[[int, int], None] | None = None,
                         cfg: OverlayConfig | None = None, camera: Camera | None = None) -> Path:
@@ -160,7 +153,8 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     try:
         with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
             for done, i in enumerate(picks, 1):
-                img = overlay_frame(camera, _input_rgb(reader, int(track.frames[i])), track.human.vertices[i], track.human.faces, obj_v[i],
+                rgb = input_rgb(reader, int(track.frames[i]))
+                img = overlay_frame(camera, rgb, track.human.vertices[i], track.human.faces, obj_v[i],
                                     obj.faces, obj_rgb, hands[i], track.contacts[i], view, cfg)
                 writer.write(pad_even(img))
                 if progress is not None:

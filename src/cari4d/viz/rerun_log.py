@@ -30,7 +30,7 @@ from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.core.types import HOITrack
 from cari4d.geometry.render import vertex_normals
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, object_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, input_frame, object_colors,
 )
 
 RECORDING_NAME = "recording.rrd"
@@ -107,7 +107,7 @@ def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_
         rec.set_time_sequence("frame", t)
         rec.set_time_seconds("time", float(times[i]))
         if reader is not None:
-            _log_inputs(rr, rec, reader[t], jpeg_quality, depth)
+            _log_inputs(rr, rec, input_frame(reader, t, depth), jpeg_quality, depth)
         rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
                                                      vertex_normals=vertex_normals(h.vertices[i], h.faces)))
         rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
