@@ -6,7 +6,7 @@ from typer.testing import CliRunner
 
 from cari4d.cli import app
 
-COMMANDS = ["run", "demo", "synth", "eval", "benchmark", "view", "export", "batch", "train"]
+COMMANDS = ["run", "demo", "synth", "eval", "benchmark", "view", "export", "batch", "train", "config"]
 
 
 def test_help_lists_every_subcommand():

@@ -13,10 +13,6 @@ import typer
 from cari4d.core.errors import Cari4dError
 from cari4d.run.registry import NAMES as STAGE_NAMES
 
-# mediapipe's C++ logging (glog/absl) floods the console with per-graph notices.
-os.environ.setdefault("GLOG_minloglevel", "2")
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Reconstruct 4D human-object interaction from video (CARI4D).")
 
@@ -31,8 +27,27 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def _main(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
-                                       help="print the version and exit")) -> None:
+                                       help="print the version and exit"),
+          verbose: bool = typer.Option(False, "--verbose", "-v",
+                                       help="also show the native libraries' console output (mediapipe, "
+                                            "TensorFlow Lite, warp), hidden by default")) -> None:
     """Reconstruct 4D human-object interaction from video (CARI4D)."""
+    from cari4d.core.console import set_verbose
+
+    if verbose:
+        set_verbose(True)
+    else:
+        # mediapipe's C++ logging (glog/absl) that does go through its log levels; the rest is
+        # written straight to fd 2 and silenced around those calls (cari4d.core.console).
+        os.environ.setdefault("GLOG_minloglevel", "2")
+        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+
+PRESETS = "default, fast, smoke"
+_PRESET_HELP = f"named configuration: {PRESETS} (docs/pipeline.md)"
+_SET_HELP = ("SECTION.KEY=VALUE: one config field, after --config (repeatable; the value is JSON when it "
+             "parses, else a string), e.g. --set joint_opt.n_steps=500")
+_BODY_HELP = "body model: anny (the default, installed) or smplh (your SMPL-H files, docs/body.md)"
 
 
 def _user_errors(fn):
@@ -92,9 +107,12 @@ def run(
     shape: Optional[str] = typer.Option(None, help="object shape without --object-mesh: rgbd (needs depth), "
                                                    "silhouette (the default without depth), hunyuan3d"),
     from_stage: Optional[str] = typer.Option(None, "--from", help="rerun from this stage on: " + ", ".join(STAGE_NAMES)),
+    body_model: Optional[str] = typer.Option(None, "--body-model", help=_BODY_HELP),
+    preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
+    settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
-    fast: bool = typer.Option(False, help="fewer optimisation steps (for quick looks)"),
+    fast: bool = typer.Option(False, help="fewer optimisation steps (for quick looks): --preset fast"),
     outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html"),
     rrd_depth: bool = typer.Option(False, "--rrd-depth", help="recording.rrd also holds each frame's depth map "
                                                               "(several times larger)"),
@@ -102,9 +120,9 @@ def run(
     """Reconstruct one sequence."""
     run_cli = _entry("cari4d.apps.run", "run_cli", "run")
     run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast, outputs=outputs,
-            depth=depth, fov=fov, fx=fx, max_size=max_size, object_mask=object_mask, object_mesh=object_mesh,
-            object_box=object_box, object_point=object_point, object_frame=object_frame, shape=shape,
-            rrd_depth=rrd_depth)
+            preset=preset, settings=settings or (), depth=depth, fov=fov, fx=fx, max_size=max_size,
+            object_mask=object_mask, object_mesh=object_mesh, object_box=object_box, object_point=object_point,
+            object_frame=object_frame, shape=shape, rrd_depth=rrd_depth, body_model=body_model)
 
 
 @app.command()
@@ -113,10 +131,29 @@ def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="output folder"),
     frames: int = typer.Option(120, help="length of the synthetic demo sequence (a whole interaction in 4 s at 30 fps; fewer frames play it faster than a person moves)"),
     seed: int = typer.Option(0, help="seed of the synthetic sequence"),
+    preset: str = typer.Option("fast", "--preset", help=_PRESET_HELP),
+    settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP.replace(", after --config", "")),
+    body_model: Optional[str] = typer.Option(None, "--body-model", help=_BODY_HELP),
 ) -> None:
     """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""
     run_demo = _entry("cari4d.apps.demo", "run_demo", "demo")
-    run_demo(out, frames=frames, seed=seed)
+    run_demo(out, frames=frames, seed=seed, preset=preset, settings=settings or (), body_model=body_model)
+
+
+config_app = typer.Typer(no_args_is_help=True, help="The configuration a run uses.")
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+@_user_errors
+def config_show(
+    preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
+    settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP),
+) -> None:
+    """Print the effective configuration (preset, then --config, then --set) as JSON, without running."""
+    show_config_cli = _entry("cari4d.apps.config_show", "show_config_cli", "config show")
+    show_config_cli(preset, config_path=config, settings=settings or ())
 
 
 @app.command()

@@ -5,14 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def run_demo(out: Path, frames: int = 120, seed: int = 0, fast: bool = True) -> dict:
-    """Generate (or reuse) ``out/sequence``, reconstruct it into ``out/result`` and print metrics."""
+def run_demo(out: Path, frames: int = 120, seed: int = 0, preset: str = "fast", settings=(),
+             body_model: str | None = None) -> dict:
+    """Generate (or reuse) ``out/sequence``, reconstruct it into ``out/result`` with recipe ``preset``
+    (the fast one by default), the ``--set`` options ``settings`` and ``body_model``, and print metrics."""
     from rich.console import Console
 
+    from cari4d.apps.run import body_model_choice
     from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 
+    overrides = {} if body_model is None else {"body_model": body_model_choice(body_model)}
+    cfg = load_config(None, preset=preset, settings=settings, overrides=overrides)  # bad flags: before any work
     console = Console()
     out = Path(out)
     seq = out / "sequence"
@@ -23,7 +28,6 @@ def run_demo(out: Path, frames: int = 120, seed: int = 0, fast: bool = True) -> 
     else:
         console.print(f"[bold]1/2[/] reusing the synthetic sequence in {seq}")
     console.print("[bold]2/2[/] reconstructing it")
-    cfg = load_config(None, fast=fast)
     run_sequence(seq, out / "result", cfg)
     import json
 

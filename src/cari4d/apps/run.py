@@ -1,16 +1,19 @@
 """`cari4d run`: one sequence or video, with the config file, preset, device and input flags of the
-command line. Flags override the config file."""
+command line. The order: the preset (``--preset``, ``--fast``), the ``--config`` file, the ``--set``
+options, then the named flags (``--depth``, ``--body-model``, ...)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from cari4d.core.errors import InputError
 from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
 
 
 def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=None, object_mesh=None,
-                   object_box=None, object_point=None, object_frame=None, shape=None, rrd_depth=False) -> dict:
+                   object_box=None, object_point=None, object_frame=None, shape=None, rrd_depth=False,
+                   body_model=None) -> dict:
     """The nested config overrides of the input flags that were given (a flag left out keeps the
     config file's value); `apply_overrides` checks the depth source's and the shape's names."""
     from dataclasses import replace
@@ -33,13 +36,26 @@ def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=Non
         out["object_shape"] = {"backend": shape}
     if rrd_depth:
         out["rrd_depth"] = True
+    if body_model is not None:
+        out["body_model"] = body_model_choice(body_model)
     return out
 
 
+def body_model_choice(name: str) -> str:
+    """``--body-model``'s value, checked against `RunConfig.body_model`'s choices."""
+    from cari4d.run.config import RunConfig, choices
+
+    allowed = choices(RunConfig, "body_model")
+    if name not in allowed:
+        raise InputError(f"--body-model {name!r} is not a body model; choose one of {', '.join(allowed)}.")
+    return name
+
+
 def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True,
-            **flags) -> None:
+            preset=None, settings=(), **flags) -> None:
     from rich.console import Console
 
-    cfg = load_config(config_path, device=device, fast=fast, overrides=flag_overrides(**flags))
+    cfg = load_config(config_path, device=device, fast=fast, preset=preset, settings=settings,
+                      overrides=flag_overrides(**flags))
     track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
     Console().print(f"[green]done[/]: {track.num_frames} frames -> {out / 'result.npz'}")

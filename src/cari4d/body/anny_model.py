@@ -13,7 +13,7 @@ Three forward paths share one kinematic chain (no per-bone Python loop):
 
 from __future__ import annotations
 
-from functools import cached_property
+from functools import cache, cached_property
 
 import numpy as np
 import torch
@@ -53,17 +53,17 @@ def _warp_available() -> bool:
     return importlib.util.find_spec("warp") is not None
 
 
-def _quiet_warp() -> None:
-    # warp prints a banner (and kernel-load lines) at init; anny initialises it when its skinning
-    # module is imported. warp >= 1.10 reads log_level, older versions read quiet.
-    try:
-        import warp
+@cache
+def _warp_skinning():
+    """anny's warp skinning kernel. Importing it runs ``wp.init()``, whose banner and whose native
+    CUDA-driver notice (C++, straight to fd 2, on CPU-only machines) `mesh_query._warp` silences by
+    initialising warp first (``cari4d -v`` shows the notice); anny's own init is then a no-op."""
+    from cari4d.geometry.mesh_query import _warp
 
-        if hasattr(warp, "LOG_WARNING") and hasattr(warp.config, "log_level"):
-            warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
-        warp.config.quiet = True
-    except ImportError:
-        pass
+    _warp()
+    from anny.skinning.warp_skinning import linear_blend_skinning
+
+    return linear_blend_skinning
 
 
 class AnnyBody:
@@ -83,7 +83,6 @@ class AnnyBody:
                  skinning: str = "auto") -> None:
         from cari4d.core.errors import BackendUnavailable
 
-        _quiet_warp()
         try:
             import anny
         except ImportError as exc:  # pragma: no cover - anny is a core dependency
@@ -284,8 +283,7 @@ class AnnyBody:
         T = transforms.shape[0]
         n = self.num_vertices if index is None else len(index)
         if self.skinning == "warp" and n > _WARP_MIN_VERTICES:
-            from anny.skinning.warp_skinning import linear_blend_skinning
-
+            linear_blend_skinning = _warp_skinning()
             sel = slice(None) if index is None else torch.as_tensor(index, device=self.device)
             bottom = transforms.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*transforms.shape[:2], 1, 4)
             return linear_blend_skinning(

@@ -10,9 +10,10 @@ watertight mesh) or the generalised winding number (``sign="winding"``, robust t
 from __future__ import annotations
 
 import functools
-import os
 
 import numpy as np
+
+from cari4d.core.console import quiet_native_stderr
 
 _SIGNS = ("normal", "winding")
 
@@ -26,14 +27,8 @@ def _warp():
     if hasattr(wp.config, "quiet"):  # older warp releases
         wp.config.quiet = True
     # The native layer prints a CUDA-driver notice on CPU-only machines straight to fd 2.
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            wp.init()
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+    with quiet_native_stderr():
+        wp.init()
     return wp
 
 

@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from cari4d.core.console import quiet_native_stderr
 from cari4d.core.errors import BackendUnavailable
 from cari4d.core.types import Camera, Frame
 from cari4d.perception.human_pose import (
@@ -74,7 +75,15 @@ class MediapipeHumanEstimator:
         _import_mediapipe()  # fail at start-up, not at the first frame
 
     def estimate(self, frames: Sequence[Frame], camera: Camera, progress=None) -> HumanObservations:
-        """Observations for every frame of ``frames`` (any indexable sequence of Frame)."""
+        """Observations for every frame of ``frames`` (any indexable sequence of Frame).
+
+        mediapipe's graphs load their models at their first frames (the hand model at the first
+        hand, the crop detector when it is first needed) and log from their own threads, in C++,
+        straight to fd 2: the whole pass runs with that silenced (``cari4d -v`` shows it)."""
+        with quiet_native_stderr():
+            return self._estimate(frames, camera, progress)
+
+    def _estimate(self, frames: Sequence[Frame], camera: Camera, progress=None) -> HumanObservations:
         mp = _import_mediapipe()
         cfg = self.cfg
         T = len(frames)

@@ -1,8 +1,9 @@
 """Typed run configuration: one dataclass per stage (defined next to the stage), composed here.
 
-A JSON file (``cari4d run --config cfg.json``) or a manifest line overrides any field by nesting:
-``{"joint_opt": {"steps": 500}, "selection": {"iou_threshold": 0.4}}`` (`apply_overrides`). The
-named configurations (default, fast, smoke) and `load_config` are in `cari4d.run.recipes`.
+A JSON file (``cari4d run --config cfg.json``), ``--set joint_opt.n_steps=500`` or a manifest line
+overrides any field by nesting: ``{"joint_opt": {"n_steps": 500}, "selection": {"iou_threshold": 0.4}}``
+(`apply_overrides`). The named configurations (default, fast, smoke), `load_config` and the
+``--set`` parser are in `cari4d.run.recipes`.
 """
 
 from __future__ import annotations
@@ -101,20 +102,32 @@ def choices(cls: type, name: str) -> tuple | None:
     return get_args(hint) if get_origin(hint) is Literal else None
 
 
+def _setting(where: str, key: str) -> str:
+    """``key`` inside ``where``: ``config.joint_opt``, or after a flag ``--set joint_opt``."""
+    return f"{where} {key}" if where.startswith("--") and " " not in where else f"{where}.{key}"
+
+
 def apply_overrides(obj: Any, overrides: dict, where: str = "config") -> Any:
     """A copy of dataclass `obj` with nested `overrides` applied; an unknown name, or a value that a
-    ``Literal`` field does not allow, is an InputError."""
+    ``Literal`` field does not allow, is an InputError. ``where`` starts the message: a file, or a
+    flag (``--set``)."""
     names = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for key, value in overrides.items():
         if key not in names:
             raise InputError(f"{where}: unknown setting {key!r}; known: {', '.join(sorted(names))}.")
         current = getattr(obj, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            changes[key] = apply_overrides(current, value, f"{where}.{key}")
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise InputError(f"{_setting(where, key)} is a group of settings, not one value; set one "
+                                 f"inside it: {', '.join(sorted(f.name for f in dataclasses.fields(current)))}.")
+            changes[key] = apply_overrides(current, value, _setting(where, key))
             continue
+        if isinstance(current, (bool, int, float)) and isinstance(value, str):
+            kind = {bool: "true or false", int: "an integer"}.get(type(current), "a number")
+            raise InputError(f"{_setting(where, key)}: {value!r} is not {kind} (now {current!r}).")
         allowed = choices(type(obj), key)
         if allowed is not None and value not in allowed:
-            raise InputError(f"{where}.{key}: {value!r} is not one of {', '.join(map(repr, allowed))}.")
+            raise InputError(f"{_setting(where, key)}: {value!r} is not one of {', '.join(map(repr, allowed))}.")
         changes[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
     return dataclasses.replace(obj, **changes)

@@ -3,7 +3,9 @@ fields, and `load_config`, which starts from one and applies a JSON file and ove
 
 `recipe(name)` builds a fresh instance every call: a recipe is never mutated in place, so a caller
 may change its copy freely. `recipe_overrides(name)` gives the same difference as the nested dict a
-``--config`` file or a batch manifest line would hold.
+``--config`` file or a batch manifest line would hold. ``cari4d run --preset NAME`` picks one
+(``--fast``: ``--preset fast``); ``--set SECTION.KEY=VALUE`` options (`parse_settings`) apply after
+the ``--config`` file.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import dataclasses
 import json
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from cari4d.core.errors import InputError
 from cari4d.run.config import RunConfig, apply_overrides
@@ -76,10 +78,50 @@ def recipe_overrides(name: str) -> dict:
     return _difference(recipe(name), recipe("default"))
 
 
+def preset_name(preset: str | None = None, fast: bool = False) -> str:
+    """The recipe that ``--preset`` / ``--fast`` name (``--fast`` is ``--preset fast``); default: default."""
+    if preset is None:
+        return "fast" if fast else "default"
+    if preset not in RECIPES:
+        raise InputError(f"--preset {preset!r} is not a preset; choose one of {', '.join(RECIPES)}.")
+    if fast and preset != "fast":
+        raise InputError(f"--fast is --preset fast, which contradicts --preset {preset}; give one of them.")
+    return preset
+
+
+def _set_value(raw: str) -> Any:
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+def parse_settings(items: Sequence[str] | None) -> dict:
+    """``--set SECTION.KEY=VALUE`` options as the nested overrides `apply_overrides` takes. A value
+    is JSON where it parses as JSON (``500``, ``0.4``, ``true``, ``null``, ``[1, 2]``, ``"5"``),
+    else the plain string (``cosine``); a later option for the same key wins."""
+    out: dict = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(p.strip() for p in parts):
+            raise InputError(f"--set takes SECTION.KEY=VALUE (e.g. --set joint_opt.n_steps=500), not {item!r}.")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            node = node.setdefault(part.strip(), {})
+            if not isinstance(node, dict):
+                raise InputError(f"--set {item!r}: an earlier --set gave {'.'.join(parts[:i + 1])} a value, "
+                                 "not settings inside it.")
+        node[parts[-1].strip()] = _set_value(raw.strip())
+    return out
+
+
 def load_config(path: str | Path | None = None, device: str = "cpu", fast: bool = False,
-                overrides: dict | None = None) -> RunConfig:
-    """The default recipe (``fast``: the fast one), then the JSON file at ``path``, then ``overrides``."""
-    cfg = recipe("fast" if fast else "default", device=device)
+                overrides: dict | None = None, preset: str | None = None,
+                settings: Sequence[str] | None = None) -> RunConfig:
+    """Recipe ``preset`` (None: default, or fast with ``fast``), then the JSON file at ``path``,
+    then the ``--set`` options ``settings`` (`parse_settings`), then ``overrides``."""
+    cfg = recipe(preset_name(preset, fast), device=device)
     if path is not None:
         p = Path(path)
         if not p.is_file():
@@ -89,6 +131,8 @@ def load_config(path: str | Path | None = None, device: str = "cpu", fast: bool 
         except json.JSONDecodeError as exc:
             raise InputError(f"Config file {p} is not valid JSON ({exc.msg} at line {exc.lineno}).") from None
         cfg = apply_overrides(cfg, data, str(p))
+    if settings:
+        cfg = apply_overrides(cfg, parse_settings(settings), "--set")
     if overrides:
         cfg = apply_overrides(cfg, overrides, "overrides")
     return cfg

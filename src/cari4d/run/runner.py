@@ -64,18 +64,31 @@ def cached_body_model(name: str, device: str):
 
 
 class ProgressDisplay:
-    """A rich progress bar per stage (or silence)."""
+    """A rich progress bar per stage on a terminal; where the output is a file or a pipe (a log, CI),
+    one plain line per stage instead (its name and seconds when it finishes, or "cached"), since
+    rich draws nothing there until the end; or silence (``enabled=False``).
 
-    def __init__(self, enabled: bool = True):
+    ``stream``: where to write (default: ``sys.stdout`` at the time of each write)."""
+
+    def __init__(self, enabled: bool = True, stream=None):
         self.enabled = enabled
+        self._stream = stream
         self._progress = None
+        self._plain = False
+        self._task = None
+        self._current: tuple[str, float] | None = None  # plain mode: the running stage, its start
 
     def __enter__(self):
         if self.enabled:
+            from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+            console = Console(file=self._stream)
+            if not console.is_terminal:
+                self._plain = True
+                return self
             self._progress = Progress(TextColumn("{task.description:<14}"), BarColumn(), MofNCompleteColumn(),
-                                      TimeElapsedColumn(), transient=False)
+                                      TimeElapsedColumn(), transient=False, console=console)
             self._progress.__enter__()
         return self
 
@@ -83,10 +96,19 @@ class ProgressDisplay:
         if self._progress is not None:
             self._progress.__exit__(*exc)
 
+    def _line(self, text: str) -> None:
+        import sys
+
+        stream = self._stream if self._stream is not None else sys.stdout
+        stream.write(text + "\n")
+        stream.flush()
+
     def stage(self, name: str) -> Callable[[int, int], None]:
+        self.finish()
+        if self._plain:
+            self._current = (name, time.perf_counter())
         if self._progress is None:
             return lambda done, total: None
-        self.finish()
         task = self._task = self._progress.add_task(name, total=None)
 
         def update(done: int, total: int) -> None:
@@ -95,15 +117,22 @@ class ProgressDisplay:
         return update
 
     def finish(self) -> None:
-        """Mark the current stage's bar complete (stages that report no progress included)."""
-        task = getattr(self, "_task", None)
+        """Mark the current stage complete (stages that report no progress included): its bar full,
+        or its plain line written."""
+        if self._current is not None:
+            name, start = self._current
+            self._current = None
+            self._line(f"{name:<14} done in {time.perf_counter() - start:.1f} s")
+        task = self._task
         if self._progress is not None and task is not None:
             total = self._progress.tasks[task].total or 1
             self._progress.update(task, total=total, completed=total)
             self._task = None
 
     def note(self, name: str, message: str) -> None:
-        if self._progress is not None:
+        if self._plain:
+            self._line(f"{name:<14} {message}")
+        elif self._progress is not None:
             self._progress.console.print(f"[dim]{name:<14}[/] {message}")
 
 
