@@ -166,23 +166,39 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
 
 
-_OBJECT_NORMALS: dict[bytes, np.ndarray] = {}  # mesh digest -> face normals, a few meshes at most
+class _ObjectCache:
+    """The BVH and face normals of an object-frame mesh, built once per mesh: the tracker and the
+    scale search render one object thousands of times, and embree's BVH build (~15 ms on a 40k-face
+    mesh) and the normals (~8 ms) cost more than casting a hypothesis batch's rays. Keyed by a
+    digest of the vertices and faces (~1 ms); a few meshes at most."""
+
+    def __init__(self, size: int = 4):
+        self.size, self.entries = size, {}
+
+    def get(self, geo: "_Geometry", device: str) -> dict:
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.ascontiguousarray(geo.vertices).tobytes())
+        h.update(np.ascontiguousarray(geo.faces).tobytes())
+        key = (h.digest(), str(device))
+        if key not in self.entries:
+            if len(self.entries) >= self.size:
+                self.entries.pop(next(iter(self.entries)))
+            self.entries[key] = {}
+        return self.entries[key]
+
+    def prepared(self, geo: "_Geometry", device: str, normals: bool):
+        """(ray scene, face normals or None) of ``geo``."""
+        entry = self.get(geo, device)
+        if "scene" not in entry:
+            entry["scene"] = _ray_scene(geo.vertices, geo.faces, device, "medium")
+        if normals and "normals" not in entry:
+            entry["normals"] = _face_normals(geo.vertices, geo.faces)
+        return entry["scene"], entry.get("normals") if normals else None
 
 
-def _object_face_normals(geo: "_Geometry") -> np.ndarray:
-    """Face normals of an object-frame mesh, computed once per mesh: the tracker renders one object
-    thousands of times (8 ms per call on a 40k-face mesh, against ~1 ms for the digest)."""
-    import hashlib
-
-    h = hashlib.blake2b(digest_size=16)
-    h.update(np.ascontiguousarray(geo.vertices).tobytes())
-    h.update(np.ascontiguousarray(geo.faces).tobytes())
-    key = h.digest()
-    if key not in _OBJECT_NORMALS:
-        if len(_OBJECT_NORMALS) >= 4:
-            _OBJECT_NORMALS.pop(next(iter(_OBJECT_NORMALS)))
-        _OBJECT_NORMALS[key] = _face_normals(geo.vertices, geo.faces)
-    return _OBJECT_NORMALS[key]
+_OBJECTS = _ObjectCache()
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -348,9 +364,8 @@ def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray,
     # Object frame: origin -R^T t, direction R^T d (a rigid map keeps the ray parameter t).
     R32 = R.astype(np.float32)
     origins_k = -np.einsum("kji,kj->ki", R, tr).astype(np.float32)
-    scene = _ray_scene(geo.vertices, geo.faces, device, "medium")
+    scene, normals = _OBJECTS.prepared(geo, device, normals=not smooth and bool(maps & {"normal", "rgb"}))
     chunk = max(1, max_rays // (H * W))  # bounds the (chunk, H*W, 3) ray arrays
-    normals = _object_face_normals(geo) if not smooth and maps & {"normal", "rgb"} else None
     for k0 in range(0, K, chunk):
         k_idx, pix = np.nonzero(_window_mask(camera, windows[k0:k0 + chunk]))
         k_idx += k0
