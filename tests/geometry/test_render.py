@@ -163,6 +163,32 @@ def test_pose_hypotheses_batch_equals_separate_renders():
     assert not only.depth.any()
 
 
+def test_object_renders_reuse_a_mesh_and_never_a_stale_one():
+    import trimesh
+
+    from cari4d.geometry import render as R
+
+    box = trimesh.creation.box(extents=[0.1, 0.15, 0.2])
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    pose = np.eye(4)[None].copy()
+    pose[0, :3, 3] = [0.0, 0.0, 0.8]
+    R._OBJECTS.entries.clear()
+    first = render_object_poses(CAM, v, f, pose, maps=("instance", "depth"))
+    again = render_object_poses(CAM, v, f, pose, maps=("instance", "depth"))
+    assert len(R._OBJECTS.entries) == 1  # the second call found the first one's BVH
+    np.testing.assert_array_equal(first.depth, again.depth)
+    bigger = render_object_poses(CAM, 1.5 * v, f, pose, maps=("instance", "depth"))  # the scale search's case
+    assert len(R._OBJECTS.entries) == 2
+    assert bigger.foreground[0].sum() > 1.5 * first.foreground[0].sum()
+    moved = v.copy()
+    moved[0] += 0.05  # one vertex edited: a new mesh, not the cached one
+    render_object_poses(CAM, moved, f, pose, maps=("instance",))
+    assert len(R._OBJECTS.entries) == 3
+    for k in range(5):  # the cache keeps a few meshes only
+        render_object_poses(CAM, (1.0 + 0.01 * k) * v, f, pose, maps=("instance",))
+    assert len(R._OBJECTS.entries) == R._OBJECTS.size
+
+
 def test_render_frames_stacks_frames_and_geometry_behind_camera():
     a = [MeshInstance(*_quad(-0.2, 0.2, -0.2, 0.2, 1.0))]
     b = [MeshInstance(*_quad(-0.2, 0.2, -0.2, 0.2, -1.0))]  # behind the camera

@@ -169,19 +169,20 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 class _ObjectCache:
     """The BVH and face normals of an object-frame mesh, built once per mesh: the tracker and the
     scale search render one object thousands of times, and embree's BVH build (~15 ms on a 40k-face
-    mesh) and the normals (~8 ms) cost more than casting a hypothesis batch's rays. Keyed by a
-    digest of the vertices and faces (~1 ms); a few meshes at most."""
+    mesh) and the normals (~8 ms) cost more than casting a hypothesis batch's rays. Keyed by
+    checksums of the vertices and faces; a few meshes at most."""
 
     def __init__(self, size: int = 4):
         self.size, self.entries = size, {}
 
     def get(self, geo: "_Geometry", device: str) -> dict:
-        import hashlib
+        import zlib
 
-        h = hashlib.blake2b(digest_size=16)
-        h.update(np.ascontiguousarray(geo.vertices).tobytes())
-        h.update(np.ascontiguousarray(geo.faces).tobytes())
-        key = (h.digest(), str(device))
+        v = memoryview(np.ascontiguousarray(geo.vertices)).cast("B")
+        f = memoryview(np.ascontiguousarray(geo.faces)).cast("B")
+        # Two checksums of the vertices (64 bits) and one of the faces: ~0.6 ms, a cryptographic
+        # digest took 2.5 ms per call, more than the rays of a small batch.
+        key = (zlib.crc32(v), zlib.adler32(v), zlib.crc32(f), geo.vertices.shape, geo.faces.shape, str(device))
         if key not in self.entries:
             if len(self.entries) >= self.size:
                 self.entries.pop(next(iter(self.entries)))
