@@ -200,13 +200,19 @@ def benchmark(
     stages: str = typer.Option("full", help="ablation: init | refine | full | all"),
     limit: Optional[int] = typer.Option(None, help="only the first N sequences"),
     only: Optional[str] = typer.Option(None, help="comma-separated sequence names or numbers, e.g. 00,02,09"),
-    fast: bool = typer.Option(False, "--fast", help="the demo's reduced optimisation steps"),
+    preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
+    settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP),
+    fast: bool = typer.Option(False, "--fast", help="the demo's reduced optimisation steps: --preset fast"),
     depth: Optional[str] = typer.Option(None, help="depth source for every sequence (e.g. body: ignore depth/); "
                                                    "default auto"),
 ) -> None:
-    """Run the pipeline on every sequence of a split and tabulate every metric."""
+    """Run the pipeline on every sequence of a split and tabulate every metric.
+
+    Each run's configuration: --preset, --config, --set, then the ablation's settings and --depth."""
     run_benchmark_cli = _entry("cari4d.apps.benchmark", "run_benchmark_cli", "benchmark")
-    run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only, depth=depth)
+    run_benchmark_cli(split, out, stages=stages, limit=limit, fast=fast, only=only, depth=depth, preset=preset,
+                      config=config, settings=settings or ())
 
 
 @app.command()
@@ -241,16 +247,20 @@ def batch(
     num_cpus: float = typer.Option(1.0, help="CPUs per sequence"),
     num_gpus: float = typer.Option(0.0, help="GPUs per sequence"),
     memory_gb: Optional[float] = typer.Option(None, help="memory per sequence (Ray scheduling)"),
+    preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
-    fast: bool = typer.Option(False, help="fewer optimisation steps"),
+    settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP),
+    fast: bool = typer.Option(False, help="fewer optimisation steps: --preset fast"),
     device: str = typer.Option("cpu", help="torch device: cpu or cuda"),
     outputs: bool = typer.Option(True, help="write overlay video, scene.glb, report.html per sequence"),
 ) -> None:
-    """Reconstruct many sequences on Ray (or sequentially with --engine local)."""
+    """Reconstruct many sequences on Ray (or sequentially with --engine local).
+
+    Each sequence's configuration: --preset, --config, --set, then its manifest line's overrides."""
     run_batch_cli = _entry("cari4d.apps.batch", "run_batch_cli", "batch")
     run_batch_cli(inputs, out, engine=engine, address=address, workers=workers, retries=retries,
                   num_cpus=num_cpus, num_gpus=num_gpus, memory_gb=memory_gb, config=config, fast=fast,
-                  device=device, outputs=outputs)
+                  device=device, outputs=outputs, preset=preset, settings=settings or ())
 
 
 @app.command()

@@ -53,9 +53,11 @@ class BatchConfig:
     num_cpus: float = 1.0  # per sequence (Ray resource; also torch's thread count in the task)
     num_gpus: float = 0.0  # per sequence; fractions share a GPU
     memory_gb: float | None = None  # per sequence; Ray schedules no more tasks than fit a node
+    preset: str | None = None  # recipe every sequence starts from (None: default, or fast with `fast`)
     config: str | None = None  # JSON file of RunConfig overrides for every sequence
+    settings: tuple[str, ...] = ()  # --set SECTION.KEY=VALUE options for every sequence, after `config`
     overrides: dict = field(default_factory=dict)  # RunConfig overrides for every sequence
-    fast: bool = False
+    fast: bool = False  # --preset fast
     device: str = "cpu"
     outputs: bool = True  # the runner's visual outputs (overlay.mp4, scene.glb, report.html)
     progress: bool = True  # live progress on the console
@@ -130,12 +132,20 @@ def parse_inputs(inputs: list[str]) -> list[BatchItem]:
 
 
 # ------------------------------------------------------------------------------ one sequence
-def run_config(item: BatchItem, cfg: BatchConfig):
-    """The RunConfig of one sequence: defaults, --fast, the config file, batch overrides, line overrides."""
-    from cari4d.run.config import apply_overrides
+def batch_config(cfg: BatchConfig):
+    """The RunConfig every sequence starts from, as `cari4d run` builds it: the preset (``--preset``,
+    ``--fast``), the config file, the ``--set`` options, then the batch-wide overrides."""
     from cari4d.run.recipes import load_config
 
-    run_cfg = load_config(cfg.config, device=cfg.device, fast=cfg.fast, overrides=cfg.overrides or None)
+    return load_config(cfg.config, device=cfg.device, fast=cfg.fast, preset=cfg.preset, settings=cfg.settings,
+                       overrides=cfg.overrides or None)
+
+
+def run_config(item: BatchItem, cfg: BatchConfig):
+    """The RunConfig of one sequence: `batch_config`, then its manifest line's overrides."""
+    from cari4d.run.config import apply_overrides
+
+    run_cfg = batch_config(cfg)
     if item.overrides:
         run_cfg = apply_overrides(run_cfg, item.overrides, item.source or item.name)
     return run_cfg
@@ -338,6 +348,7 @@ def run_batch(inputs: list[str], out: Path, cfg: BatchConfig | None = None, cons
     cfg = cfg or BatchConfig()
     if cfg.engine not in ENGINES:
         raise InputError(f"Unknown engine {cfg.engine!r}; choose 'ray' or 'local'.")
+    batch_config(cfg)  # a bad preset, config file or --set: one sentence before any folder is made
     console = console or Console()
     out = Path(out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -432,10 +443,11 @@ def _fmt(v) -> str:
 
 
 def run_batch_cli(inputs, out, engine="ray", address=None, workers=2, retries=1, num_cpus=1.0, num_gpus=0.0,
-                  memory_gb=None, config=None, fast=False, device="cpu", outputs=True) -> None:
+                  memory_gb=None, config=None, fast=False, device="cpu", outputs=True, preset=None,
+                  settings=()) -> None:
     cfg = BatchConfig(engine=engine, address=address, workers=workers, retries=retries, num_cpus=num_cpus,
                       num_gpus=num_gpus, memory_gb=memory_gb, config=None if config is None else str(config),
-                      fast=fast, device=device, outputs=outputs)
+                      fast=fast, device=device, outputs=outputs, preset=preset, settings=tuple(settings or ()))
     rows = run_batch(list(inputs), Path(out), cfg)
     if any(r["status"] == "failed" for r in rows):
         raise SystemExit(1)

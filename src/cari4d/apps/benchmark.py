@@ -62,9 +62,12 @@ def _row_metrics(metrics: dict | None) -> dict | None:
 
 def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None = None,
                   fast: bool = False, console=None, only: list[str] | None = None,
-                  depth: str | None = None) -> dict[str, dict]:
+                  depth: str | None = None, preset: str | None = None, config_path: str | Path | None = None,
+                  settings=()) -> dict[str, dict]:
     """Run every ablation in ``stages`` over the split; returns {ablation: aggregated JSON}.
-    ``depth``: the depth source of every run (``body`` ignores the sequences' depth/)."""
+    Each run's configuration is built as `cari4d run` builds it (recipe ``preset`` or ``fast``, the
+    JSON file ``config_path``, the ``--set`` options ``settings``), then the ablation's overrides
+    and ``depth``, the depth source of every run (``body`` ignores the sequences' depth/)."""
     from cari4d.run.recipes import load_config
     from cari4d.eval.benchmark import aggregate
     from cari4d.run.runner import run_sequence
@@ -73,6 +76,8 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         raise InputError(f"--stages {stages!r} is not one of {', '.join(ABLATIONS)} or 'all'.")
+    # a bad preset, config file or --set: one sentence before any sequence is generated or run
+    load_config(config_path, fast=fast, preset=preset, settings=settings)
     out = Path(out)
     seqs = split_sequences(split, out / "data", limit, only)
     rows: dict[str, list] = {n: [] for n in names}
@@ -80,7 +85,7 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
         for name in names:
             work = out / "runs" / seq.name
             over = ABLATIONS[name] if depth is None else {**ABLATIONS[name], "depth": {"backend": depth}}
-            cfg = load_config(None, fast=fast, overrides=over)
+            cfg = load_config(config_path, fast=fast, preset=preset, settings=settings, overrides=over)
             if console:
                 console.print(f"[bold]{seq.name}[/] ({name})")
             run_sequence(seq, work, cfg, show_progress=console is not None, outputs=False)
@@ -101,12 +106,14 @@ def run_benchmark(split: str, out: Path, stages: str = "full", limit: int | None
 
 
 def run_benchmark_cli(split: str, out: Path, stages: str = "full", limit: int | None = None,
-                      fast: bool = False, only: str | None = None, depth: str | None = None) -> None:
+                      fast: bool = False, only: str | None = None, depth: str | None = None,
+                      preset: str | None = None, config: Path | None = None, settings=()) -> None:
     from rich.console import Console
 
     console = Console()
     picked = [o.strip() for o in only.split(",") if o.strip()] if only else None
-    run_benchmark(split, out, stages=stages, limit=limit, fast=fast, console=console, only=picked, depth=depth)
+    run_benchmark(split, out, stages=stages, limit=limit, fast=fast, console=console, only=picked, depth=depth,
+                  preset=preset, config_path=config, settings=settings)
     for f in sorted(Path(out).glob("benchmark_*.md")):
         console.print(f"[bold]{f.name}[/]")
         console.print(f.read_text())

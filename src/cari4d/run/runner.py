@@ -27,6 +27,7 @@ from cari4d.io.sequence import SequenceReader, open_sequence
 from cari4d.core.files import atomic_write_bytes
 from cari4d.core.threads import torch_threads
 from cari4d.run.cache import StageCache, input_fingerprint, stage_key
+from cari4d.run import outputs as final_outputs
 from cari4d.run import registry, stages
 from cari4d.run.output_folder import claim_output_folder, disk_full_is_reported
 from cari4d.run.resources import measure
@@ -185,14 +186,14 @@ def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_pr
             ctx.outputs[name] = value
         track = stages.assemble_result(ctx)
         save_result(out / "result.npz", track)
-        metrics = stages.evaluate_if_gt(ctx, track)
+        metrics = final_outputs.evaluate_if_gt(ctx, track)
         run_info = _run_info(reader, cfg, records, time.perf_counter() - t_start, metrics)
         run_info["object_metric"] = stages.object_metric_info(ctx)
         atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
         if outputs:
             ctx.progress = display.stage("outputs")
             with measure(records.setdefault("outputs", {})):
-                stages.write_outputs(ctx, track, run_info, metrics)
+                final_outputs.write_outputs(ctx, track, run_info, metrics)
             display.finish()
             run_info["stages"]["outputs"] = records["outputs"]
             atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())

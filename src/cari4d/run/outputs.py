@@ -1,0 +1,84 @@
+"""The end of a run: the metrics against the sequence's ground truth, when it has one, and the
+visual outputs (object.obj, scene.glb, overlay.mp4, recording.rrd, report.html)."""
+
+from __future__ import annotations
+
+from cari4d.core.types import HOITrack
+from cari4d.run.frames import object_mask_at
+
+MASK_SOURCES = {"sequence": "the sequence's own masks", "mask": "the given mask, followed through the video",
+                "box": "the --object-box prompt, followed through the video",
+                "point": "the --object-point prompt, followed through the video",
+                "proposal": "the automatic proposal, followed through the video"}
+
+
+def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
+    """Metrics against SEQ/gt/gt.npz when it exists (written into run.json and the report)."""
+    gt_path = ctx.reader.ground_truth_path()
+    if gt_path is None:
+        return None
+    from cari4d.eval.metrics import evaluate
+    from cari4d.io.results import load_result
+
+    gt = load_result(gt_path)
+    # `camera_frame` beside the aligned `summary`: the paper's first-frame alignment moves the whole
+    # scene by the frame-0 human's error, so an object placed well in the camera can score badly.
+    d = evaluate(track, gt, ctx.cfg.eval).to_dict(per_frame=False)
+    return {"summary": d.pop("means"), **d}
+
+
+def _scale_extras(ctx) -> dict:
+    """The report's scale curve and the scale it chose (object_metric's with sensor depth), or why none."""
+    sc, om = ctx.outputs["scale"], ctx.outputs["object_metric"]
+    if len(sc.curve):
+        return {"scale_curve": sc.curve, "scale": sc.scale}
+    if sc.searched:
+        why = "no evaluated scale had a finite score"
+    elif not sc.provisional:
+        why = "not searched: the object mesh is metric"
+    else:
+        why = f"not searched: from the {sc.info.get('anchor', 'body')} anchor and the hands"
+    return {"scale_curve": [], "scale": om.scale, "scale_note": f"{why}; scale {om.scale:.4g}"}
+
+
+def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
+    """object.obj, scene.glb, overlay.mp4, recording.rrd (when rerun is installed), report.html."""
+    from cari4d.core.errors import BackendUnavailable
+    from cari4d.core.files import atomic_writer
+    from cari4d.viz.glb import write_animated_glb
+    from cari4d.viz.overlay import write_overlay_video
+    from cari4d.viz.report import write_report
+
+    out = ctx.out
+    obj = ctx.outputs["object_metric"].mesh
+    with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
+        obj.to_trimesh().export(f, file_type="obj")
+    steps = 4
+    ctx.progress(0, steps)
+    write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
+    ctx.progress(1, steps)
+    write_overlay_video(track, ctx.reader, out / "overlay.mp4", stride=ctx.cfg.overlay_stride)
+    ctx.progress(2, steps)
+    try:
+        from cari4d.viz.rerun_log import write_rerun_recording
+
+        write_rerun_recording(track, ctx.reader, out / "recording.rrd", stride=ctx.cfg.overlay_stride,
+                              depth=ctx.cfg.rrd_depth)
+    except BackendUnavailable as exc:
+        (out / "recording.rrd.txt").write_text(f"{exc}\n")
+    ctx.progress(3, steps)
+    extra = {**_scale_extras(ctx), "selection_jumps": ctx.outputs["object_track"].jumps,
+             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4"}
+    masks = ctx.outputs["object_masks"]
+    start = object_mask_at(ctx, masks.frame)
+    if start is not None:
+        why = masks.info.get("why", "")
+        extra["object_mask"] = (ctx.reader.rgb(masks.frame), start, f"frame {masks.frame}, from "
+                                f"{MASK_SOURCES[masks.source]}{f' ({why})' if why else ''}")
+    gt_path = ctx.reader.ground_truth_path()
+    if gt_path is not None:
+        from cari4d.io.results import load_result
+
+        extra["gt_contacts"] = load_result(gt_path).contacts
+    write_report(out, track, run_info, metrics, extra)
+    ctx.progress(4, steps)
