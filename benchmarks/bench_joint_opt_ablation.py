@@ -80,7 +80,8 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
     from cari4d.io.sequence import open_sequence
-    from cari4d.run import outputs, stages
+    from cari4d.run import outputs as run_outputs
+    from cari4d.run import stages
     from cari4d.joint.contacts import hand_object_distance
     from cari4d.run.runner import RunContext
 
@@ -93,7 +94,7 @@ def run_variant(seq_dir: Path, outputs: dict, over: dict) -> dict:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     torch.set_num_threads(threads)
     track = stages.assemble_result(ctx)
-    ev = outputs.evaluate_if_gt(ctx, track)
+    ev = run_outputs.evaluate_if_gt(ctx, track)
     metrics, cam = ev["summary"], ev.get("camera_frame") or {}
     # One similarity over all frames' bodies: the paper's first-frame alignment rests on one frame's
     # body, whose change by the optimisation moves every frame (docs/joint_optimization.md).
