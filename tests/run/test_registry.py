@@ -45,7 +45,7 @@ def test_recipes_are_fresh_typed_instances_with_small_diffs():
     assert (fast.human_fit.steps, fast.human_fit.init_iters, fast.joint_opt.n_steps) == (20, 100, 300)
     fast.joint_opt.n_steps = 1  # a caller's copy: the next one is untouched
     assert recipe("fast").joint_opt.n_steps == 300
-    assert recipe_overrides("fast") == {"human_fit": {"steps": 20, "init_iters": 100}, "joint_opt": {"n_steps": 300}}
+    assert recipe_overrides("fast") == {"human_fit": {"steps": 20, "init_iters": 100}}
     smoke = recipe_overrides("smoke")
     assert smoke["refine"] == {"enabled": False} and smoke["joint_opt"]["n_steps"] == 10
     assert apply_overrides(RunConfig(), smoke) == recipe("smoke")

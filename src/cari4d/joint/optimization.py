@@ -50,8 +50,11 @@ class JointOptConfig:
     # 0.002 / 80 (measured: at 0.002 the term made Acc-o worse and moved the object off; docs).
     w_mask: float = 2.5e-5
     w_pen: float = 2.0
-    w_acc_body: float = 1000.0  # paper 600, reference code 1000
-    w_acc_object: float = 1000.0
+    # Paper 600 / 1000, reference code 1000 / 1000. 3x the reference at 300 steps beats the
+    # reference's weights at 3 000 steps on CD-h/o/c and Acc-o, at +0.09 cm/frame^2 Acc-h, for a
+    # sixth of the CPU (generator-2 synth-bench, 6 + 3 held-out sequences; docs/joint_optimization.md).
+    w_acc_body: float = 3000.0
+    w_acc_object: float = 3000.0
     w_transl_prior: float = 100.0
     # Body joints near their initial (depth-aligned) positions, m^2 averaged over joints; not in
     # the paper, whose body starts from a better estimate. Without it 3 000 steps of the 2D term
@@ -59,7 +62,7 @@ class JointOptConfig:
     w_body_prior: float = 100.0
     pen_last_fraction: float = 0.4  # penetration only in the last 40 % of the steps
     # optimiser
-    n_steps: int = 3000
+    n_steps: int = 300  # the paper and the reference: 3 000 (see w_acc_body)
     lr: float = 1e-3
     lr_schedule: Literal["linear", "cosine"] = "linear"  # linear: the paper; cosine: the reference code, with warm-up
     warmup_steps: int = 0

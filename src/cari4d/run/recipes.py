@@ -21,8 +21,7 @@ from cari4d.run.config import RunConfig, apply_overrides
 
 
 def _fast(base: RunConfig) -> RunConfig:
-    return replace(base, human_fit=replace(base.human_fit, steps=20, init_iters=100),
-                   joint_opt=replace(base.joint_opt, n_steps=300))
+    return replace(base, human_fit=replace(base.human_fit, steps=20, init_iters=100))
 
 
 def _smoke(base: RunConfig) -> RunConfig:
@@ -47,8 +46,8 @@ RECIPES: dict[str, Callable[[RunConfig], RunConfig]] = {
     "smoke": _smoke,
 }
 DESCRIPTIONS: dict[str, str] = {
-    "default": "the method as documented (docs/method.md): 3 000 joint-optimisation steps",
-    "fast": "fewer optimisation steps (human fit 20, joint optimisation 300): quick looks, the demo, tests",
+    "default": "the method as documented (docs/method.md), with 300 joint-optimisation steps",
+    "fast": "fewer body-fit steps (20 instead of 100): quick looks, the demo, tests",
     "smoke": "minimal work per stage, CoCoNet off: checks the machinery (batch tests), not the method",
 }
 
