@@ -13,15 +13,7 @@ from typer.testing import CliRunner
 from cari4d.apps.batch import BatchConfig, BatchItem, run_config
 from cari4d.cli import app
 from cari4d.run.recipes import recipe
-
-
-def _one_sentence_error(res, *says):
-    assert res.exit_code == 1, res.output
-    assert "Traceback" not in res.output
-    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
-    for s in says:
-        assert s in res.output, res.output
+from tests.apps.test_run_flags import _one_sentence_error
 
 
 def _fake_seqs(root: Path, *names) -> Path:
