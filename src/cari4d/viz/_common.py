@@ -87,3 +87,10 @@ def input_rgb(reader, t: int) -> np.ndarray:
     """Frame t's colour image, decoding nothing else when the reader allows it."""
     rgb = getattr(reader, "rgb", None)
     return rgb(t) if callable(rgb) else reader[t].rgb
+
+
+def body_is_stand_in(track: HOITrack) -> bool:
+    """True when no frame has a detected person: the body is then the arm-only stand-in
+    (human/arm_only.py), kept in result.npz for the format's sake, which the viewers do not draw."""
+    detected = track.human.detected
+    return detected is not None and len(detected) > 0 and not np.any(detected)

@@ -12,7 +12,8 @@ coordinates, so the input camera sits at the origin looking along -z of the glTF
   keyframe per kept frame) sets exactly one weight to 1 from that frame's time on (all 0 at the
   first frame), so ``base + target`` is the frame's mesh. The mesh's default weights are 0 (viewers
   that do not play animations show the first frame); ``mesh.extras.targetNames`` names the
-  targets ``frame_NNNNNN`` (three.js's morph target names, Blender's shape key names).
+  targets ``frame_NNNNNN`` (three.js's morph target names, Blender's shape key names). No body
+  node when the body is the arm-only stand-in (no frame with a detected person).
 - ``camera``: the input camera (perspective, its vertical field of view).
 
 Body positions dominate the size (12 bytes per vertex per kept frame: 13 718 anny vertices make
@@ -35,7 +36,7 @@ import numpy as np
 
 from cari4d.core.files import atomic_write_bytes
 from cari4d.core.types import HOITrack
-from cari4d.viz._common import HUMAN_COLOR, frame_times, object_colors
+from cari4d.viz._common import HUMAN_COLOR, body_is_stand_in, frame_times, object_colors
 
 _FLOAT, _UINT, _UBYTE = 5126, 5125, 5121
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -145,15 +146,18 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     o_col = b.accessor(rgba, "VEC4", _UBYTE, _ARRAY_BUFFER, normalized=True, bounds=False)
     materials = [_material("body", HUMAN_COLOR), _material("object", (255, 255, 255))]
     meshes = [{"name": "object", "primitives": [
-        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 1}]},
-        _body_mesh(b, track, picks)]
+        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 1}]}]
+    body = not body_is_stand_in(track)  # the arm-only stand-in body is not drawn
+    if body:
+        meshes.append(_body_mesh(b, track, picks))
 
     nodes: list[dict] = [{"name": "cari4d", "rotation": _ROOT_ROTATION, "children": []}]
     quat = _quaternions(o.pose[picks, :3, :3]).astype(np.float32)
     trans = np.asarray(o.pose[picks, :3, 3], np.float32)
     nodes.append({"name": "object", "mesh": 0, "translation": [float(x) for x in trans[0]],
                   "rotation": [float(x) for x in quat[0]]})
-    nodes.append({"name": "body", "mesh": 1})
+    if body:
+        nodes.append({"name": "body", "mesh": 1})
     cameras = []
     if yfov is not None:
         cameras.append({"type": "perspective", "name": "input_camera",
@@ -166,7 +170,7 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     t_all = b.accessor(times, "SCALAR", _FLOAT)
     outputs = [(1, "translation", b.accessor(trans, "VEC3", _FLOAT, bounds=False)),
                (1, "rotation", b.accessor(quat, "VEC4", _FLOAT, bounds=False))]
-    if len(picks) > 1:  # one keyframe per kept frame, one-hot weights (all zero at the base frame)
+    if body and len(picks) > 1:  # one keyframe per kept frame, one-hot weights (all zero at the base frame)
         outputs.append((2, "weights", b.accessor(_one_hot_weights(len(picks)), "SCALAR", _FLOAT, bounds=False)))
     samplers = [{"input": t_all, "output": out, "interpolation": "STEP"} for _, _, out in outputs]
     channels = [{"sampler": k, "target": {"node": node, "path": path}} for k, (node, path, _) in enumerate(outputs)]

@@ -18,7 +18,8 @@ import numpy as np
 
 from cari4d.core.types import Camera, Frame, HOITrack
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, hand_positions, input_rgb, object_colors, pad_even, solid_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, body_is_stand_in, hand_positions, input_rgb, object_colors, pad_even,
+    solid_colors,
 )
 
 
@@ -97,11 +98,12 @@ def _composite(base: np.ndarray, rendered, alpha: float) -> np.ndarray:
 def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, human_faces: np.ndarray,
                   object_vertices: np.ndarray, object_faces: np.ndarray, object_rgb: np.ndarray,
                   hands: np.ndarray, contacts: np.ndarray, view: SideView,
-                  cfg: OverlayConfig | None = None) -> np.ndarray:
+                  cfg: OverlayConfig | None = None, body: bool = True) -> np.ndarray:
     """One overlay frame (H, 2W, 3) uint8 (before even-size padding).
 
     human_vertices (V, 3) and object_vertices (M, 3) camera frame; object_rgb (M, 3) uint8 (the side view's);
-    hands (2, 3) left/right marker points; contacts (2,) probabilities.
+    hands (2, 3) left/right marker points; contacts (2,) probabilities; ``body`` False leaves the
+    body out (the arm-only stand-in), markers kept.
     """
     from cari4d.geometry.render import MeshInstance, render
 
@@ -113,8 +115,10 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     # would blend into the real one and the alignment could not be judged.
     tinted = [MeshInstance(human_vertices, human_faces, human_rgb),
               MeshInstance(object_vertices, object_faces, solid_colors(len(object_vertices), OBJECT_COLOR))]
-    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True), cfg.alpha)
     meshes = [tinted[0], MeshInstance(object_vertices, object_faces, object_rgb)]
+    if not body:
+        tinted, meshes = tinted[1:], meshes[1:]
+    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True), cfg.alpha)
     front = _markers(front, _contact_uv(camera, hands, contacts, cfg.contact_threshold), radius)
     side_meshes = [MeshInstance(view.apply(m.vertices), m.faces, m.vertex_colors) for m in meshes]
     side_r = render(camera, side_meshes, smooth=True)
@@ -149,13 +153,14 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     scene = np.concatenate([track.human.vertices[picks, ::7].reshape(-1, 3), obj_v[picks].reshape(-1, 3)])
     view = side_view(camera, scene, cfg.side_angle_deg, cfg.side_margin)
     obj_rgb = object_colors(track)
+    body = not body_is_stand_in(track)
     tmp = path.with_name(path.stem + ".partial" + path.suffix)
     try:
         with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
             for done, i in enumerate(picks, 1):
                 rgb = input_rgb(reader, int(track.frames[i]))
                 img = overlay_frame(camera, rgb, track.human.vertices[i], track.human.faces, obj_v[i],
-                                    obj.faces, obj_rgb, hands[i], track.contacts[i], view, cfg)
+                                    obj.faces, obj_rgb, hands[i], track.contacts[i], view, cfg, body=body)
                 writer.write(pad_even(img))
                 if progress is not None:
                     progress(done, len(picks))

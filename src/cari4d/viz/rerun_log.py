@@ -30,7 +30,8 @@ from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.core.types import HOITrack
 from cari4d.geometry.render import vertex_normals
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, frame_times, hand_positions, input_frame, object_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, body_is_stand_in, frame_times, hand_positions, input_frame,
+    object_colors,
 )
 
 RECORDING_NAME = "recording.rrd"
@@ -92,8 +93,9 @@ def _log_static(rr, rec, track: HOITrack, camera) -> None:
                                       vertex_normals=vertex_normals(o.vertices, o.faces),
                                       vertex_colors=object_colors(track)), static=True)
     # The body's triangles and colour never change: logged once, only positions/normals per frame.
-    rec.log("world/human", rr.Mesh3D.from_fields(triangle_indices=np.asarray(track.human.faces, np.uint32),
-                                                 albedo_factor=(*HUMAN_COLOR, 255)), static=True)
+    if not body_is_stand_in(track):
+        rec.log("world/human", rr.Mesh3D.from_fields(triangle_indices=np.asarray(track.human.faces, np.uint32),
+                                                     albedo_factor=(*HUMAN_COLOR, 255)), static=True)
     for side in SIDES:
         rec.log(f"contacts/{side}", rr.SeriesLine(name=f"{side} hand contact"), static=True)
 
@@ -102,14 +104,16 @@ def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_
     h, o = track.human, track.object
     hands = hand_positions(track)
     times = frame_times(track, fps)
+    body = not body_is_stand_in(track)
     for i in range(0, track.num_frames, stride):
         t = int(track.frames[i])
         rec.set_time_sequence("frame", t)
         rec.set_time_seconds("time", float(times[i]))
         if reader is not None:
             _log_inputs(rr, rec, input_frame(reader, t, depth), jpeg_quality, depth)
-        rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
-                                                     vertex_normals=vertex_normals(h.vertices[i], h.faces)))
+        if body:
+            rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
+                                                         vertex_normals=vertex_normals(h.vertices[i], h.faces)))
         rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
         for s, side in enumerate(SIDES):
             p = float(track.contacts[i, s])
