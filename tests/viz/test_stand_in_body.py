@@ -43,6 +43,7 @@ def test_glb_has_no_body_node_for_the_stand_in(tmp_path):
     gltf, _ = read_glb(write_animated_glb(_stand_in(make_track(T=4)), tmp_path / "scene.glb", fps=30.0))
     assert [n["name"] for n in gltf["nodes"]] == ["cari4d", "object"]
     assert [m["name"] for m in gltf["meshes"]] == ["object"]
+    assert [m["name"] for m in gltf["materials"]] == ["object"]  # no unused body material
     paths = {c["target"]["path"] for c in gltf["animations"][0]["channels"]}
     assert paths == {"translation", "rotation"}
     full, _ = read_glb(write_animated_glb(make_track(T=4), tmp_path / "full.glb", fps=30.0))

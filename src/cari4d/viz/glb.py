@@ -110,7 +110,7 @@ def _body_mesh(b: _Builder, track: HOITrack, picks: np.ndarray) -> dict:
     h = track.human
     idx = b.accessor(np.asarray(h.faces, np.uint32).reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER, bounds=False)
     base = np.asarray(h.vertices[picks[0]], np.float32)
-    prim = {"attributes": {"POSITION": b.accessor(base, "VEC3", _FLOAT, _ARRAY_BUFFER)}, "indices": idx, "material": 0}
+    prim = {"attributes": {"POSITION": b.accessor(base, "VEC3", _FLOAT, _ARRAY_BUFFER)}, "indices": idx, "material": 1}
     mesh = {"name": "body", "primitives": [prim]}
     if len(picks) > 1:
         # Deltas in float32 (12 bytes per vertex, as absolute positions would be): base + delta
@@ -144,11 +144,12 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     # RGBA: vertex attribute elements must be 4-byte aligned, which RGB bytes are not.
     rgba = np.concatenate([object_colors(track), np.full((len(o.vertices), 1), 255, np.uint8)], 1)
     o_col = b.accessor(rgba, "VEC4", _UBYTE, _ARRAY_BUFFER, normalized=True, bounds=False)
-    materials = [_material("body", HUMAN_COLOR), _material("object", (255, 255, 255))]
+    materials = [_material("object", (255, 255, 255))]
     meshes = [{"name": "object", "primitives": [
-        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 1}]}]
+        {"attributes": {"POSITION": o_pos, "COLOR_0": o_col}, "indices": o_idx, "material": 0}]}]
     body = not body_is_stand_in(track)  # the arm-only stand-in body is not drawn
-    if body:
+    if body:  # mesh 1, material 1
+        materials.append(_material("body", HUMAN_COLOR))
         meshes.append(_body_mesh(b, track, picks))
 
     nodes: list[dict] = [{"name": "cari4d", "rotation": _ROOT_ROTATION, "children": []}]
