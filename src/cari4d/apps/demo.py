@@ -11,13 +11,13 @@ def run_demo(out: Path, frames: int = 120, seed: int = 0, preset: str = "fast", 
     (the fast one by default), the ``--set`` options ``settings`` and ``body_model``, and print metrics."""
     from rich.console import Console
 
-    from cari4d.apps.run import body_model_choice
+    from cari4d.apps.run import flag_overrides
     from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 
-    overrides = {} if body_model is None else {"body_model": body_model_choice(body_model)}
-    cfg = load_config(None, preset=preset, settings=settings, overrides=overrides)  # bad flags: before any work
+    # bad flags: one sentence before any work
+    cfg = load_config(None, preset=preset, settings=settings, overrides=flag_overrides(body_model=body_model))
     console = Console()
     out = Path(out)
     seq = out / "sequence"

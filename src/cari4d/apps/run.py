@@ -15,7 +15,8 @@ def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=Non
                    object_box=None, object_point=None, object_frame=None, shape=None, rrd_depth=False,
                    body_model=None) -> dict:
     """The nested config overrides of the input flags that were given (a flag left out keeps the
-    config file's value); `apply_overrides` checks the depth source's and the shape's names."""
+    config file's value); a depth source, shape or body model that does not exist is one sentence
+    naming its flag (`_choice`)."""
     from dataclasses import replace
 
     from cari4d.io.input_options import InputOptions, validate_input_options
@@ -29,26 +30,30 @@ def flag_overrides(depth=None, fov=None, fx=None, max_size=None, object_mask=Non
     validate_input_options(replace(InputOptions(), **given))
     out: dict = {"input": given} if given else {}
     if depth is not None:
-        out["depth"] = {"backend": depth}
+        out["depth"] = {"backend": _choice("--depth", ("depth", "backend"), depth)}
     if object_mesh is not None:
         out["object_template"] = str(object_mesh)
     if shape is not None:
-        out["object_shape"] = {"backend": shape}
+        out["object_shape"] = {"backend": _choice("--shape", ("object_shape", "backend"), shape)}
     if rrd_depth:
         out["rrd_depth"] = True
     if body_model is not None:
-        out["body_model"] = body_model_choice(body_model)
+        out["body_model"] = _choice("--body-model", ("body_model",), body_model)
     return out
 
 
-def body_model_choice(name: str) -> str:
-    """``--body-model``'s value, checked against `RunConfig.body_model`'s choices."""
+def _choice(flag: str, path: tuple[str, ...], value: str) -> str:
+    """``value`` of ``flag``, checked against the choices of the `RunConfig` field at ``path``
+    (`apply_overrides` would check them too, but its message names the config key, not the flag)."""
     from cari4d.run.config import RunConfig, choices
 
-    allowed = choices(RunConfig, "body_model")
-    if name not in allowed:
-        raise InputError(f"--body-model {name!r} is not a body model; choose one of {', '.join(allowed)}.")
-    return name
+    owner = RunConfig()
+    for name in path[:-1]:
+        owner = getattr(owner, name)
+    allowed = choices(type(owner), path[-1])
+    if allowed is not None and value not in allowed:
+        raise InputError(f"{flag} {value!r} is not one of {', '.join(allowed)}.")
+    return value
 
 
 def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True,
