@@ -27,11 +27,13 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/end_to_end.json"))
     ap.add_argument("--preset", default=None, help="default, fast or smoke (default: default)")
     ap.add_argument("--fast", action="store_true", help="the same as --preset fast")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting over the preset, as `cari4d run --set` (e.g. windows.frames=300)")
     args = ap.parse_args()
     preset = args.preset or ("fast" if args.fast else "default")
 
     import cari4d
-    from cari4d.run.recipes import recipe
+    from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 
@@ -42,7 +44,7 @@ def main() -> None:
     gen_s = time.perf_counter() - t0
     out = args.run or args.work / f"run_{args.seed}_{args.frames}_{preset}"
     t0 = time.perf_counter()
-    run_sequence(seq, out, recipe(preset), from_stage="human_observe")
+    run_sequence(seq, out, load_config(preset=preset, settings=args.set), from_stage="human_observe")
     total = time.perf_counter() - t0
     info = json.loads((out / "run.json").read_text())
     stages = {k: {"seconds": v.get("seconds"), "cpu_seconds": v.get("cpu_seconds"), "peak_rss_mb": v.get("peak_rss_mb")}
@@ -52,7 +54,7 @@ def main() -> None:
     result = {
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores",
         "code": str(Path(cari4d.__file__).resolve().parents[1]),
-        "date": time.strftime("%Y-%m-%d %H:%M"), "preset": preset,
+        "date": time.strftime("%Y-%m-%d %H:%M"), "preset": preset, "settings": args.set,
         "frames": frames, "width": 640, "height": 480,
         "generation_seconds": round(gen_s, 1), "run_seconds": round(total, 1),
         "seconds_per_frame": round(total / frames, 2),
@@ -61,6 +63,7 @@ def main() -> None:
         "peak_rss_mb": max((s["peak_rss_mb"] or 0) for s in stages.values()),
         "stages": stages, "metrics": (info.get("metrics") or {}).get("summary"),
         "metrics_camera_frame": (info.get("metrics") or {}).get("camera_frame"),
+        "windows": info.get("windows"),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

@@ -10,13 +10,12 @@ from cari4d.object.selection import (
     SelectionConfig,
     interleave,
     occlusion_aware_iou,
-    plain_tracking,
     select_object_track,
-    top1_per_frame,
     visibility_of,
 )
 from cari4d.core.types import Camera, Frame
 from cari4d.object.rest import rest_ties
+from cari4d.object.baselines import plain_tracking, top1_per_frame
 
 T = 100
 OCC = range(30, 70)  # 40 frames in which the human hides the object completely
@@ -363,3 +362,19 @@ def test_depth_gate_rejects_candidates_at_the_wrong_depth(sequence):
     assert iou_with(2.4, SelectionConfig()) == 0.0  # same silhouette, 2.4x the observed depth: rejected
     assert iou_with(1.07, SelectionConfig(depth_gate_rel=0.1)) > 0.9
     assert iou_with(2.4, SelectionConfig(depth_gate_rel=0.0)) > 0.9  # gate off: mask IoU only
+
+
+def test_a_window_starts_from_the_carried_pose_not_a_symmetric_twin(sequence):
+    """A long video's later window (run/windows.py) tracks its first frame from the pose the
+    previous window gave it; registered afresh, frame 10 takes its 180-degree twin."""
+    cam, mesh, gt, frames, humans, frame_of = sequence
+    window, masks = frames[10:20], humans[10:20]  # black frames: no rest hold (an unchanged image)
+    fresh = select_object_track(window, cam, mesh, SyntheticGenerator(gt, frame_of), SelectionConfig(rest_mask_iou=0),
+                                human_masks=masks)
+    assert rot_err(fresh.poses[:1], gt[10:11])[0] > 179.0
+    start = gt[10].copy()
+    start[:3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(5.0), 0.0])) @ start[:3, :3]
+    carried = select_object_track(window, cam, mesh, SyntheticGenerator(gt, frame_of), SelectionConfig(rest_mask_iou=0),
+                                  human_masks=masks, start_pose=start)
+    assert carried.source[0] == "carried"
+    assert rot_err(carried.poses, gt[10:20]).max() < 1e-6

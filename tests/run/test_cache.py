@@ -252,3 +252,18 @@ def test_read_ignores_the_key_and_names_a_missing_stage(tmp_path):
     np.testing.assert_array_equal(cache.read("contacts"), np.ones((3, 2)))
     with pytest.raises(InputError, match="joint_opt.npz is missing: run `cari4d run`"):
         cache.read("joint_opt")
+
+
+def test_what_a_stage_writes_into_its_config_is_not_part_of_the_key():
+    """The body fit records its timings in its config: a later window of a long video (or the next
+    sequence of a batch) copies that config, and its cached stages must still be found."""
+    from dataclasses import replace
+
+    from cari4d.human.fit import HumanFitConfig
+    from cari4d.run.cache import stage_key
+
+    clean = HumanFitConfig()
+    used = replace(HumanFitConfig(), timings={"total": 1.25})
+    assert stage_key("human_fit", {"human_fit": used}, [], "f") == stage_key("human_fit", {"human_fit": clean}, [], "f")
+    assert stage_key("human_fit", {"human_fit": replace(clean, steps=7)}, [], "f") != \
+        stage_key("human_fit", {"human_fit": clean}, [], "f")

@@ -4,6 +4,7 @@ options, then the named flags (``--depth``, ``--body-model``, ...)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from cari4d.core.errors import InputError
@@ -62,5 +63,6 @@ def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu
 
     cfg = load_config(config_path, device=device, fast=fast, preset=preset, settings=settings,
                       overrides=flag_overrides(**flags))
-    track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
-    Console().print(f"[green]done[/]: {track.num_frames} frames -> {out / 'result.npz'}")
+    run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
+    frames = json.loads((out / "run.json").read_text())["frames"]
+    Console().print(f"[green]done[/]: {frames} frames -> {out / 'result.npz'}")

@@ -101,7 +101,8 @@ class HumanFitConfig:
     vertex_chunk: int = 64  # frames per skinning call when building the output track
     seed: int = 0
     log_every: int = 0  # 0: silent
-    timings: dict = field(default_factory=dict)  # filled with seconds per phase (output)
+    # filled with seconds per phase: an output, not part of a stage's cache key (run/cache.py)
+    timings: dict = field(default_factory=dict, metadata={"output": True})
 
 
 def cosine_lr(step: int, total: int, lr: float) -> float:

@@ -97,7 +97,8 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    # (T,) str: track / rest / register / reregister:N / jump / backward / forward-track / top1 / interpolated
+    # (T,) str: carried (frame 0 from a start pose) / track / rest / register / reregister:N / jump /
+    # backward / forward-track / top1 / interpolated
     source: np.ndarray | None = None
 
 
@@ -141,8 +142,9 @@ def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
 
 
 class _Selector:
-    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress):
+    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None):
         self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
+        self.start_pose = None if start_pose is None else np.asarray(start_pose, np.float64)
         self.human_masks = human_masks
         self.progress = progress
         T = len(frames)
@@ -313,15 +315,33 @@ class _Selector:
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, "track")
         return True
 
+    def try_start(self) -> bool:
+        """Frame 0 tracked from ``start_pose`` (the pose a long video's previous window gave this
+        frame, run/windows.py): a fresh registration could pick a symmetric twin and turn the object
+        between windows."""
+        cfg = self.cfg
+        obs, _, _ = self._frame(0)
+        h = self.gen.track(obs, self.mesh, self.start_pose)
+        iou, vis = self.evaluate(0, h)
+        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), self.start_pose[:3, :3], 1)
+        if j is None:
+            return False
+        self.last_registered = 0
+        self.record(0, h.poses[j], iou[j], vis[j], True, -1, "carried")
+        return True
+
     def try_frame(self, t: int) -> bool:
         cfg = self.cfg
         prev = self.last_done(t)
-        if self.try_track(t, prev):
+        carried = t == 0 and self.start_pose is not None
+        if self.try_track(t, prev) or (carried and self.try_start()):
             return True
         self.last_registered = t
         gate = self.temporal_gate(t, prev)
         prev_R = self.poses[prev, :3, :3] if gate else None
         elapsed = t - prev if prev is not None else 0
+        if carried:  # registered after all: the candidates must still agree with the carried rotation
+            prev_R, elapsed = self.start_pose[:3, :3], 1
         hyps = self.candidates(t)
         iou, vis = self.evaluate(t, hyps)
         j = self.pick(hyps, iou, vis, cfg.iou_threshold, prev_R, elapsed)
@@ -456,35 +476,15 @@ class _Selector:
 
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,
-                        human_masks=None, progress: Callable[[int, int], None] | None = None) -> SelectionResult:
+                        human_masks=None, progress: Callable[[int, int], None] | None = None,
+                        start_pose: np.ndarray | None = None) -> SelectionResult:
     """Per-frame object poses by hypothesis selection with forward jumps and backward tracking.
 
     frames: T frames (``object_mask`` required where the object is visible, ``depth`` optional);
     mesh: metric mesh (``vertices (V, 3)``, ``faces``, ``vertex_colors``); generator: a
     :class:`~cari4d.perception.object_pose.PoseHypothesisGenerator`; human_masks: (T, H, W) bool or
-    None (then ``frame.human_mask``); progress(done, total) is called after each frame is decided.
+    None (then ``frame.human_mask``); progress(done, total) is called after each frame is decided;
+    start_pose: (4, 4) the pose frame 0 is tracked from (a long video's previous window), or None.
     """
-    return _Selector(frames, camera, mesh, generator, cfg or SelectionConfig(), human_masks, progress).run()
-
-
-def plain_tracking(frames: Sequence[Frame], camera: Camera, mesh, generator, human_masks=None) -> np.ndarray:
-    """Baseline: register frame 0 (top-1), then track every frame from the previous one. -> (T, 4, 4)."""
-    T = len(frames)
-    poses = np.tile(np.eye(4), (T, 1, 1))
-    for t in range(T):
-        hm = None if human_masks is None else human_masks[t]
-        obs = PoseObservation.from_frame(frames[t], camera, human_mask=hm)
-        h = generator.register(obs, mesh) if t == 0 else generator.track(obs, mesh, poses[t - 1])
-        poses[t] = h.poses[0] if len(h) else (poses[t - 1] if t else poses[t])
-    return poses
-
-
-def top1_per_frame(frames: Sequence[Frame], camera: Camera, mesh, generator, human_masks=None) -> np.ndarray:
-    """Baseline: the generator's best RGB-D registration in every frame (held when none). -> (T, 4, 4)."""
-    T = len(frames)
-    poses = np.tile(np.eye(4), (T, 1, 1))
-    for t in range(T):
-        hm = None if human_masks is None else human_masks[t]
-        h = generator.register(PoseObservation.from_frame(frames[t], camera, human_mask=hm), mesh)
-        poses[t] = h.poses[0] if len(h) else (poses[t - 1] if t else poses[t])
-    return poses
+    return _Selector(frames, camera, mesh, generator, cfg or SelectionConfig(), human_masks, progress,
+                     start_pose).run()

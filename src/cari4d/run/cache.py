@@ -35,9 +35,17 @@ CACHE_FORMAT = 2  # 1: cache/<stage>.pkl (pickle), no longer read
 log = logging.getLogger(__name__)
 
 
+def _setting_value(obj: Any, f: dataclasses.Field) -> Any:
+    """A field marked ``metadata={"output": True}`` is something a stage writes into its config
+    (its timings), not a setting: keyed by its default value whatever it holds."""
+    if f.metadata.get("output"):
+        return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    return getattr(obj, f.name)
+
+
 def _jsonable(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: _jsonable(_setting_value(obj, f)) for f in dataclasses.fields(obj)}
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):

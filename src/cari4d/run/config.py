@@ -33,6 +33,7 @@ from cari4d.object.metric_anchor import MetricAnchorConfig
 from cari4d.object.mask_track import MaskTrackConfig
 from cari4d.object.prompt import PromptConfig
 from cari4d.io.input_options import InputOptions
+from cari4d.run.windows import WindowConfig
 
 
 def checkpoint_digest(cfg: RefineConfig) -> str | None:
@@ -85,6 +86,7 @@ class RunConfig:
     contacts: ContactConfig = field(default_factory=ContactConfig)
     joint_opt: JointOptConfig = field(default_factory=JointOptConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    windows: WindowConfig = field(default_factory=WindowConfig)  # long videos in windows (bounded memory)
 
     def backends(self) -> dict[str, str]:
         return {"body_model": self.body_model, "human": self.human_backend, "object_pose": self.pose_backend,

@@ -41,8 +41,9 @@ def _scale_extras(ctx) -> dict:
     return {"scale_curve": [], "scale": om.scale, "scale_note": f"{why}; scale {om.scale:.4g}"}
 
 
-def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) -> None:
-    """object.obj, scene.glb, overlay.mp4, recording.rrd (when rerun is installed), report.html."""
+def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, overlay: bool = True) -> None:
+    """object.obj, scene.glb, overlay.mp4 (with ``overlay``: a long video's windows leave it to the
+    whole video's), recording.rrd (when rerun is installed), report.html."""
     from cari4d.core.errors import BackendUnavailable
     from cari4d.core.files import atomic_writer
     from cari4d.viz.glb import write_animated_glb
@@ -57,7 +58,8 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
     ctx.progress(0, steps)
     write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
     ctx.progress(1, steps)
-    write_overlay_video(track, ctx.reader, out / "overlay.mp4", stride=ctx.cfg.overlay_stride)
+    if overlay:
+        write_overlay_video(track, ctx.reader, out / "overlay.mp4", stride=ctx.cfg.overlay_stride)
     ctx.progress(2, steps)
     try:
         from cari4d.viz.rerun_log import write_rerun_recording
@@ -68,7 +70,7 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None) ->
         (out / "recording.rrd.txt").write_text(f"{exc}\n")
     ctx.progress(3, steps)
     extra = {**_scale_extras(ctx), "selection_jumps": ctx.outputs["object_track"].jumps,
-             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4"}
+             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4" if overlay else None}
     masks = ctx.outputs["object_masks"]
     start = object_mask_at(ctx, masks.frame)
     if start is not None:

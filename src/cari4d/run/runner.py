@@ -28,7 +28,7 @@ from cari4d.core.files import atomic_write_bytes
 from cari4d.core.threads import torch_threads
 from cari4d.run.cache import StageCache, input_fingerprint, stage_key
 from cari4d.run import outputs as final_outputs
-from cari4d.run import registry, stages
+from cari4d.run import registry, stages, stitch, windows
 from cari4d.run.output_folder import claim_output_folder, disk_full_is_reported
 from cari4d.run.resources import measure
 from cari4d.core.types import HOITrack
@@ -44,6 +44,7 @@ class RunContext:
     outputs: dict[str, Any] = field(default_factory=dict)
     _body: Any = None
     _fit_track: Any = None  # the body fit's HumanTrack, skinned once (`stages.fitted_track`)
+    carry: Any = None  # a long video's window: what the previous window hands on (run/windows.py)
 
     @property
     def camera(self):
@@ -144,10 +145,12 @@ def run_sequence(
     from_stage: str | None = None,
     show_progress: bool = True,
     outputs: bool = True,
-) -> HOITrack:
+) -> HOITrack | None:
     """Reconstruct one sequence into ``out`` (result.npz, run.json, cache/ and the visual outputs).
 
-    ``out`` is locked for the run: a second run on it raises an InputError (run/output_folder.py)."""
+    ``out`` is locked for the run: a second run on it raises an InputError (run/output_folder.py).
+    Returns the result track, or None for a video longer than ``cfg.windows.frames``: its windows
+    are stitched into ``out/result.npz`` without holding the whole track (run/windows.py)."""
     cfg = cfg or RunConfig()
     if from_stage is not None and from_stage not in registry.NAMES:
         raise InputError(f"--from {from_stage!r} is not a stage; choose one of {', '.join(registry.NAMES)}.")
@@ -156,48 +159,138 @@ def run_sequence(
 
 
 def _run_claimed(seq, out: Path, cfg: RunConfig, from_stage: str | None, show_progress: bool,
-                 outputs: bool) -> HOITrack:
+                 outputs: bool) -> HOITrack | None:
     reader = open_sequence(seq, cfg.input)
     cfg = stages.check_inputs(reader, cfg)
+    with ProgressDisplay(show_progress) as display, torch_threads(cfg.cpu_threads if cfg.device == "cpu" else None):
+        if windows.windowed(cfg, len(reader)):
+            run_windows(reader, out, cfg, from_stage, display, outputs)
+            return None
+        t_start = time.perf_counter()
+        ctx, records = run_stages(reader, out, cfg, from_stage, display)
+        return finish_run(ctx, records, display, outputs, t_start)
+
+
+def run_stages(reader, out: Path, cfg: RunConfig, from_stage: str | None, display: ProgressDisplay,
+               carry=None) -> tuple[RunContext, dict]:
+    """Every stage on ``reader``, each loaded from ``out/cache`` when its key matches; returns the
+    context (its ``outputs`` filled) and each stage's record for run.json. ``carry``: what a long
+    video's previous window hands this one (run/windows.py), part of every key."""
     cache = StageCache(out / "cache")
     fingerprint = input_fingerprint(reader.path, [f for f in (cfg.input.object_mask, cfg.object_template) if f])
+    if carry is not None:
+        fingerprint = f"{fingerprint}:{carry.digest()}"
     keys: dict[str, str] = {}
     records: dict[str, dict] = {}
     forced = set(registry.NAMES[registry.NAMES.index(from_stage):]) if from_stage else set()
-    t_start = time.perf_counter()
-    with ProgressDisplay(show_progress) as display, torch_threads(cfg.cpu_threads if cfg.device == "cpu" else None):
-        ctx = RunContext(reader, cfg, out, progress=lambda d, t: None)
-        for entry in registry.STAGES:
-            name = entry.name
-            keys[name] = stage_key(name, registry.settings(cfg, name), [keys[d] for d in registry.inputs(cfg, name)], fingerprint)
-            record = records[name] = {"cached": False}
-            value = None if name in forced else cache.load(name, keys[name])
-            if value is not None:
-                record.update({f"computed_{k}": v for k, v in cache.load_record(name).items() if k != "cached"})
-                record["cached"] = True
-                display.note(name, "cached")
-            else:
-                ctx.progress = display.stage(name)
-                with measure(record):
-                    value = entry.run(ctx)
-                display.finish()
-                cache.save(name, keys[name], value)
-                cache.save_record(name, record)
-            ctx.outputs[name] = value
-        track = stages.assemble_result(ctx)
-        save_result(out / "result.npz", track)
-        metrics = final_outputs.evaluate_if_gt(ctx, track)
-        run_info = _run_info(reader, cfg, records, time.perf_counter() - t_start, metrics)
-        run_info["object_metric"] = stages.object_metric_info(ctx)
-        atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
-        if outputs:
-            ctx.progress = display.stage("outputs")
-            with measure(records.setdefault("outputs", {})):
-                final_outputs.write_outputs(ctx, track, run_info, metrics)
+    ctx = RunContext(reader, cfg, out, progress=lambda d, t: None, carry=carry)
+    for entry in registry.STAGES:
+        name = entry.name
+        keys[name] = stage_key(name, registry.settings(cfg, name), [keys[d] for d in registry.inputs(cfg, name)], fingerprint)
+        record = records[name] = {"cached": False}
+        value = None if name in forced else cache.load(name, keys[name])
+        if value is not None:
+            record.update({f"computed_{k}": v for k, v in cache.load_record(name).items() if k != "cached"})
+            record["cached"] = True
+            display.note(name, "cached")
+        else:
+            ctx.progress = display.stage(name)
+            with measure(record):
+                value = entry.run(ctx)
             display.finish()
-            run_info["stages"]["outputs"] = records["outputs"]
-            atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
+            cache.save(name, keys[name], value)
+            cache.save_record(name, record)
+        ctx.outputs[name] = value
+    return ctx, records
+
+
+def finish_run(ctx: RunContext, records: dict, display: ProgressDisplay, outputs: bool, t_start: float,
+               overlay: bool = True) -> HOITrack:
+    """result.npz, run.json (the metrics when the sequence has ground truth) and, with ``outputs``,
+    the visual outputs (``overlay``: overlay.mp4 among them)."""
+    out = ctx.out
+    track = stages.assemble_result(ctx)
+    save_result(out / "result.npz", track)
+    metrics = final_outputs.evaluate_if_gt(ctx, track)
+    run_info = _run_info(ctx.reader, ctx.cfg, records, time.perf_counter() - t_start, metrics)
+    run_info["object_metric"] = stages.object_metric_info(ctx)
+    write_run_info(out, run_info)
+    if outputs:
+        ctx.progress = display.stage("outputs")
+        with measure(records.setdefault("outputs", {})):
+            final_outputs.write_outputs(ctx, track, run_info, metrics, overlay=overlay)
+        display.finish()
+        run_info["stages"]["outputs"] = records["outputs"]
+        write_run_info(out, run_info)
     return track
+
+
+def run_windows(reader, out: Path, cfg: RunConfig, from_stage: str | None, display: ProgressDisplay,
+                outputs: bool) -> None:
+    """A long video window by window (run/windows.py), then its stitched result.npz, run.json and
+    overlay.mp4 (run/stitch.py)."""
+    from cari4d.io.frame_window import FrameWindow
+
+    plan = windows.plan_windows(len(reader), cfg.windows.frames, cfg.windows.overlap)
+    windows.check_prompt_frame(cfg, plan)
+    t_start = time.perf_counter()
+    carry, shape, records = None, None, []
+    for k, (start, stop) in enumerate(plan):
+        display.note("windows", f"window {k + 1} of {len(plan)}: frames {start}..{stop - 1}")
+        folder = out / "windows" / f"{k:03d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        record: dict = {"start": start, "stop": stop, "folder": str(folder.relative_to(out))}
+        with measure(record):
+            window = FrameWindow(reader, start, stop, None if carry is None else carry.mask)
+            ctx, stage_records = run_stages(window, folder, windows.window_config(cfg, carry), from_stage, display,
+                                            carry)
+            finish_run(ctx, stage_records, display, outputs, time.perf_counter(), overlay=False)
+        # each stage resets the peak: the window's is the highest of its stages'
+        record["peak_rss_mb"] = max((r.get("peak_rss_mb") or 0.0) for r in stage_records.values())
+        records.append(record)
+        if k + 1 < len(plan):
+            shape = shape or windows.body_shape(ctx)
+            carry = windows.carry_from(ctx, plan[k + 1][0] - start, shape)
+        del ctx, stage_records  # the next window must not hold this one's arrays
+    _stitch_windows(reader, out, cfg, plan, records, display, outputs, t_start)
+
+
+def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict], display: ProgressDisplay,
+                    outputs: bool, t_start: float) -> None:
+    """The whole video's result.npz, run.json (every window's stages summed, the windows listed)
+    and, with ``outputs``, overlay.mp4."""
+    from cari4d.viz.overlay import write_overlay_chunks
+
+    folders = [out / r["folder"] for r in records]
+    stitch_record: dict = {}
+    display.stage("stitch")
+    with measure(stitch_record):
+        body = cached_body_model(cfg.body_model, cfg.device)
+        shape_keys = stitch.shared_shape_keys(folders, plan)
+        blends = [stitch.overlap_blend(folders[k], folders[k + 1], plan[k], plan[k + 1], body, shape_keys)
+                  for k in range(len(plan) - 1)]
+        stitch.stream_result(out / "result.npz", folders, plan, blends, shape_keys)
+    display.finish()
+    metrics, note = stitch.evaluate_stitched(reader, out, cfg)
+    stages = {**stitch.combined_stages(folders), "stitch": stitch_record}
+    run_info = _run_info(reader, cfg, stages, time.perf_counter() - t_start, metrics)
+    run_info.update(windows=records, **({"metrics_note": note} if note else {}))
+    write_run_info(out, run_info)
+    if not outputs:
+        return
+    progress = display.stage("overlay")
+    with measure(stages.setdefault("overlay", {})):
+        pieces = stitch.segments(folders, plan, blends, shape_keys)
+        write_overlay_chunks(pieces, next(stitch.segments(folders, plan, blends, shape_keys)), reader,
+                             out / "overlay.mp4", cfg.overlay_stride,
+                             lambda done, _: progress(done, -(-len(reader) // max(1, cfg.overlay_stride))))
+    display.finish()
+    run_info["total_seconds"] = round(time.perf_counter() - t_start, 3)
+    write_run_info(out, run_info)
+
+
+def write_run_info(out: Path, run_info: dict) -> None:
+    atomic_write_bytes(out / "run.json", json.dumps(run_info, indent=2, default=_json_default).encode())
 
 
 def _json_default(o):

@@ -171,6 +171,8 @@ def shape_frame(ctx, backend: str) -> int:
 def object_shape(ctx):
     from cari4d.perception.object_shape import build_object_mesh
 
+    if ctx.carry is not None:  # a later window of a long video: the first window's metric mesh
+        return ctx.carry.mesh
     template = template_path_of(ctx.reader, ctx.cfg)
     cfg = ctx.cfg.object_shape
     ctx.progress(0, 1)
@@ -221,8 +223,9 @@ def object_track(ctx):
     from cari4d.object.selection import select_object_track
 
     mesh = ctx.outputs["scale"].mesh
+    start = None if ctx.carry is None else ctx.carry.pose
     return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
-                               human_masks=object_occluders(ctx), progress=ctx.progress)
+                               human_masks=object_occluders(ctx), progress=ctx.progress, start_pose=start)
 
 
 @dataclass

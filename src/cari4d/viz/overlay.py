@@ -10,7 +10,7 @@ threshold, in both views.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,31 +139,50 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     called after each written frame. The file is written to a temporary name and renamed, so an
     interrupted call leaves no half-written video.
     """
+    picks = np.arange(0, track.num_frames, max(1, int(stride)))
+
+    def counted(done: int, _total: int) -> None:
+        if progress is not None:
+            progress(done, len(picks))
+
+    return write_overlay_chunks([track], track, reader, path, stride, counted, cfg, camera)
+
+
+def write_overlay_chunks(chunks: Iterable[HOITrack], first: HOITrack, reader, path: str | Path, stride: int = 1,
+                         progress: Callable[[int, int], None] | None = None, cfg: OverlayConfig | None = None,
+                         camera: Camera | None = None) -> Path:
+    """overlay.mp4 of a track given in consecutive pieces (a long video's, run/stitch.py), each
+    piece in memory only while it is drawn: frames whose position in the whole track is a
+    multiple of ``stride``; the side view is placed from ``first`` (the first piece) and kept.
+    ``progress(done, None)`` after each written frame."""
     from cari4d.io.video import VideoWriter
 
     cfg = cfg or OverlayConfig()
     camera = camera or reader.camera
     path = Path(path)
     stride = max(1, int(stride))
-    picks = np.arange(0, track.num_frames, stride)
-    obj = track.object
-    obj_v = obj.posed_vertices()  # (T, M, 3)
-    hands = hand_positions(track)
     # One side camera for the whole track so that the side view does not jitter.
-    scene = np.concatenate([track.human.vertices[picks, ::7].reshape(-1, 3), obj_v[picks].reshape(-1, 3)])
+    picks = np.arange(0, first.num_frames, stride)
+    scene = np.concatenate([first.human.vertices[picks, ::7].reshape(-1, 3),
+                            first.object.posed_vertices()[picks].reshape(-1, 3)])
     view = side_view(camera, scene, cfg.side_angle_deg, cfg.side_margin)
-    obj_rgb = object_colors(track)
-    body = not body_is_stand_in(track)
     tmp = path.with_name(path.stem + ".partial" + path.suffix)
     try:
         with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
-            for done, i in enumerate(picks, 1):
-                rgb = input_rgb(reader, int(track.frames[i]))
-                img = overlay_frame(camera, rgb, track.human.vertices[i], track.human.faces, obj_v[i],
-                                    obj.faces, obj_rgb, hands[i], track.contacts[i], view, cfg, body=body)
-                writer.write(pad_even(img))
-                if progress is not None:
-                    progress(done, len(picks))
+            done = seen = 0
+            for track in chunks:
+                obj, hands = track.object, hand_positions(track)
+                body, obj_rgb = not body_is_stand_in(track), object_colors(track)
+                for i in range((-seen) % stride, track.num_frames, stride):
+                    rgb = input_rgb(reader, int(track.frames[i]))
+                    img = overlay_frame(camera, rgb, track.human.vertices[i], track.human.faces,
+                                        obj.posed_vertices(i), obj.faces, obj_rgb, hands[i], track.contacts[i], view,
+                                        cfg, body=body)
+                    writer.write(pad_even(img))
+                    done += 1
+                    if progress is not None:
+                        progress(done, None)
+                seen += track.num_frames
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)

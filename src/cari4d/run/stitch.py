@@ -1,0 +1,197 @@
+"""One result from a long video's windows (run/windows.py): cross-faded over each overlap and
+streamed key by key into ``OUT/result.npz``, then one ``OUT/overlay.mp4``; at most two windows'
+arrays are in memory at a time.
+
+Over an overlap of n frames the later window's weight rises linearly, (i + 1) / (n + 1) at its
+i-th frame: rotations (the object's, the body's joints) are interpolated on the sphere,
+everything else that is a number linearly, and flags are taken from the window that weighs more
+(an object pose is reliable only where both windows call it so). The body's meshes and joints of
+those frames are re-skinned from the blended parameters, so that they stay what the body model
+gives for ``body_params_*``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+# keys that are the same for the whole video: written once, from the first window
+CONSTANT_KEYS = ("schema_version", "object_vertices", "object_faces", "object_symmetry", "object_vertex_colors",
+                 "human_faces", "joint_names", "body_model", "camera_K", "image_size", "fps", "object_scale")
+ROTATION_KEYS = ("body_params_global_orient", "body_params_body_pose", "body_params_hand_pose")
+SKINNED_KEYS = ("human_vertices", "human_joints")
+# The stitched result is evaluated against the ground truth up to this many frames (the
+# evaluation holds both whole tracks); beyond, run.json says how to evaluate it.
+EVAL_MAX_FRAMES = 3000
+
+
+def _result(folder: Path):
+    return np.load(folder / "result.npz", allow_pickle=False)
+
+
+def _slerp_rotvec(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Axis-angle rotations (n, ..., 3) interpolated from ``a`` (w = 0) to ``b`` (w = 1) per frame."""
+    from scipy.spatial.transform import Rotation
+
+    shape = a.shape
+    qa = Rotation.from_rotvec(a.reshape(-1, 3)).as_quat()
+    qb = Rotation.from_rotvec(b.reshape(-1, 3)).as_quat()
+    dot = (qa * qb).sum(1, keepdims=True)
+    qb, dot = np.where(dot < 0, -qb, qb), np.abs(dot)
+    ww = np.repeat(np.asarray(w, np.float64), int(np.prod(shape[1:-1], dtype=int)))[:, None]
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    small = theta < 1e-6  # (almost) the same rotation: the linear blend is exact enough
+    sin = np.where(small, 1.0, np.sin(theta))
+    ka = np.where(small, 1 - ww, np.sin((1 - ww) * theta) / sin)
+    kb = np.where(small, ww, np.sin(ww * theta) / sin)
+    q = ka * qa + kb * qb
+    return Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_rotvec().reshape(shape)
+
+
+def _blend_poses(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) rigid poses: rotation on the sphere, translation linearly."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(a, np.float64)
+    ra, rb = Rotation.from_matrix(a[:, :3, :3]).as_rotvec(), Rotation.from_matrix(b[:, :3, :3]).as_rotvec()
+    out[:, :3, :3] = Rotation.from_rotvec(_slerp_rotvec(ra, rb, w)).as_matrix()
+    out[:, :3, 3] = (1 - w)[:, None] * a[:, :3, 3] + w[:, None] * b[:, :3, 3]
+    return out
+
+
+def blend_key(key: str, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Frames ``a`` (the earlier window's) and ``b`` (the later's) of one per-frame key, blended."""
+    if key == "object_pose":
+        return _blend_poses(a, b, w)
+    if key in ROTATION_KEYS:
+        return _slerp_rotvec(a, b, w).astype(a.dtype)
+    if key == "object_reliable":
+        return a & b
+    if a.dtype.kind == "f":
+        ww = w.reshape((-1,) + (1,) * (a.ndim - 1))
+        return ((1 - ww) * a + ww * b).astype(a.dtype)
+    return np.where((w >= 0.5).reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+
+
+def per_frame_keys(z, n: int) -> list[str]:
+    return [k for k in z.files if k not in CONSTANT_KEYS and z[k].ndim >= 1 and z[k].shape[0] == n]
+
+
+def overlap_blend(folder_a: Path, folder_b: Path, span_a: tuple[int, int], span_b: tuple[int, int], body,
+                  shape_keys: set[str]) -> dict[str, np.ndarray]:
+    """The blended frames of two consecutive windows' overlap, every per-frame key."""
+    from cari4d.human.fit import make_track
+
+    n = span_a[1] - span_b[0]
+    w = np.arange(1, n + 1) / (n + 1.0)
+    with _result(folder_a) as za, _result(folder_b) as zb:
+        na, nb = span_a[1] - span_a[0], span_b[1] - span_b[0]
+        out = {}
+        for key in per_frame_keys(za, na) + sorted(shape_keys):
+            a, b = _frames_of(za, key, na), _frames_of(zb, key, nb)
+            out[key] = blend_key(key, a[na - n:], b[:n], w)
+        # a shape all windows share is one row, as in each window's result
+        params = {k.removeprefix("body_params_"): out[k] if k in out else za[k] for k in za.files
+                  if k.startswith("body_params_")}
+    track = make_track(body.params_from_numpy(params), body)
+    out["human_vertices"], out["human_joints"] = track.vertices, track.joints.astype(out["human_joints"].dtype)
+    return out
+
+
+def _frames_of(z, key: str, n: int) -> np.ndarray:
+    """Per-frame values of ``key``; a shape shared by all of a window's frames, repeated per frame."""
+    v = z[key]
+    return np.repeat(v, n, axis=0) if v.shape[0] == 1 and n > 1 else v
+
+
+def shared_shape_keys(folders: list[Path], spans) -> set[str]:
+    """The ``body_params_*`` keys with one row per window (the shape) that differ between windows:
+    the stitched result holds them per frame."""
+    with _result(folders[0]) as z0:
+        n0 = spans[0][1] - spans[0][0]
+        single = [k for k in z0.files if k.startswith("body_params_") and z0[k].shape[0] == 1 and n0 > 1]
+        first = {k: z0[k] for k in single}
+    differ = set()
+    for folder in folders[1:]:
+        with _result(folder) as z:
+            differ |= {k for k in single if not np.array_equal(z[k], first[k])}
+    return differ
+
+
+def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], shape_keys: set[str]) -> None:
+    """result.npz: the constant keys from the first window, then each per-frame key through all
+    windows: window k's own frames, then its overlap with window k + 1 (``blends[k]``)."""
+    from cari4d.io.result_stream import ResultStream
+
+    T = spans[-1][1]
+    with ResultStream(path) as out, _result(folders[0]) as z0:
+        n0 = spans[0][1] - spans[0][0]
+        keys = per_frame_keys(z0, n0) + sorted(shape_keys)
+        for key in z0.files:
+            if key not in keys:
+                out.write(key, z0[key])
+        for key in keys:
+            first = _frames_of(z0, key, n0)
+            with out.member(key, (T,) + first.shape[1:], first.dtype) as put:
+                for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
+                    lo = spans[k - 1][1] - start if k else 0
+                    hi = (spans[k + 1][0] if k + 1 < len(spans) else stop) - start
+                    if key == "frames":
+                        put(np.arange(start + lo, start + hi))
+                    else:
+                        with _result(folder) as z:
+                            put(_frames_of(z, key, stop - start)[lo:hi])
+                    if k + 1 < len(spans):
+                        put(np.arange(spans[k + 1][0], stop) if key == "frames" else blends[k][key])
+
+
+def segments(folders: list[Path], spans, blends: list[dict], shape_keys: set[str]):
+    """The stitched track in consecutive pieces (HOITrack): each window's own frames, then its
+    overlap with the next; one window's arrays in memory at a time."""
+    from cari4d.io.results import arrays_to_track
+
+    for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
+        lo = spans[k - 1][1] - start if k else 0
+        hi = (spans[k + 1][0] if k + 1 < len(spans) else stop) - start
+        with _result(folder) as z:
+            n = stop - start
+            keys = set(per_frame_keys(z, n)) | shape_keys
+            const = {key: z[key] for key in z.files if key not in keys}
+            own = {key: _frames_of(z, key, n)[lo:hi] for key in keys}
+        own["frames"] = np.arange(start + lo, start + hi)
+        yield arrays_to_track({**const, **own})
+        if k + 1 < len(spans):
+            zone = dict(blends[k], frames=np.arange(spans[k + 1][0], stop))
+            yield arrays_to_track({**const, **zone})
+        del own
+
+
+def combined_stages(folders: list[Path]) -> dict:
+    """Each stage's record over all windows: seconds summed, the highest peak memory."""
+    out: dict[str, dict] = {}
+    for folder in folders:
+        stages = json.loads((folder / "run.json").read_text())["stages"]
+        for name, rec in stages.items():
+            acc = out.setdefault(name, {"seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0, "cached_windows": 0})
+            acc["seconds"] += rec.get("seconds", rec.get("computed_seconds", 0.0)) or 0.0
+            acc["cpu_seconds"] += rec.get("cpu_seconds", rec.get("computed_cpu_seconds", 0.0)) or 0.0
+            acc["peak_rss_mb"] = max(acc["peak_rss_mb"], rec.get("peak_rss_mb") or 0.0)
+            acc["cached_windows"] += bool(rec.get("cached"))
+    return {name: {k: round(v, 3) if isinstance(v, float) else v for k, v in rec.items()} for name, rec in out.items()}
+
+
+def evaluate_stitched(reader, out: Path, cfg) -> tuple[dict | None, str | None]:
+    """(metrics, None) against SEQ/gt/gt.npz, or (None, why not)."""
+    gt_path = reader.ground_truth_path()
+    if gt_path is None:
+        return None, None
+    if len(reader) > EVAL_MAX_FRAMES:
+        return None, (f"not evaluated: {len(reader)} frames (more than {EVAL_MAX_FRAMES}) would hold both whole "
+                      f"tracks in memory; run `cari4d eval {out / 'result.npz'} {gt_path}` on a machine with room")
+    from cari4d.eval.metrics import evaluate
+    from cari4d.io.results import load_result
+
+    d = evaluate(load_result(out / "result.npz"), load_result(gt_path), cfg.eval).to_dict(per_frame=False)
+    return {"summary": d.pop("means"), **d}, None
