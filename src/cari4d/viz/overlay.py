@@ -118,10 +118,11 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     meshes = [tinted[0], MeshInstance(object_vertices, object_faces, object_rgb)]
     if not body:
         tinted, meshes = tinted[1:], meshes[1:]
-    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True), cfg.alpha)
+    maps = ("instance", "rgb")  # the only maps an overlay reads
+    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True, maps=maps), cfg.alpha)
     front = _markers(front, _contact_uv(camera, hands, contacts, cfg.contact_threshold), radius)
     side_meshes = [MeshInstance(view.apply(m.vertices), m.faces, m.vertex_colors) for m in meshes]
-    side_r = render(camera, side_meshes, smooth=True)
+    side_r = render(camera, side_meshes, smooth=True, maps=maps)
     side = np.where(side_r.foreground[0][..., None], side_r.rgb[0],
                     np.asarray(cfg.side_background, np.uint8)).astype(np.uint8)
     side = _markers(side, _contact_uv(camera, view.apply(hands), contacts, cfg.contact_threshold), radius)
