@@ -63,6 +63,7 @@ def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu
 
     cfg = load_config(config_path, device=device, fast=fast, preset=preset, settings=settings,
                       overrides=flag_overrides(**flags))
-    run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
-    frames = json.loads((out / "run.json").read_text())["frames"]
+    track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
+    # a long video's windowed run returns no track (it is never whole in memory): run.json says
+    frames = track.num_frames if track is not None else json.loads((out / "run.json").read_text())["frames"]
     Console().print(f"[green]done[/]: {frames} frames -> {out / 'result.npz'}")
