@@ -277,6 +277,15 @@ class _Selector:
         self._rest_anchor = anchor
         return anchor[0]
 
+    def _track_from(self, t: int, pose: np.ndarray, gate: bool):
+        """(candidates, iou, visibility, index of the first that passes the tracking filters or None)
+        of frame t tracked from ``pose``; ``gate``: the rotation must stay near ``pose``'s."""
+        cfg = self.cfg
+        h = self.gen.track(self._frame(t)[0], self.mesh, pose)
+        iou, vis = self.evaluate(t, h)
+        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), pose[:3, :3] if gate else None, 1)
+        return h, iou, vis, j
+
     def try_track(self, t: int, prev: int | None) -> bool:
         """The cheap path: candidates tracked from the previous frame's reliable pose. A resting
         object keeps its anchor's pose unless a tracked candidate explains the masks clearly better
@@ -290,11 +299,7 @@ class _Selector:
         if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
         obs, _, _ = self._frame(t)
-        h = self.gen.track(obs, self.mesh, self.poses[prev])
-        iou, vis = self.evaluate(t, h)
-        gate = self.temporal_gate(t, prev)
-        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold),
-                      self.poses[prev, :3, :3] if gate else None, 1)
+        h, iou, vis, j = self._track_from(t, self.poses[prev], self.temporal_gate(t, prev))
         if anchor is not None:
             held = PoseHypotheses(self.poses[anchor][None], np.zeros(1), np.array(["rest"], dtype=object))
             hi, hv = self.evaluate(t, held)
@@ -319,11 +324,7 @@ class _Selector:
         """Frame 0 tracked from ``start_pose`` (the pose a long video's previous window gave this
         frame, run/windows.py): a fresh registration could pick a symmetric twin and turn the object
         between windows."""
-        cfg = self.cfg
-        obs, _, _ = self._frame(0)
-        h = self.gen.track(obs, self.mesh, self.start_pose)
-        iou, vis = self.evaluate(0, h)
-        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), self.start_pose[:3, :3], 1)
+        h, iou, vis, j = self._track_from(0, self.start_pose, True)
         if j is None:
             return False
         self.last_registered = 0

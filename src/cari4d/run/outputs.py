@@ -15,15 +15,17 @@ MASK_SOURCES = {"sequence": "the sequence's own masks", "mask": "the given mask,
 def evaluate_if_gt(ctx, track: HOITrack) -> dict | None:
     """Metrics against SEQ/gt/gt.npz when it exists (written into run.json and the report)."""
     gt_path = ctx.reader.ground_truth_path()
-    if gt_path is None:
-        return None
+    return None if gt_path is None else metrics_against(track, gt_path, ctx.cfg.eval)
+
+
+def metrics_against(track: HOITrack, gt_path, cfg) -> dict:
+    """run.json's ``metrics``: the evaluation's means as ``summary`` beside its ``camera_frame``
+    figures (the paper's first-frame alignment moves the whole scene by the frame-0 human's error,
+    so an object placed well in the camera can score badly), units and info."""
     from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
 
-    gt = load_result(gt_path)
-    # `camera_frame` beside the aligned `summary`: the paper's first-frame alignment moves the whole
-    # scene by the frame-0 human's error, so an object placed well in the camera can score badly.
-    d = evaluate(track, gt, ctx.cfg.eval).to_dict(per_frame=False)
+    d = evaluate(track, load_result(gt_path), cfg).to_dict(per_frame=False)
     return {"summary": d.pop("means"), **d}
 
 

@@ -266,10 +266,10 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
     display.stage("stitch")
     with measure(stitch_record):
         body = cached_body_model(cfg.body_model, cfg.device)
-        shape_keys = stitch.shared_shape_keys(folders, plan)
-        blends = [stitch.overlap_blend(folders[k], folders[k + 1], plan[k], plan[k + 1], body, shape_keys)
+        keys = stitch.frame_keys(folders, plan)
+        blends = [stitch.overlap_blend(folders[k], folders[k + 1], plan[k], plan[k + 1], body, keys)
                   for k in range(len(plan) - 1)]
-        stitch.stream_result(out / "result.npz", folders, plan, blends, shape_keys)
+        stitch.stream_result(out / "result.npz", folders, plan, blends, keys)
     display.finish()
     metrics, note = stitch.evaluate_stitched(reader, out, cfg)
     stages = {**stitch.combined_stages(folders), "stitch": stitch_record}
@@ -280,9 +280,8 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
         return
     progress = display.stage("overlay")
     with measure(stages.setdefault("overlay", {})):
-        pieces = stitch.segments(folders, plan, blends, shape_keys)
-        write_overlay_chunks(pieces, next(stitch.segments(folders, plan, blends, shape_keys)), reader,
-                             out / "overlay.mp4", cfg.overlay_stride,
+        write_overlay_chunks(stitch.segments(folders, plan, blends, keys), reader, out / "overlay.mp4",
+                             cfg.overlay_stride,
                              lambda done, _: progress(done, -(-len(reader) // max(1, cfg.overlay_stride))))
     display.finish()
     run_info["total_seconds"] = round(time.perf_counter() - t_start, 3)

@@ -13,15 +13,16 @@ gives for ``body_params_*``.
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
+from numpy.lib import format as npy
 
 # keys that are the same for the whole video: written once, from the first window
 CONSTANT_KEYS = ("schema_version", "object_vertices", "object_faces", "object_symmetry", "object_vertex_colors",
                  "human_faces", "joint_names", "body_model", "camera_K", "image_size", "fps", "object_scale")
 ROTATION_KEYS = ("body_params_global_orient", "body_params_body_pose", "body_params_hand_pose")
-SKINNED_KEYS = ("human_vertices", "human_joints")
 # The stitched result is evaluated against the ground truth up to this many frames (the
 # evaluation holds both whole tracks); beyond, run.json says how to evaluate it.
 EVAL_MAX_FRAMES = 3000
@@ -75,12 +76,45 @@ def blend_key(key: str, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarr
     return np.where((w >= 0.5).reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
 
 
-def per_frame_keys(z, n: int) -> list[str]:
-    return [k for k in z.files if k not in CONSTANT_KEYS and z[k].ndim >= 1 and z[k].shape[0] == n]
+def _shapes(folder: Path) -> dict[str, tuple]:
+    """Each array's shape in a window's result.npz, from the .npy headers (nothing decompressed
+    beyond them)."""
+    out = {}
+    with zipfile.ZipFile(folder / "result.npz") as z:
+        for name in z.namelist():
+            with z.open(name) as f:
+                version = npy.read_magic(f)
+                read = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+                out[name.removesuffix(".npy")] = read(f)[0]
+    return out
+
+
+def frame_keys(folders: list[Path], spans) -> list[str]:
+    """The keys the stitched result holds per frame: those with a row per frame in the first window,
+    and a ``body_params_*`` key of one row (the shape) that differs between windows."""
+    n0 = spans[0][1] - spans[0][0]
+    shapes = _shapes(folders[0])
+    keys = [k for k, sh in shapes.items() if k not in CONSTANT_KEYS and len(sh) >= 1 and sh[0] == n0]
+    single = [k for k, sh in shapes.items() if k.startswith("body_params_") and sh[:1] == (1,) and n0 > 1]
+    with _result(folders[0]) as z0:
+        first = {k: z0[k] for k in single}
+    differ = set()
+    for folder in folders[1:]:
+        with _result(folder) as z:
+            differ |= {k for k in single if not np.array_equal(z[k], first[k])}
+    return keys + sorted(differ)
+
+
+def _own_span(spans, k: int) -> tuple[int, int]:
+    """(lo, hi) of window k's own frames, in its numbering: after its overlap with window k - 1,
+    before its overlap with window k + 1."""
+    start, stop = spans[k]
+    lo = spans[k - 1][1] - start if k else 0
+    return lo, (spans[k + 1][0] if k + 1 < len(spans) else stop) - start
 
 
 def overlap_blend(folder_a: Path, folder_b: Path, span_a: tuple[int, int], span_b: tuple[int, int], body,
-                  shape_keys: set[str]) -> dict[str, np.ndarray]:
+                  keys: list[str]) -> dict[str, np.ndarray]:
     """The blended frames of two consecutive windows' overlap, every per-frame key."""
     from cari4d.human.fit import make_track
 
@@ -89,7 +123,7 @@ def overlap_blend(folder_a: Path, folder_b: Path, span_a: tuple[int, int], span_
     with _result(folder_a) as za, _result(folder_b) as zb:
         na, nb = span_a[1] - span_a[0], span_b[1] - span_b[0]
         out = {}
-        for key in per_frame_keys(za, na) + sorted(shape_keys):
+        for key in keys:
             a, b = _frames_of(za, key, na), _frames_of(zb, key, nb)
             out[key] = blend_key(key, a[na - n:], b[:n], w)
         # a shape all windows share is one row, as in each window's result
@@ -106,21 +140,7 @@ def _frames_of(z, key: str, n: int) -> np.ndarray:
     return np.repeat(v, n, axis=0) if v.shape[0] == 1 and n > 1 else v
 
 
-def shared_shape_keys(folders: list[Path], spans) -> set[str]:
-    """The ``body_params_*`` keys with one row per window (the shape) that differ between windows:
-    the stitched result holds them per frame."""
-    with _result(folders[0]) as z0:
-        n0 = spans[0][1] - spans[0][0]
-        single = [k for k in z0.files if k.startswith("body_params_") and z0[k].shape[0] == 1 and n0 > 1]
-        first = {k: z0[k] for k in single}
-    differ = set()
-    for folder in folders[1:]:
-        with _result(folder) as z:
-            differ |= {k for k in single if not np.array_equal(z[k], first[k])}
-    return differ
-
-
-def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], shape_keys: set[str]) -> None:
+def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], keys: list[str]) -> None:
     """result.npz: the constant keys from the first window, then each per-frame key through all
     windows: window k's own frames, then its overlap with window k + 1 (``blends[k]``)."""
     from cari4d.io.result_stream import ResultStream
@@ -128,7 +148,6 @@ def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], sh
     T = spans[-1][1]
     with ResultStream(path) as out, _result(folders[0]) as z0:
         n0 = spans[0][1] - spans[0][0]
-        keys = per_frame_keys(z0, n0) + sorted(shape_keys)
         for key in z0.files:
             if key not in keys:
                 out.write(key, z0[key])
@@ -136,8 +155,7 @@ def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], sh
             first = _frames_of(z0, key, n0)
             with out.member(key, (T,) + first.shape[1:], first.dtype) as put:
                 for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
-                    lo = spans[k - 1][1] - start if k else 0
-                    hi = (spans[k + 1][0] if k + 1 < len(spans) else stop) - start
+                    lo, hi = _own_span(spans, k)
                     if key == "frames":
                         put(np.arange(start + lo, start + hi))
                     else:
@@ -147,19 +165,16 @@ def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], sh
                         put(np.arange(spans[k + 1][0], stop) if key == "frames" else blends[k][key])
 
 
-def segments(folders: list[Path], spans, blends: list[dict], shape_keys: set[str]):
+def segments(folders: list[Path], spans, blends: list[dict], keys: list[str]):
     """The stitched track in consecutive pieces (HOITrack): each window's own frames, then its
     overlap with the next; one window's arrays in memory at a time."""
     from cari4d.io.results import arrays_to_track
 
     for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
-        lo = spans[k - 1][1] - start if k else 0
-        hi = (spans[k + 1][0] if k + 1 < len(spans) else stop) - start
+        lo, hi = _own_span(spans, k)
         with _result(folder) as z:
-            n = stop - start
-            keys = set(per_frame_keys(z, n)) | shape_keys
             const = {key: z[key] for key in z.files if key not in keys}
-            own = {key: _frames_of(z, key, n)[lo:hi] for key in keys}
+            own = {key: _frames_of(z, key, stop - start)[lo:hi] for key in keys}
         own["frames"] = np.arange(start + lo, start + hi)
         yield arrays_to_track({**const, **own})
         if k + 1 < len(spans):
@@ -190,8 +205,7 @@ def evaluate_stitched(reader, out: Path, cfg) -> tuple[dict | None, str | None]:
     if len(reader) > EVAL_MAX_FRAMES:
         return None, (f"not evaluated: {len(reader)} frames (more than {EVAL_MAX_FRAMES}) would hold both whole "
                       f"tracks in memory; run `cari4d eval {out / 'result.npz'} {gt_path}` on a machine with room")
-    from cari4d.eval.metrics import evaluate
     from cari4d.io.results import load_result
+    from cari4d.run.outputs import metrics_against
 
-    d = evaluate(load_result(out / "result.npz"), load_result(gt_path), cfg.eval).to_dict(per_frame=False)
-    return {"summary": d.pop("means"), **d}, None
+    return metrics_against(load_result(out / "result.npz"), gt_path, cfg.eval), None

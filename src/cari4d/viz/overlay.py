@@ -146,18 +146,23 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
         if progress is not None:
             progress(done, len(picks))
 
-    return write_overlay_chunks([track], track, reader, path, stride, counted, cfg, camera)
+    return write_overlay_chunks([track], reader, path, stride, counted, cfg, camera)
 
 
-def write_overlay_chunks(chunks: Iterable[HOITrack], first: HOITrack, reader, path: str | Path, stride: int = 1,
+def write_overlay_chunks(chunks: Iterable[HOITrack], reader, path: str | Path, stride: int = 1,
                          progress: Callable[[int, int], None] | None = None, cfg: OverlayConfig | None = None,
                          camera: Camera | None = None) -> Path:
     """overlay.mp4 of a track given in consecutive pieces (a long video's, run/stitch.py), each
     piece in memory only while it is drawn: frames whose position in the whole track is a
-    multiple of ``stride``; the side view is placed from ``first`` (the first piece) and kept.
+    multiple of ``stride``; the side view is placed from the first piece and kept.
     ``progress(done, None)`` after each written frame."""
+    from itertools import chain
+
     from cari4d.io.video import VideoWriter
 
+    chunks = iter(chunks)
+    first = next(chunks)
+    chunks = chain([first], chunks)
     cfg = cfg or OverlayConfig()
     camera = camera or reader.camera
     path = Path(path)
@@ -167,6 +172,7 @@ def write_overlay_chunks(chunks: Iterable[HOITrack], first: HOITrack, reader, pa
     scene = np.concatenate([first.human.vertices[picks, ::7].reshape(-1, 3),
                             first.object.posed_vertices()[picks].reshape(-1, 3)])
     view = side_view(camera, scene, cfg.side_angle_deg, cfg.side_margin)
+    del first, scene  # the first piece is held only until it is drawn
     tmp = path.with_name(path.stem + ".partial" + path.suffix)
     try:
         with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
