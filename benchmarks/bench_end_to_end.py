@@ -22,7 +22,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--work", type=Path, default=Path("out/bench_end_to_end"))
-    ap.add_argument("--seq", type=Path, default=None, help="sequence folder (generated when it has no gt/)")
+    ap.add_argument("--seq", type=Path, default=None, help="sequence folder (generated when it has neither gt/ nor rgb/)")
     ap.add_argument("--run", type=Path, default=None, help="run folder (cleared caches: every stage runs)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/end_to_end.json"))
     ap.add_argument("--preset", default=None, help="default, fast or smoke (default: default)")
@@ -39,7 +39,7 @@ def main() -> None:
 
     seq = args.seq or args.work / f"seq_{args.seed}_{args.frames}"
     t0 = time.perf_counter()
-    if not (seq / "gt" / "gt.npz").is_file():
+    if not (seq / "gt" / "gt.npz").is_file() and not (seq / "rgb").is_dir():
         generate_sequence(seq, frames=args.frames, seed=args.seed)
     gen_s = time.perf_counter() - t0
     out = args.run or args.work / f"run_{args.seed}_{args.frames}_{preset}"
