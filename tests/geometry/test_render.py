@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cari4d.geometry.render import MeshInstance, render, render_frames, render_object_poses
+from cari4d.geometry.render import MeshInstance, View, render, render_frames, render_object_poses, render_views
 from cari4d.core.types import Camera
 
 CAM = Camera(fx=100.0, fy=110.0, cx=39.5, cy=29.5, width=80, height=60)
@@ -208,6 +208,38 @@ def test_smooth_normals_follow_the_sphere():
     expect = (out.xyz[0][m] - [0.0, 0.0, 1.5]) / 0.4
     assert np.degrees(np.arccos(np.clip((out.normal[0][m] * expect).sum(-1), -1, 1))).max() < 3.0
     np.testing.assert_allclose(np.linalg.norm(out.normal[0][m], axis=-1), 1.0, atol=1e-5)
+
+
+def test_views_share_one_bvh_and_equal_renders_of_moved_meshes(monkeypatch):
+    from scipy.spatial.transform import Rotation
+
+    from cari4d.geometry import render as render_module
+
+    sphere = _sphere([0.1, 0.0, 1.5], 0.3, sub=3)
+    quad = _quad(-0.5, 0.5, -0.4, 0.4, 2.0)
+    colors = [np.full((len(sphere[0]), 3), (200, 40, 40), np.uint8), np.full((4, 3), (30, 180, 60), np.uint8)]
+    meshes = [MeshInstance(v, f, c) for (v, f), c in zip([sphere, quad], colors)]
+    R = Rotation.from_euler("y", 30, degrees=True).as_matrix()
+    t = np.array([-0.6, 0.05, 0.3])
+    side_cam = CAM.crop((0, 0, CAM.width, CAM.height), (30, 40))  # half size
+    green = np.concatenate([np.full((len(sphere[0]), 3), (0, 255, 0), np.uint8), colors[1]])
+    builds = []
+    build = render_module._ray_scene
+    monkeypatch.setattr(render_module, "_ray_scene", lambda *a, **k: builds.append(1) or build(*a, **k))
+    front, side = render_views([View(CAM), View(side_cam, R, t, green)], meshes, smooth=True)
+    assert len(builds) == 1
+    alone = render(CAM, meshes, smooth=True)
+    moved = [MeshInstance(m.vertices @ R.T + t, m.faces, c) for m, c in zip(meshes, [green[:len(sphere[0])], colors[1]])]
+    side_alone = render(side_cam, moved, smooth=True)
+    for got, want in ((front, alone), (side, side_alone)):
+        np.testing.assert_array_equal(got.instance, want.instance)
+        fg = want.instance >= 0
+        assert fg.sum() > 200
+        np.testing.assert_allclose(got.depth[fg], want.depth[fg], atol=1e-5)
+        np.testing.assert_allclose(got.xyz[fg], want.xyz[fg], atol=1e-5)
+        np.testing.assert_allclose(got.normal[fg], want.normal[fg], atol=1e-4)  # camera frame of each view
+        assert np.abs(got.rgb[fg].astype(int) - want.rgb[fg]).max() <= 1
+    assert (side.rgb[0][side.instance[0] == 0][:, 1] > side.rgb[0][side.instance[0] == 0][:, 0]).all()  # its colours
 
 
 def test_direct_buffer_path_equals_embreex_path():

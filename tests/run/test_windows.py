@@ -135,6 +135,13 @@ def test_windowed_run_carries_the_object_and_records_the_windows(windowed):
     with av.open(str(windowed / "overlay.mp4")) as c:
         assert sum(1 for _ in c.decode(video=0)) == 28  # one overlay for the whole video
     assert not (windowed / "windows" / "000" / "overlay.mp4").exists()
+    assert not (windowed / "windows" / "000" / "recording.rrd").exists()
+    try:
+        import rerun as rr
+    except ImportError:
+        return
+    rec = rr.dataframe.load_recording(str(windowed / "recording.rrd"))  # one recording for the whole video
+    assert rec.view(index="frame", contents="/**").select().read_all()["frame"].to_pylist() == list(range(28))
 
 
 def test_windowed_run_resumes_from_its_windows_caches(windowed, seq, tmp_path):

@@ -13,7 +13,7 @@ for pose hypotheses, the projected bounding box of the object under each pose. R
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -123,17 +123,21 @@ def _covered_pixels(camera: Camera, vertices: np.ndarray, faces: np.ndarray, til
     if (vertices[:, 2] <= 1e-6).any():
         return np.arange(H * W), np.ones(len(faces), bool)
     uv = camera.project(vertices.astype(np.float64)).astype(np.float32)
-    a, b, c = uv[faces[:, 0]], uv[faces[:, 1]], uv[faces[:, 2]]
     # Pixel centres inside the box; 1e-3 px of slack so that embree's float32 edge tests can never
-    # hit a pixel the boxes leave out.
-    lo = np.ceil(np.minimum(np.minimum(a, b), c) - 1e-3).clip(0, None).astype(np.int64)
-    hi = np.minimum(np.floor(np.maximum(np.maximum(a, b), c) + 1e-3), [W - 1, H - 1]).astype(np.int64)
-    keep = (hi >= lo).all(1)
-    lo, hi = lo[keep] // tile, hi[keep] // tile + 1
+    # hit a pixel the boxes leave out. Axis by axis: 1-D gathers and reductions take 0.6 of the
+    # time of the same over (F, 2) rows.
+    lo, hi = [], []
+    for axis, size in ((0, W), (1, H)):
+        x = np.ascontiguousarray(uv[:, axis])
+        p, q, r = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
+        lo.append(np.ceil(np.minimum(np.minimum(p, q), r) - 1e-3).clip(0, None))
+        hi.append(np.minimum(np.floor(np.maximum(np.maximum(p, q), r) + 1e-3), size - 1))
+    keep = (hi[0] >= lo[0]) & (hi[1] >= lo[1])
+    x0, y0 = (lo[0][keep] // tile).astype(np.int64), (lo[1][keep] // tile).astype(np.int64)
+    x1, y1 = (hi[0][keep] // tile).astype(np.int64) + 1, (hi[1][keep] // tile).astype(np.int64) + 1
     th, tw = -(-H // tile), -(-W // tile)
-    (x0, y0), (x1, y1) = lo.T, hi.T
     idx = np.concatenate([y0 * (tw + 1) + x0, y0 * (tw + 1) + x1, y1 * (tw + 1) + x0, y1 * (tw + 1) + x1])
-    sign = np.repeat(np.array([1, -1, -1, 1]), len(lo))
+    sign = np.repeat(np.array([1, -1, -1, 1]), len(x0))
     diff = np.bincount(idx, sign, minlength=(th + 1) * (tw + 1)).reshape(th + 1, tw + 1)
     tiles = diff.cumsum(0).cumsum(1)[:th, :tw] > 0.5
     pixels = np.repeat(np.repeat(tiles, tile, 0), tile, 1)[:H, :W]
@@ -202,12 +206,31 @@ class _ObjectCache:
 _OBJECTS = _ObjectCache()
 
 
+@functools.lru_cache(maxsize=8)
+def _incidence(faces_key: bytes, n_faces: int, n_vertices: int):
+    """(V, F) sparse matrix summing each face's value into its three corners."""
+    import scipy.sparse
+
+    faces = np.frombuffer(faces_key, np.int64).reshape(n_faces, 3)
+    rows, cols = faces.ravel(), np.repeat(np.arange(n_faces), 3)
+    return scipy.sparse.csr_matrix((np.ones(3 * n_faces, np.float32), (rows, cols)), shape=(n_vertices, n_faces))
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3), (F, 3) -> (V, 3) float32 area-weighted unit vertex normals."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area: area weighting
-    vn = np.stack([np.bincount(faces.ravel(), np.repeat(fn[:, c], 3), minlength=len(vertices)) for c in range(3)], -1)
-    return (vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-20)).astype(np.float32)
+    faces = np.ascontiguousarray(faces, np.int64)
+    # A body's topology is the same every frame: its incidence matrix is built once, and the sum
+    # over faces is one sparse product; coordinate by coordinate, the gathers and the cross product
+    # cost a third of np.cross over (F, 3) rows (2.0 against 5.7 ms for a 14 k-vertex body).
+    x, y, z = (np.ascontiguousarray(vertices[:, k]) for k in range(3))
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    ax, ay, az = x[f0], y[f0], z[f0]
+    ux, uy, uz = x[f1] - ax, y[f1] - ay, z[f1] - az
+    wx, wy, wz = x[f2] - ax, y[f2] - ay, z[f2] - az
+    fn = np.stack([uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx], -1)  # |fn| = 2 area: area weights
+    vn = _incidence(faces.tobytes(), len(faces), len(vertices)) @ fn
+    norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))[:, None]
+    return (vn / np.maximum(norm, 1e-20)).astype(np.float32)
 
 
 @dataclass
@@ -243,15 +266,21 @@ class _Geometry:
         return cls(np.concatenate(vs), np.concatenate(fs), colors, np.concatenate(ids), np.asarray(offs, np.int64))
 
 
+def _interpolate(values: np.ndarray, corners: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(V, C) per-vertex values at hits on faces with corners (N, 3) and barycentrics (N, 3) -> (N, C)."""
+    return np.einsum("nkc,nk->nc", values[corners], w)  # 3.6x faster than (values * w).sum(1)
+
+
 def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndarray, t: np.ndarray,
           u: np.ndarray, v: np.ndarray, dirs: np.ndarray, dirs_cam: np.ndarray, smooth: bool,
           ambient: float, maps: frozenset, light: tuple[np.ndarray, float] | None = None,
-          face_normals: np.ndarray | None = None) -> None:
+          face_normals: np.ndarray | None = None, vnormals: np.ndarray | None = None) -> None:
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
     face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
     same rays in the camera frame (z = 1). Normals are written in the geometry's frame (the caller
     rotates them for object-frame geometry); shading uses |n . d|, which rotations keep.
+    ``vnormals``: the (V, 3) vertex normals of ``geo`` when the caller has them.
     """
     hit = face >= 0
     idx, face = flat_idx[hit], face[hit].astype(np.int64)
@@ -269,10 +298,11 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
         return
     w = None
     if smooth or geo.colors is not None:
-        w = np.stack([1.0 - u[hit] - v[hit], u[hit], v[hit]], -1)[..., None]  # embree's barycentrics
+        w = np.stack([1.0 - u[hit] - v[hit], u[hit], v[hit]], -1)  # embree's barycentrics
         corners = geo.faces[face]
     if smooth:
-        n = (vertex_normals(geo.vertices, geo.faces)[corners] * w).sum(1)
+        vn = vertex_normals(geo.vertices, geo.faces) if vnormals is None else vnormals
+        n = _interpolate(vn, corners, w)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-20)
     else:
         n = (_face_normals(geo.vertices, geo.faces) if face_normals is None else face_normals)[face]
@@ -287,7 +317,7 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
             facing = np.where((n * d).sum(-1, keepdims=True) > 0, -n, n)  # the side the ray sees
             cos, gain = np.maximum((facing * np.asarray(light[0], n.dtype)).sum(-1), 0.0), float(light[1])
         shade = (ambient + (1.0 - ambient) * cos)[:, None] * gain
-        col = np.float32(GREY) if geo.colors is None else (geo.colors[corners] * w).sum(1)
+        col = np.float32(GREY) if geo.colors is None else _interpolate(geo.colors, corners, w)
         out.rgb.reshape(-1, 3)[idx] = np.clip(col * shade + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -315,21 +345,58 @@ def render(camera: Camera, meshes: list[MeshInstance], smooth: bool = False, amb
     ``light`` (camera-frame unit direction towards a directional light, intensity) replaces the
     default light at the camera.
     """
-    maps = _check_maps(maps)
+    return render_views([View(camera)], meshes, smooth, ambient, maps, device, light)[0]
 
+
+@dataclass(frozen=True)
+class View:
+    """A camera looking at the meshes: ``R``, ``t`` map the meshes' frame into the camera's
+    (X' = R X + t; None = the meshes are in its frame); ``colors`` (V, 3) replaces the vertex
+    colours of the meshes concatenated in order (None = their own)."""
+
+    camera: Camera
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    colors: np.ndarray | None = None
+
+    def moved(self, vertices: np.ndarray) -> np.ndarray:
+        return vertices if self.R is None else vertices @ np.asarray(self.R, np.float32).T + np.float32(self.t)
+
+
+def render_views(views: list[View], meshes: list[MeshInstance], smooth: bool = False, ambient: float = 0.3,
+                 maps=None, device: str = "cpu", light: tuple[np.ndarray, float] | None = None) -> list[RenderOutput]:
+    """Render the same meshes from several cameras -> one RenderOutput (B = 1) per view.
+
+    The views share one BVH and one set of vertex normals (each view's rays are moved into the
+    meshes' frame): a second view of a 14 k-vertex body costs its rays, not another build.
+    Arguments as in :func:`render`; ``light`` is in the meshes' frame.
+    """
+    maps = _check_maps(maps)
     geo = _Geometry.from_meshes(meshes)
-    out = _empty(1, camera.height, camera.width)
+    outs = [_empty(1, v.camera.height, v.camera.width) for v in views]
     if len(geo.faces) == 0:
-        return out
-    sel, kept = _covered_pixels(camera, geo.vertices, geo.faces)
-    kept = np.flatnonzero(kept)
-    dirs = _rays(camera)[sel]
+        return outs
+    covered = [_covered_pixels(v.camera, v.moved(geo.vertices), geo.faces) for v in views]
+    # Faces that no view's pixel centre can hit are left out of the BVH (on a body at 640 x 480,
+    # about half its faces, and the BVH build costs more than the rays).
+    kept = np.flatnonzero(np.logical_or.reduce([faces_kept for _, faces_kept in covered]))
     # A per-frame BVH serves few rays: the fast (Morton) build wins over a better-traced tree.
     scene = _ray_scene(geo.vertices, geo.faces[kept], device, quality="low")
-    face, t, u, v = scene.first_hit(np.zeros_like(dirs), dirs)
-    face = np.where(face >= 0, kept[face.clip(0)], -1)
-    _fill(out, sel, geo, face, t, u, v, dirs, dirs, smooth, ambient, maps, light)
-    return out
+    vnormals = vertex_normals(geo.vertices, geo.faces) if smooth and maps & {"normal", "rgb"} else None
+    for view, out, (sel, _) in zip(views, outs, covered):
+        dirs_cam = _rays(view.camera)[sel]
+        origins, dirs = np.zeros_like(dirs_cam), dirs_cam
+        if view.R is not None:
+            # Meshes' frame: origin -R^T t, direction R^T d (a rigid map keeps the ray parameter t).
+            R = np.asarray(view.R, np.float32)
+            origins, dirs = np.broadcast_to(-(R.T @ np.float32(view.t)), dirs.shape), dirs_cam @ R
+        face, t, u, v = scene.first_hit(origins, dirs)
+        face = np.where(face >= 0, kept[face.clip(0)], -1)
+        g = geo if view.colors is None else replace(geo, colors=np.asarray(view.colors, np.float32))
+        _fill(out, sel, g, face, t, u, v, dirs, dirs_cam, smooth, ambient, maps, light, vnormals=vnormals)
+        if view.R is not None and "normal" in maps:
+            out.normal = out.normal @ np.asarray(view.R, np.float32).T
+    return outs
 
 
 def render_frames(camera: Camera, frames: list[list[MeshInstance]], smooth: bool = False,

@@ -43,36 +43,47 @@ def _scale_extras(ctx) -> dict:
     return {"scale_curve": [], "scale": om.scale, "scale_note": f"{why}; scale {om.scale:.4g}"}
 
 
-def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, overlay: bool = True) -> None:
-    """object.obj, scene.glb, overlay.mp4 (with ``overlay``: a long video's windows leave it to the
-    whole video's), recording.rrd (when rerun is installed), report.html."""
+def frame_sinks(out, camera, cfg) -> list:
+    """The per-frame outputs of a run folder: overlay.mp4 and, when rerun-sdk is installed,
+    recording.rrd (else recording.rrd.txt says why there is none)."""
     from cari4d.core.errors import BackendUnavailable
+    from cari4d.viz.overlay import OverlaySink
+
+    sinks = [OverlaySink(out / "overlay.mp4", camera, cfg.overlay_stride)]
+    try:
+        from cari4d.viz.rerun_log import RerunSink
+
+        sinks.append(RerunSink(out / "recording.rrd", camera, camera.fps, depth=cfg.rrd_depth))
+    except BackendUnavailable as exc:
+        (out / "recording.rrd.txt").write_text(f"{exc}\n")
+    return sinks
+
+
+def write_frame_outputs(chunks, reader, out, camera, cfg, progress) -> None:
+    """overlay.mp4 and recording.rrd of a track given whole or in pieces, in one pass over the input
+    frames; ``progress(done, total)``."""
+    from cari4d.viz.frame_pass import draw_frames
+
+    total = -(-len(reader) // max(1, cfg.overlay_stride))
+    draw_frames(chunks, reader, frame_sinks(out, camera, cfg), cfg.overlay_stride, lambda d: progress(d, total))
+
+
+def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, videos: bool = True) -> None:
+    """object.obj, scene.glb, report.html and, with ``videos`` (a long video's windows leave them to
+    the whole video's), overlay.mp4 and recording.rrd."""
     from cari4d.core.files import atomic_writer
     from cari4d.viz.glb import write_animated_glb
-    from cari4d.viz.overlay import write_overlay_video
     from cari4d.viz.report import write_report
 
     out = ctx.out
     obj = ctx.outputs["object_metric"].mesh
     with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
         obj.to_trimesh().export(f, file_type="obj")
-    steps = 4
-    ctx.progress(0, steps)
     write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
-    ctx.progress(1, steps)
-    if overlay:
-        write_overlay_video(track, ctx.reader, out / "overlay.mp4", stride=ctx.cfg.overlay_stride)
-    ctx.progress(2, steps)
-    try:
-        from cari4d.viz.rerun_log import write_rerun_recording
-
-        write_rerun_recording(track, ctx.reader, out / "recording.rrd", stride=ctx.cfg.overlay_stride,
-                              depth=ctx.cfg.rrd_depth)
-    except BackendUnavailable as exc:
-        (out / "recording.rrd.txt").write_text(f"{exc}\n")
-    ctx.progress(3, steps)
+    if videos:
+        write_frame_outputs([track], ctx.reader, out, ctx.camera, ctx.cfg, ctx.progress)
     extra = {**_scale_extras(ctx), "selection_jumps": ctx.outputs["object_track"].jumps,
-             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4" if overlay else None}
+             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4" if videos else None}
     masks = ctx.outputs["object_masks"]
     start = object_mask_at(ctx, masks.frame)
     if start is not None:
@@ -85,4 +96,3 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, ov
 
         extra["gt_contacts"] = load_result(gt_path).contacts
     write_report(out, track, run_info, metrics, extra)
-    ctx.progress(4, steps)

@@ -205,9 +205,9 @@ def run_stages(reader, out: Path, cfg: RunConfig, from_stage: str | None, displa
 
 
 def finish_run(ctx: RunContext, records: dict, display: ProgressDisplay, outputs: bool, t_start: float,
-               overlay: bool = True) -> HOITrack:
+               videos: bool = True) -> HOITrack:
     """result.npz, run.json (the metrics when the sequence has ground truth) and, with ``outputs``,
-    the visual outputs (``overlay``: overlay.mp4 among them)."""
+    the visual outputs (``videos``: overlay.mp4 and recording.rrd among them)."""
     out = ctx.out
     track = stages.assemble_result(ctx)
     save_result(out / "result.npz", track)
@@ -218,7 +218,7 @@ def finish_run(ctx: RunContext, records: dict, display: ProgressDisplay, outputs
     if outputs:
         ctx.progress = display.stage("outputs")
         with measure(records.setdefault("outputs", {})):
-            final_outputs.write_outputs(ctx, track, run_info, metrics, overlay=overlay)
+            final_outputs.write_outputs(ctx, track, run_info, metrics, videos=videos)
         display.finish()
         run_info["stages"]["outputs"] = records["outputs"]
         write_run_info(out, run_info)
@@ -227,8 +227,8 @@ def finish_run(ctx: RunContext, records: dict, display: ProgressDisplay, outputs
 
 def run_windows(reader, out: Path, cfg: RunConfig, from_stage: str | None, display: ProgressDisplay,
                 outputs: bool) -> None:
-    """A long video window by window (run/windows.py), then its stitched result.npz, run.json and
-    overlay.mp4 (run/stitch.py)."""
+    """A long video window by window (run/windows.py), then its stitched result.npz, run.json,
+    overlay.mp4 and recording.rrd (run/stitch.py)."""
     from cari4d.io.frame_window import FrameWindow
 
     plan = windows.plan_windows(len(reader), cfg.windows.frames, cfg.windows.overlap)
@@ -244,7 +244,7 @@ def run_windows(reader, out: Path, cfg: RunConfig, from_stage: str | None, displ
             window = FrameWindow(reader, start, stop, None if carry is None else carry.mask)
             ctx, stage_records = run_stages(window, folder, windows.window_config(cfg, carry), from_stage, display,
                                             carry)
-            finish_run(ctx, stage_records, display, outputs, time.perf_counter(), overlay=False)
+            finish_run(ctx, stage_records, display, outputs, time.perf_counter(), videos=False)
         # each stage resets the peak: the window's is the highest of its stages'
         record["peak_rss_mb"] = max((r.get("peak_rss_mb") or 0.0) for r in stage_records.values())
         records.append(record)
@@ -258,8 +258,7 @@ def run_windows(reader, out: Path, cfg: RunConfig, from_stage: str | None, displ
 def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict], display: ProgressDisplay,
                     outputs: bool, t_start: float) -> None:
     """The whole video's result.npz, run.json (every window's stages summed, the windows listed)
-    and, with ``outputs``, overlay.mp4."""
-    from cari4d.viz.overlay import write_overlay_chunks
+    and, with ``outputs``, overlay.mp4 and recording.rrd."""
 
     folders = [out / r["folder"] for r in records]
     stitch_record: dict = {}
@@ -278,11 +277,10 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
     write_run_info(out, run_info)
     if not outputs:
         return
-    progress = display.stage("overlay")
-    with measure(stages.setdefault("overlay", {})):
-        write_overlay_chunks(stitch.segments(folders, plan, blends, keys), reader, out / "overlay.mp4",
-                             cfg.overlay_stride,
-                             lambda done, _: progress(done, -(-len(reader) // max(1, cfg.overlay_stride))))
+    progress = display.stage("videos")
+    with measure(stages.setdefault("videos", {})):
+        final_outputs.write_frame_outputs(stitch.segments(folders, plan, blends, keys), reader, out, reader.camera,
+                                          cfg, progress)
     display.finish()
     run_info["total_seconds"] = round(time.perf_counter() - t_start, 3)
     write_run_info(out, run_info)

@@ -10,7 +10,7 @@ threshold, in both views.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +18,7 @@ import numpy as np
 
 from cari4d.core.types import Camera, Frame, HOITrack
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, body_is_stand_in, hand_positions, input_rgb, object_colors, pad_even,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, body_is_stand_in, hand_positions, object_colors, pad_even,
     solid_colors,
 )
 
@@ -31,6 +31,9 @@ class OverlayConfig:
     side_angle_deg: float = 90.0  # orbit of the side camera about the vertical axis
     side_margin: float = 0.8  # the scene spans at most this fraction of the side view
     side_background: tuple[int, int, int] = (40, 40, 48)
+    # The side view is drawn at this fraction of the frame's size and enlarged: it is there to
+    # judge depth, not detail, and at half size its rays cost a quarter.
+    side_scale: float = 0.5
     crf: int = 20  # H.264 quality (lower = better, larger)
     # libx264 "veryfast": 2.8x less encoding CPU than its default "medium" on our overlays, and no
     # larger at this crf (measured on the demo: 0.85 vs 2.41 s, 332 vs 480 kB for 60 frames).
@@ -90,9 +93,22 @@ def _contact_uv(camera: Camera, hands: np.ndarray, contacts: np.ndarray, thresho
 
 
 def _composite(base: np.ndarray, rendered, alpha: float) -> np.ndarray:
-    fg = rendered.foreground[0][..., None]
-    mix = (1.0 - alpha) * base.astype(np.float32) + alpha * rendered.rgb[0].astype(np.float32)
-    return np.where(fg, mix.round().astype(np.uint8), base)
+    """The rendering blended over ``base`` where it has a surface."""
+    import cv2
+
+    out = base.copy()
+    # OpenCV's blend and masked copy: the same pixels as NumPy's, a twentieth of the time.
+    mixed = cv2.addWeighted(base, 1.0 - alpha, rendered.rgb[0], alpha, 0.0)
+    cv2.copyTo(mixed, rendered.foreground[0].view(np.uint8), out)
+    return out
+
+
+def _scaled(camera: Camera, scale: float) -> Camera:
+    """The camera's whole image at ``scale`` of its size."""
+    if scale >= 1.0:
+        return camera
+    size = (max(1, round(camera.height * scale)), max(1, round(camera.width * scale)))
+    return camera.crop((0, 0, camera.width, camera.height), size)
 
 
 def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, human_faces: np.ndarray,
@@ -105,28 +121,78 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     hands (2, 3) left/right marker points; contacts (2,) probabilities; ``body`` False leaves the
     body out (the arm-only stand-in), markers kept.
     """
-    from cari4d.geometry.render import MeshInstance, render
+    import cv2
+
+    from cari4d.geometry.render import MeshInstance, View, render_views
 
     cfg = cfg or OverlayConfig()
     H, W = camera.height, camera.width
     radius = max(2.0, cfg.marker_radius_frac * float(np.hypot(H, W)))
-    human_rgb = solid_colors(len(human_vertices), HUMAN_COLOR)
     # Over the input the object is tinted in one colour: in its own colours a misplaced object
-    # would blend into the real one and the alignment could not be judged.
-    tinted = [MeshInstance(human_vertices, human_faces, human_rgb),
+    # would blend into the real one and the alignment could not be judged. The side view shows
+    # its own colours.
+    meshes = [MeshInstance(human_vertices, human_faces, solid_colors(len(human_vertices), HUMAN_COLOR)),
               MeshInstance(object_vertices, object_faces, solid_colors(len(object_vertices), OBJECT_COLOR))]
-    meshes = [tinted[0], MeshInstance(object_vertices, object_faces, object_rgb)]
     if not body:
-        tinted, meshes = tinted[1:], meshes[1:]
-    maps = ("instance", "rgb")  # the only maps an overlay reads
-    front = _composite(np.asarray(rgb, np.uint8), render(camera, tinted, smooth=True, maps=maps), cfg.alpha)
+        meshes = meshes[1:]
+    side_colors = np.concatenate([m.vertex_colors for m in meshes[:-1]] + [object_rgb])
+    side_view = View(_scaled(camera, cfg.side_scale), view.R, view.offset - view.R @ view.centre, side_colors)
+    front_r, side_r = render_views([View(camera), side_view], meshes, smooth=True, maps=("instance", "rgb"))
+    front = _composite(np.ascontiguousarray(rgb, np.uint8), front_r, cfg.alpha)
     front = _markers(front, _contact_uv(camera, hands, contacts, cfg.contact_threshold), radius)
-    side_meshes = [MeshInstance(view.apply(m.vertices), m.faces, m.vertex_colors) for m in meshes]
-    side_r = render(camera, side_meshes, smooth=True, maps=maps)
-    side = np.where(side_r.foreground[0][..., None], side_r.rgb[0],
-                    np.asarray(cfg.side_background, np.uint8)).astype(np.uint8)
+    side = np.empty_like(side_r.rgb[0])
+    side[:] = cfg.side_background
+    cv2.copyTo(side_r.rgb[0], side_r.foreground[0].view(np.uint8), side)
+    if side.shape[:2] != (H, W):
+        side = cv2.resize(side, (W, H), interpolation=cv2.INTER_LINEAR)
     side = _markers(side, _contact_uv(camera, view.apply(hands), contacts, cfg.contact_threshold), radius)
     return np.concatenate([front, side], axis=1)
+
+
+class OverlaySink:
+    """overlay.mp4 as a frame sink (viz/frame_pass.py): frames are drawn as they come; the side
+    camera is placed from the first piece and kept, so that the side view does not jitter. The
+    video is written under a temporary name and renamed when complete."""
+
+    needs_masks = False
+    needs_depth = False
+
+    def __init__(self, path: str | Path, camera: Camera, stride: int = 1, cfg: OverlayConfig | None = None):
+        self.path, self.camera, self.cfg = Path(path), camera, cfg or OverlayConfig()
+        self.stride = max(1, int(stride))
+        self._tmp = self.path.with_name(self.path.stem + ".partial" + self.path.suffix)
+        self._writer = self._view = self._piece = None
+
+    def __enter__(self):
+        from cari4d.io.video import VideoWriter
+
+        self._writer = VideoWriter(self._tmp, fps=self.camera.fps / self.stride, crf=self.cfg.crf,
+                                   preset=self.cfg.preset)
+        return self
+
+    def start_piece(self, track: HOITrack) -> None:
+        if self._view is None:
+            picks = np.arange(0, track.num_frames, self.stride)
+            scene = np.concatenate([track.human.vertices[picks, ::7].reshape(-1, 3),
+                                    track.object.posed_vertices()[picks].reshape(-1, 3)])
+            self._view = side_view(self.camera, scene, self.cfg.side_angle_deg, self.cfg.side_margin)
+        self._piece = (track, hand_positions(track), not body_is_stand_in(track), object_colors(track))
+
+    def frame(self, i: int, frame: Frame | None) -> None:
+        track, hands, body, obj_rgb = self._piece
+        obj = track.object
+        img = overlay_frame(self.camera, frame.rgb, track.human.vertices[i], track.human.faces, obj.posed_vertices(i),
+                            obj.faces, obj_rgb, hands[i], track.contacts[i], self._view, self.cfg, body=body)
+        self._writer.write(pad_even(img))
+
+    def __exit__(self, exc_type, *_) -> None:
+        self._piece = None
+        try:
+            self._writer.close()
+            if exc_type is None:
+                self._tmp.replace(self.path)
+        finally:
+            self._tmp.unlink(missing_ok=True)
 
 
 def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Path, stride: int = 1,
@@ -140,57 +206,9 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     called after each written frame. The file is written to a temporary name and renamed, so an
     interrupted call leaves no half-written video.
     """
-    picks = np.arange(0, track.num_frames, max(1, int(stride)))
+    from cari4d.viz.frame_pass import draw_frames
 
-    def counted(done: int, _total: int) -> None:
-        if progress is not None:
-            progress(done, len(picks))
-
-    return write_overlay_chunks([track], reader, path, stride, counted, cfg, camera)
-
-
-def write_overlay_chunks(chunks: Iterable[HOITrack], reader, path: str | Path, stride: int = 1,
-                         progress: Callable[[int, int], None] | None = None, cfg: OverlayConfig | None = None,
-                         camera: Camera | None = None) -> Path:
-    """overlay.mp4 of a track given in consecutive pieces (a long video's, run/stitch.py), each
-    piece in memory only while it is drawn: frames whose position in the whole track is a
-    multiple of ``stride``; the side view is placed from the first piece and kept.
-    ``progress(done, None)`` after each written frame."""
-    from itertools import chain
-
-    from cari4d.io.video import VideoWriter
-
-    chunks = iter(chunks)
-    first = next(chunks)
-    chunks = chain([first], chunks)
-    cfg = cfg or OverlayConfig()
-    camera = camera or reader.camera
-    path = Path(path)
-    stride = max(1, int(stride))
-    # One side camera for the whole track so that the side view does not jitter.
-    picks = np.arange(0, first.num_frames, stride)
-    scene = np.concatenate([first.human.vertices[picks, ::7].reshape(-1, 3),
-                            first.object.posed_vertices()[picks].reshape(-1, 3)])
-    view = side_view(camera, scene, cfg.side_angle_deg, cfg.side_margin)
-    del first, scene  # the first piece is held only until it is drawn
-    tmp = path.with_name(path.stem + ".partial" + path.suffix)
-    try:
-        with VideoWriter(tmp, fps=camera.fps / stride, crf=cfg.crf, preset=cfg.preset) as writer:
-            done = seen = 0
-            for track in chunks:
-                obj, hands = track.object, hand_positions(track)
-                body, obj_rgb = not body_is_stand_in(track), object_colors(track)
-                for i in range((-seen) % stride, track.num_frames, stride):
-                    rgb = input_rgb(reader, int(track.frames[i]))
-                    img = overlay_frame(camera, rgb, track.human.vertices[i], track.human.faces,
-                                        obj.posed_vertices(i), obj.faces, obj_rgb, hands[i], track.contacts[i], view,
-                                        cfg, body=body)
-                    writer.write(pad_even(img))
-                    done += 1
-                    if progress is not None:
-                        progress(done, None)
-                seen += track.num_frames
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    total = len(range(0, track.num_frames, max(1, int(stride))))
+    sink = OverlaySink(path, camera or reader.camera, stride, cfg)
+    draw_frames([track], reader, [sink], stride, None if progress is None else lambda done: progress(done, total))
+    return Path(path)

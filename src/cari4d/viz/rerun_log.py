@@ -30,8 +30,7 @@ from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.core.types import HOITrack
 from cari4d.geometry.render import vertex_normals
 from cari4d.viz._common import (
-    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, body_is_stand_in, frame_times, hand_positions, input_frame,
-    object_colors,
+    CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, body_is_stand_in, hand_positions, object_colors,
 )
 
 RECORDING_NAME = "recording.rrd"
@@ -60,24 +59,74 @@ def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECOR
     Frames ``0, stride, ...`` of the track are logged. ``fps`` defaults to the camera's (else 30).
     The file is written under a temporary name and renamed when complete.
     """
-    rr = _import_rerun()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    camera = getattr(reader, "camera", None)
-    fps = fps or (camera.fps if camera is not None else 30.0)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    rec = rr.new_recording("cari4d", recording_id=str(uuid.uuid4()), make_default=False)
-    try:
-        rec.save(str(tmp))
-        _log_static(rr, rec, track, camera)
-        _log_frames(rr, rec, track, reader, max(1, int(stride)), fps, jpeg_quality, depth)
-        rec.flush(blocking=True)
-        rr.disconnect(recording=rec)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    from cari4d.viz.frame_pass import draw_frames
+
+    sink = RerunSink(path, getattr(reader, "camera", None), fps, jpeg_quality, depth, inputs=reader is not None)
+    draw_frames([track], reader, [sink], stride)
+    return Path(path)
+
+
+class RerunSink:
+    """recording.rrd as a frame sink (viz/frame_pass.py). The static entities come from the first
+    piece of the track; times count from its first frame. Raises BackendUnavailable at
+    construction when rerun-sdk is missing."""
+
+    needs_masks = True
+
+    def __init__(self, path: str | Path, camera=None, fps: float | None = None, jpeg_quality: int = 85,
+                 depth: bool = False, inputs: bool = True):
+        self.rr = _import_rerun()
+        self.path, self.camera = Path(path), camera
+        self.fps = fps or (camera.fps if camera is not None else 30.0)
+        self.jpeg_quality, self.needs_depth, self.inputs = jpeg_quality, depth, inputs
+        self._tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}.tmp")
+        self._rec = self._first_frame = self._piece = None
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._rec = self.rr.new_recording("cari4d", recording_id=str(uuid.uuid4()), make_default=False)
+        self._rec.save(str(self._tmp))
+        return self
+
+    def start_piece(self, track: HOITrack) -> None:
+        if self._first_frame is None:
+            self._first_frame = int(track.frames[0])
+            _log_static(self.rr, self._rec, track, self.camera if self.inputs else None)
+        self._piece = (track, hand_positions(track), not body_is_stand_in(track))
+
+    def frame(self, i: int, frame) -> None:
+        rr, rec = self.rr, self._rec
+        track, hands, body = self._piece
+        h, o = track.human, track.object
+        t = int(track.frames[i])
+        rec.set_time_sequence("frame", t)
+        rec.set_time_seconds("time", (t - self._first_frame) / float(self.fps))
+        if frame is not None and self.inputs:
+            _log_inputs(rr, rec, frame, self.jpeg_quality, self.needs_depth)
+        if body:
+            rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
+                                                         vertex_normals=vertex_normals(h.vertices[i], h.faces)))
+        rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
+        for s, side in enumerate(SIDES):
+            p = float(track.contacts[i, s])
+            rec.log(f"contacts/{side}", rr.Scalar(p))
+            if np.isfinite(hands[i, s]).all():
+                color = CONTACT_COLOR if p > 0.5 else _IDLE_HAND
+                rec.log(f"world/hands/{side}", rr.Points3D(hands[i, s][None], colors=[color], radii=0.02))
+        if o.visibility is not None:
+            rec.log("object/visibility", rr.Scalar(float(o.visibility[i])))
+
+    def __exit__(self, exc_type, *_) -> None:
+        self._piece = None
+        try:
+            if exc_type is None:
+                self._rec.flush(blocking=True)
+            self.rr.disconnect(recording=self._rec)
+            if exc_type is None:
+                os.replace(self._tmp, self.path)
+        finally:
+            if self._tmp.exists():
+                self._tmp.unlink()
 
 
 def _log_static(rr, rec, track: HOITrack, camera) -> None:
@@ -98,31 +147,6 @@ def _log_static(rr, rec, track: HOITrack, camera) -> None:
                                                      albedo_factor=(*HUMAN_COLOR, 255)), static=True)
     for side in SIDES:
         rec.log(f"contacts/{side}", rr.SeriesLine(name=f"{side} hand contact"), static=True)
-
-
-def _log_frames(rr, rec, track: HOITrack, reader, stride: int, fps: float, jpeg_quality: int, depth: bool) -> None:
-    h, o = track.human, track.object
-    hands = hand_positions(track)
-    times = frame_times(track, fps)
-    body = not body_is_stand_in(track)
-    for i in range(0, track.num_frames, stride):
-        t = int(track.frames[i])
-        rec.set_time_sequence("frame", t)
-        rec.set_time_seconds("time", float(times[i]))
-        if reader is not None:
-            _log_inputs(rr, rec, input_frame(reader, t, depth), jpeg_quality, depth)
-        if body:
-            rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
-                                                         vertex_normals=vertex_normals(h.vertices[i], h.faces)))
-        rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
-        for s, side in enumerate(SIDES):
-            p = float(track.contacts[i, s])
-            rec.log(f"contacts/{side}", rr.Scalar(p))
-            if np.isfinite(hands[i, s]).all():
-                color = CONTACT_COLOR if p > 0.5 else _IDLE_HAND
-                rec.log(f"world/hands/{side}", rr.Points3D(hands[i, s][None], colors=[color], radii=0.02))
-        if o.visibility is not None:
-            rec.log("object/visibility", rr.Scalar(float(o.visibility[i])))
 
 
 def _log_inputs(rr, rec, frame, jpeg_quality: int, depth: bool) -> None:
