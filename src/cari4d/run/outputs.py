@@ -43,13 +43,15 @@ def _scale_extras(ctx) -> dict:
     return {"scale_curve": [], "scale": om.scale, "scale_note": f"{why}; scale {om.scale:.4g}"}
 
 
-def frame_sinks(out, camera, cfg) -> list:
-    """The per-frame outputs of a run folder: overlay.mp4 and, when rerun-sdk is installed,
-    recording.rrd (else recording.rrd.txt says why there is none)."""
+def frame_sinks(out, camera, cfg, total: int) -> list:
+    """The per-frame outputs of a run folder: overlay.mp4 (keeping the report's stills of its
+    ``total`` frames) and, when rerun-sdk is installed, recording.rrd (else recording.rrd.txt says
+    why there is none)."""
     from cari4d.core.errors import BackendUnavailable
     from cari4d.viz.overlay import OverlaySink
+    from cari4d.viz.report import still_positions
 
-    sinks = [OverlaySink(out / "overlay.mp4", camera, cfg.overlay_stride)]
+    sinks = [OverlaySink(out / "overlay.mp4", camera, cfg.overlay_stride, keep=still_positions(total))]
     try:
         from cari4d.viz.rerun_log import RerunSink
 
@@ -59,13 +61,15 @@ def frame_sinks(out, camera, cfg) -> list:
     return sinks
 
 
-def write_frame_outputs(chunks, reader, out, camera, cfg, progress) -> None:
+def write_frame_outputs(chunks, reader, out, camera, cfg, progress) -> dict:
     """overlay.mp4 and recording.rrd of a track given whole or in pieces, in one pass over the input
-    frames; ``progress(done, total)``."""
+    frames; ``progress(done, total)``. Returns the overlay's stills for the report."""
     from cari4d.viz.frame_pass import draw_frames
 
     total = -(-len(reader) // max(1, cfg.overlay_stride))
-    draw_frames(chunks, reader, frame_sinks(out, camera, cfg), cfg.overlay_stride, lambda d: progress(d, total))
+    sinks = frame_sinks(out, camera, cfg, total)
+    draw_frames(chunks, reader, sinks, cfg.overlay_stride, lambda d: progress(d, total))
+    return sinks[0].stills
 
 
 def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, videos: bool = True) -> None:
@@ -80,10 +84,10 @@ def write_outputs(ctx, track: HOITrack, run_info: dict, metrics: dict | None, vi
     with atomic_writer(out / "object.obj") as f:  # a full disk must not leave half a mesh
         obj.to_trimesh().export(f, file_type="obj")
     write_animated_glb(track, out / "scene.glb", fps=ctx.camera.fps, camera=ctx.camera)
-    if videos:
-        write_frame_outputs([track], ctx.reader, out, ctx.camera, ctx.cfg, ctx.progress)
+    stills = write_frame_outputs([track], ctx.reader, out, ctx.camera, ctx.cfg, ctx.progress) if videos else None
     extra = {**_scale_extras(ctx), "selection_jumps": ctx.outputs["object_track"].jumps,
-             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4" if videos else None}
+             "loss_log": ctx.outputs["joint_opt"].loss_log, "overlay_video": out / "overlay.mp4" if videos else None,
+             "overlay_stills": stills}
     masks = ctx.outputs["object_masks"]
     start = object_mask_at(ctx, masks.frame)
     if start is not None:

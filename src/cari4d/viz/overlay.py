@@ -152,14 +152,17 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
 class OverlaySink:
     """overlay.mp4 as a frame sink (viz/frame_pass.py): frames are drawn as they come; the side
     camera is placed from the first piece and kept, so that the side view does not jitter. The
-    video is written under a temporary name and renamed when complete."""
+    video is written under a temporary name and renamed when complete. ``keep``: which video frames
+    (0, 1, ... in the order drawn) to keep in ``stills`` (the report shows them)."""
 
     needs_masks = False
     needs_depth = False
 
-    def __init__(self, path: str | Path, camera: Camera, stride: int = 1, cfg: OverlayConfig | None = None):
+    def __init__(self, path: str | Path, camera: Camera, stride: int = 1, cfg: OverlayConfig | None = None,
+                 keep=()):
         self.path, self.camera, self.cfg = Path(path), camera, cfg or OverlayConfig()
         self.stride = max(1, int(stride))
+        self.keep, self.stills, self._drawn = {int(k) for k in keep}, {}, 0
         self._tmp = self.path.with_name(self.path.stem + ".partial" + self.path.suffix)
         self._writer = self._view = self._piece = None
 
@@ -183,7 +186,11 @@ class OverlaySink:
         obj = track.object
         img = overlay_frame(self.camera, frame.rgb, track.human.vertices[i], track.human.faces, obj.posed_vertices(i),
                             obj.faces, obj_rgb, hands[i], track.contacts[i], self._view, self.cfg, body=body)
-        self._writer.write(pad_even(img))
+        img = pad_even(img)
+        self._writer.write(img)
+        if self._drawn in self.keep:
+            self.stills[self._drawn] = img
+        self._drawn += 1
 
     def __exit__(self, exc_type, *_) -> None:
         self._piece = None

@@ -62,12 +62,17 @@ def _run_section(track: HOITrack, run_info: dict) -> str:
     return f'<div class="cols">{"".join(parts)}</div>{note}'
 
 
-def _overlay_section(out_dir: Path, video: Path | None) -> str:
+def still_positions(n: int) -> np.ndarray:
+    """Which of a video's ``n`` frames the report shows as stills."""
+    return np.unique(np.linspace(0, n - 1, min(N_STILLS, n)).round().astype(int)) if n else np.zeros(0, int)
+
+
+def _overlay_section(out_dir: Path, video: Path | None, stills: dict | None = None) -> str:
     if video is None or not video.is_file():
         return na("overlay.mp4 was not written")
     parts = []
     try:
-        parts.append(_stills(video))
+        parts.append(_stills_html(stills if stills is not None else _decode_stills(video)))
     except Exception as exc:  # a broken video must not take the whole report down
         parts.append(na(f"could not decode {video.name}: {type(exc).__name__}"))
     size = video.stat().st_size
@@ -83,19 +88,20 @@ def _overlay_section(out_dir: Path, video: Path | None) -> str:
     return "".join(parts)
 
 
-def _stills(video: Path) -> str:
+def _decode_stills(video: Path) -> dict:
+    """{video frame index: (H, W, 3) image} at `still_positions`, decoded from the video."""
     from cari4d.io.video import VideoReader
 
     reader = VideoReader(video, cache_frames=1)
     try:
-        n = len(reader)
-        picks = np.unique(np.linspace(0, n - 1, min(N_STILLS, n)).round().astype(int))
-        figs = []
-        for t in picks:
-            figs.append(f"<figure>{img(image_b64(reader[int(t)], 520), f'frame {t}')}"
-                        f"<figcaption>video frame {t}</figcaption></figure>")
+        return {int(t): reader[int(t)] for t in still_positions(len(reader))}
     finally:
         reader.close()
+
+
+def _stills_html(stills: dict) -> str:
+    figs = [f"<figure>{img(image_b64(image, 520), f'frame {t}')}<figcaption>video frame {t}</figcaption></figure>"
+            for t, image in sorted(stills.items())]
     return f'<div class="stills">{"".join(figs)}</div>'
 
 
@@ -183,7 +189,7 @@ def render_report(out_dir: str | Path, track: HOITrack, run_info: dict | None = 
     video = extra.get("overlay_video", out_dir / "overlay.mp4")
     bodies = {
         "Run": _run_section(track, run_info),
-        "Overlay": _overlay_section(out_dir, None if video is None else Path(video)),
+        "Overlay": _overlay_section(out_dir, None if video is None else Path(video), extra.get("overlay_stills")),
         "Object mask": _mask_section(extra.get("object_mask")),
         "Per-stage timings": timings_section(run_info),
         "Scale search": scale_section(extra.get("scale_curve"), extra.get("scale"), extra.get("scale_note")),
@@ -217,7 +223,8 @@ def write_report(out_dir: str | Path, track: HOITrack, run_info: dict | None = N
         of the frame the masks start from, ``selection_jumps`` [dict] (frame spans ``gap_start`` ->
         ``target``), ``loss_log`` {term: [values]} (with ``total``, and ``step`` and ``lr``, which
         are never plotted as losses), ``gt_contacts`` (T, 2), ``overlay_video`` path (default
-        out_dir/overlay.mp4; embedded when at most 20 MB, linked always).
+        out_dir/overlay.mp4; embedded when at most 20 MB, linked always), ``overlay_stills``
+        {video frame index: image} at `still_positions` (decoded from the video when absent).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -37,11 +37,12 @@ video{max-width:100%;width:720px;height:auto;margin-top:8px}code{font-size:12px}
 """
 
 
-def figure(width: float = 7.5, height: float = 2.8):
+def figure(width: float = 7.5, height: float = 2.8, layout: str | None = "constrained"):
+    """A figure for the report (``layout=None``: the caller places the axes)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
+    fig = Figure(figsize=(width, height), dpi=100, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 

@@ -174,7 +174,12 @@ def _terms_plot(steps, terms: dict) -> str:
     names = list(terms)
     cols = min(GRID_COLUMNS, len(names))
     rows = math.ceil(len(names) / cols)
-    fig = figure(10.0, 1.75 * rows + 0.35)
+    height = 1.75 * rows + 0.35
+    # Placed by hand: the constrained layout of a grid of a dozen axes took longer than drawing it
+    # (1.7 of 2.0 s on a 300-frame run).
+    fig = figure(10.0, height, layout=None)
+    fig.subplots_adjust(left=0.05, right=0.99, top=1.0 - 0.3 / height, bottom=0.45 / height, wspace=0.3,
+                        hspace=0.55)
     axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
     for k, ax in enumerate(axes.flat):
         if k >= len(names):

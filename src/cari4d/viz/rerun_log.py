@@ -150,7 +150,12 @@ def _log_static(rr, rec, track: HOITrack, camera) -> None:
 
 
 def _log_inputs(rr, rec, frame, jpeg_quality: int, depth: bool) -> None:
-    rec.log("world/camera/image", rr.Image(frame.rgb).compress(jpeg_quality=jpeg_quality))
+    import cv2
+
+    # OpenCV's JPEG encoder: half the CPU of rerun's own `Image.compress` (PIL), the same archetype.
+    bgr = cv2.cvtColor(np.ascontiguousarray(frame.rgb, np.uint8), cv2.COLOR_RGB2BGR)
+    _, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    rec.log("world/camera/image", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
     if depth and frame.depth is not None:
         # millimetres as uint16, like the input's depth PNGs: half the size of float32 metres
         mm = np.clip(np.nan_to_num(frame.depth) * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
