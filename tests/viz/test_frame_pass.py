@@ -50,7 +50,7 @@ class Recorder:
         self.pieces += 1
         self.track = track
 
-    def frame(self, i, frame):
+    def frame(self, i, frame, shared):
         t = int(self.track.frames[i])
         if t == self.fail_at:
             raise RuntimeError("disk full")
@@ -84,3 +84,22 @@ def test_a_failing_sink_leaves_no_partial_video(tmp_path):
     with pytest.raises(RuntimeError, match="disk full"):
         draw_frames([track], reader, [OverlaySink(tmp_path / "o.mp4", reader.camera), rec])
     assert rec.closed_with is RuntimeError and list(tmp_path.iterdir()) == []
+
+
+def test_sinks_share_what_they_compute_of_a_frame(monkeypatch):
+    from cari4d.geometry import render
+    from cari4d.viz.frame_pass import body_normals
+
+    calls = []
+    real = render.vertex_normals
+    monkeypatch.setattr(render, "vertex_normals", lambda v, f: calls.append(1) or real(v, f))
+
+    class NormalsSink(Recorder):
+        def frame(self, i, frame, shared):
+            self.normals = body_normals(shared, self.track, i)
+
+    track = make_track(T=3)
+    sinks = [NormalsSink(), NormalsSink()]
+    draw_frames([track], CountingReader(3), sinks)
+    assert len(calls) == 3  # once per frame, not once per sink
+    np.testing.assert_array_equal(sinks[0].normals, real(track.human.vertices[2], track.human.faces))

@@ -25,11 +25,13 @@ GREY = (180, 180, 180)
 @dataclass
 class MeshInstance:
     """A mesh to render. vertices (V, 3) in the camera frame (metres), faces (F, 3),
-    vertex_colors (V, 3) uint8 or None (grey)."""
+    vertex_colors (V, 3) uint8 or None (grey), normals (V, 3) its `vertex_normals` when the caller
+    has them already (smooth shading computes them otherwise)."""
 
     vertices: np.ndarray
     faces: np.ndarray
     vertex_colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
 
 
 @dataclass
@@ -382,7 +384,10 @@ def render_views(views: list[View], meshes: list[MeshInstance], smooth: bool = F
     kept = np.flatnonzero(np.logical_or.reduce([faces_kept for _, faces_kept in covered]))
     # A per-frame BVH serves few rays: the fast (Morton) build wins over a better-traced tree.
     scene = _ray_scene(geo.vertices, geo.faces[kept], device, quality="low")
-    vnormals = vertex_normals(geo.vertices, geo.faces) if smooth and maps & {"normal", "rgb"} else None
+    vnormals = None
+    if smooth and maps & {"normal", "rgb"}:  # per mesh: meshes share no vertex, so this is the same sum
+        vnormals = np.concatenate([vertex_normals(m.vertices, m.faces) if m.normals is None else m.normals
+                                   for m in meshes]).astype(np.float32)
     for view, out, (sel, _) in zip(views, outs, covered):
         dirs_cam = _rays(view.camera)[sel]
         origins, dirs = np.zeros_like(dirs_cam), dirs_cam

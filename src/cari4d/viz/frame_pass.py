@@ -26,12 +26,29 @@ class FrameSink(Protocol):
     def start_piece(self, track: HOITrack) -> None:
         """The next piece of the track (the first one before any frame)."""
 
-    def frame(self, i: int, frame: Frame | None) -> None:
-        """Frame ``i`` of the current piece; ``frame`` is its input (None without a reader)."""
+    def frame(self, i: int, frame: Frame | None, shared: "PerFrame") -> None:
+        """Frame ``i`` of the current piece; ``frame`` is its input (None without a reader);
+        ``shared`` holds what the sinks compute of this frame for one another."""
 
     def __enter__(self): ...
 
     def __exit__(self, *exc) -> None: ...
+
+
+class PerFrame(dict):
+    """What more than one sink needs of a frame (e.g. the body's vertex normals), computed once."""
+
+    def get_or(self, key: str, make: Callable[[], object]):
+        if key not in self:
+            self[key] = make()
+        return self[key]
+
+
+def body_normals(shared: PerFrame, track: HOITrack, i: int):
+    """Frame ``i``'s body vertex normals (V, 3), computed once for every sink of the frame."""
+    from cari4d.geometry.render import vertex_normals
+
+    return shared.get_or("body_normals", lambda: vertex_normals(track.human.vertices[i], track.human.faces))
 
 
 def _input(reader, t: int, masks: bool, depth: bool) -> Frame | None:
@@ -57,9 +74,9 @@ def draw_frames(chunks: Iterable[HOITrack], reader, sinks: list[FrameSink], stri
             for sink in sinks:
                 sink.start_piece(track)
             for i in range((-seen) % stride, track.num_frames, stride):
-                frame = _input(reader, int(track.frames[i]), masks, depth)
+                frame, shared = _input(reader, int(track.frames[i]), masks, depth), PerFrame()
                 for sink in sinks:
-                    sink.frame(i, frame)
+                    sink.frame(i, frame, shared)
                 done += 1
                 if progress is not None:
                     progress(done)

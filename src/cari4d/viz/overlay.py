@@ -34,10 +34,10 @@ class OverlayConfig:
     # The side view is drawn at this fraction of the frame's size and enlarged: it is there to
     # judge depth, not detail, and at half size its rays cost a quarter.
     side_scale: float = 0.5
-    crf: int = 20  # H.264 quality (lower = better, larger)
-    # libx264 "veryfast": 2.8x less encoding CPU than its default "medium" on our overlays, and no
-    # larger at this crf (measured on the demo: 0.85 vs 2.41 s, 332 vs 480 kB for 60 frames).
-    preset: str = "veryfast"
+    # libx264 "superfast" at crf 23 against "veryfast" at crf 20 on 90 overlay frames (640 x 480
+    # input): 7.4 against 10.9 ms of CPU per frame, 447 against 389 kB, PSNR 40.8 against 41.0 dB.
+    crf: int = 23  # H.264 quality (lower = better, larger)
+    preset: str = "superfast"
 
 
 @dataclass(frozen=True)
@@ -74,16 +74,25 @@ def side_view(camera: Camera, points: np.ndarray, angle_deg: float = 90.0, margi
 
 
 def _markers(img: np.ndarray, uv: np.ndarray, radius: float) -> np.ndarray:
-    """Draws filled dots with a dark rim at pixel positions uv (K, 2) (NaN rows skipped)."""
+    """Draws filled dots with a dark rim at pixel positions uv (K, 2) (NaN rows skipped), in place.
+    Each dot is drawn by PIL on its own patch of the image: converting the whole frame to PIL and
+    back cost more than the rest of the compositing."""
     from PIL import Image, ImageDraw
 
-    pil = Image.fromarray(img)
-    draw = ImageDraw.Draw(pil)
+    H, W = img.shape[:2]
+    pad = int(np.ceil(radius)) + 2
     for u, v in uv:
-        if np.isfinite(u) and np.isfinite(v):
-            draw.ellipse((u - radius, v - radius, u + radius, v + radius), fill=CONTACT_COLOR,
-                         outline=(0, 0, 0), width=max(1, int(radius / 4)))
-    return np.asarray(pil)
+        if not (np.isfinite(u) and np.isfinite(v)):
+            continue
+        x0, y0 = max(0, int(np.floor(u)) - pad), max(0, int(np.floor(v)) - pad)
+        x1, y1 = min(W, int(np.floor(u)) + pad + 1), min(H, int(np.floor(v)) + pad + 1)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        patch = Image.fromarray(np.ascontiguousarray(img[y0:y1, x0:x1]))
+        ImageDraw.Draw(patch).ellipse((u - x0 - radius, v - y0 - radius, u - x0 + radius, v - y0 + radius),
+                                      fill=CONTACT_COLOR, outline=(0, 0, 0), width=max(1, int(radius / 4)))
+        img[y0:y1, x0:x1] = np.asarray(patch)
+    return img
 
 
 def _contact_uv(camera: Camera, hands: np.ndarray, contacts: np.ndarray, threshold: float) -> np.ndarray:
@@ -114,12 +123,14 @@ def _scaled(camera: Camera, scale: float) -> Camera:
 def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, human_faces: np.ndarray,
                   object_vertices: np.ndarray, object_faces: np.ndarray, object_rgb: np.ndarray,
                   hands: np.ndarray, contacts: np.ndarray, view: SideView,
-                  cfg: OverlayConfig | None = None, body: bool = True) -> np.ndarray:
+                  cfg: OverlayConfig | None = None, body: bool = True,
+                  human_normals: np.ndarray | None = None) -> np.ndarray:
     """One overlay frame (H, 2W, 3) uint8 (before even-size padding).
 
     human_vertices (V, 3) and object_vertices (M, 3) camera frame; object_rgb (M, 3) uint8 (the side view's);
     hands (2, 3) left/right marker points; contacts (2,) probabilities; ``body`` False leaves the
-    body out (the arm-only stand-in), markers kept.
+    body out (the arm-only stand-in), markers kept; ``human_normals`` (V, 3) the body's vertex
+    normals when the caller has them.
     """
     import cv2
 
@@ -131,7 +142,8 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     # Over the input the object is tinted in one colour: in its own colours a misplaced object
     # would blend into the real one and the alignment could not be judged. The side view shows
     # its own colours.
-    meshes = [MeshInstance(human_vertices, human_faces, solid_colors(len(human_vertices), HUMAN_COLOR)),
+    meshes = [MeshInstance(human_vertices, human_faces, solid_colors(len(human_vertices), HUMAN_COLOR),
+                           human_normals),
               MeshInstance(object_vertices, object_faces, solid_colors(len(object_vertices), OBJECT_COLOR))]
     if not body:
         meshes = meshes[1:]
@@ -181,11 +193,15 @@ class OverlaySink:
             self._view = side_view(self.camera, scene, self.cfg.side_angle_deg, self.cfg.side_margin)
         self._piece = (track, hand_positions(track), not body_is_stand_in(track), object_colors(track))
 
-    def frame(self, i: int, frame: Frame | None) -> None:
+    def frame(self, i: int, frame: Frame | None, shared) -> None:
+        from cari4d.viz.frame_pass import body_normals
+
         track, hands, body, obj_rgb = self._piece
         obj = track.object
+        normals = body_normals(shared, track, i) if body else None
         img = overlay_frame(self.camera, frame.rgb, track.human.vertices[i], track.human.faces, obj.posed_vertices(i),
-                            obj.faces, obj_rgb, hands[i], track.contacts[i], self._view, self.cfg, body=body)
+                            obj.faces, obj_rgb, hands[i], track.contacts[i], self._view, self.cfg, body=body,
+                            human_normals=normals)
         img = pad_even(img)
         self._writer.write(img)
         if self._drawn in self.keep:

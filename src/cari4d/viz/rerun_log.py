@@ -94,7 +94,9 @@ class RerunSink:
             _log_static(self.rr, self._rec, track, self.camera if self.inputs else None)
         self._piece = (track, hand_positions(track), not body_is_stand_in(track))
 
-    def frame(self, i: int, frame) -> None:
+    def frame(self, i: int, frame, shared) -> None:
+        from cari4d.viz.frame_pass import body_normals
+
         rr, rec = self.rr, self._rec
         track, hands, body = self._piece
         h, o = track.human, track.object
@@ -105,7 +107,7 @@ class RerunSink:
             _log_inputs(rr, rec, frame, self.jpeg_quality, self.needs_depth)
         if body:
             rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
-                                                         vertex_normals=vertex_normals(h.vertices[i], h.faces)))
+                                                         vertex_normals=body_normals(shared, track, i)))
         rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
         for s, side in enumerate(SIDES):
             p = float(track.contacts[i, s])
