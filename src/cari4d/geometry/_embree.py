@@ -50,6 +50,7 @@ def _fast_api():
         lib.rtcAttachGeometry.restype, lib.rtcAttachGeometry.argtypes = ctypes.c_uint, [vp, vp]
         lib.rtcReleaseGeometry.argtypes = [vp]
         lib.rtcSetSceneBuildQuality.argtypes = [vp, ctypes.c_int]
+        lib.rtcSetGeometryBuildQuality.argtypes = [vp, ctypes.c_int]
         dev = _device()
         probe = rs.EmbreeScene(dev)
         device_ptr = _check_layout(lib, probe, dev)
@@ -100,18 +101,22 @@ class RayScene:
 
             mc.TriangleMesh(self._scene, v, f)
         else:
-            self._attach(api, v, f)
+            self._attach(api, v, f, _QUALITY[quality])
             # "low" (Morton) builds several times faster and traces a little slower: better for
             # a BVH that serves one frame of rays.
             api[0].rtcSetSceneBuildQuality(ctypes.c_void_p(_scene_words(self._scene)[2]), _QUALITY[quality])
 
-    def _attach(self, api, v, f):
+    def _attach(self, api, v, f, quality: int):
         lib, device_ptr = api
         geom = lib.rtcNewGeometry(device_ptr, _TRIANGLE)
         vbuf = lib.rtcSetNewGeometryBuffer(geom, _VERTEX, 0, _FORMAT_FLOAT3, 12, len(v))
         ibuf = lib.rtcSetNewGeometryBuffer(geom, _INDEX, 0, _FORMAT_UINT3, 12, len(f))
         ctypes.memmove(vbuf, v.ctypes.data, v.nbytes)
         ctypes.memmove(ibuf, f.ctypes.data, f.nbytes)
+        # The geometry's own BVH follows its build quality, not the scene's: without this a "low"
+        # scene still built its triangles at medium quality (7.5 against 2.4 ms for a 17 k-face
+        # body and object; tracing the low-quality tree costs 10 % more).
+        lib.rtcSetGeometryBuildQuality(geom, quality)
         lib.rtcCommitGeometry(geom)
         lib.rtcAttachGeometry(ctypes.c_void_p(_scene_words(self._scene)[2]), geom)
         lib.rtcReleaseGeometry(geom)  # the scene holds its own reference
