@@ -152,8 +152,7 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
     front_r, side_r = render_views([View(camera), side_view], meshes, smooth=True, maps=("instance", "rgb"))
     front = _composite(np.ascontiguousarray(rgb, np.uint8), front_r, cfg.alpha)
     front = _markers(front, _contact_uv(camera, hands, contacts, cfg.contact_threshold), radius)
-    side = np.empty_like(side_r.rgb[0])
-    side[:] = cfg.side_background
+    side = np.broadcast_to(np.asarray(cfg.side_background, np.uint8), side_r.rgb[0].shape).copy()
     cv2.copyTo(side_r.rgb[0], side_r.foreground[0].view(np.uint8), side)
     if side.shape[:2] != (H, W):
         side = cv2.resize(side, (W, H), interpolation=cv2.INTER_LINEAR)
