@@ -53,7 +53,7 @@ def run_version(src: Path, seq: Path, run: Path, out: Path, preset: str, frames:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     result.update(process_cpu_seconds=round(cpu, 1), process_cpu_seconds_per_frame=round(cpu / frames, 3),
                   process_wall_seconds=round(time.perf_counter() - t0, 1))
-    if not result["code"].startswith(str(src.parent)) and src != ROOT / "src":
+    if not Path(result["code"]).resolve().is_relative_to(src.parent.resolve()) and src != ROOT / "src":
         raise SystemExit(f"the child imported cari4d from {result['code']}, not {src}")
     return result
 

@@ -53,7 +53,8 @@ def main() -> None:
     cpu = sum(s["cpu_seconds"] or 0 for s in stages.values())
     result = {
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores",
-        "code": str(Path(cari4d.__file__).resolve().parents[1]),
+        # relative to the working folder: committed results must not name this machine's paths
+        "code": os.path.relpath(Path(cari4d.__file__).resolve().parents[1]),
         "date": time.strftime("%Y-%m-%d %H:%M"), "preset": preset, "settings": args.set,
         "frames": frames, "width": 640, "height": 480,
         "generation_seconds": round(gen_s, 1), "run_seconds": round(total, 1),
