@@ -21,6 +21,7 @@ from cari4d.viz._common import (
     CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, body_is_stand_in, hand_positions, object_colors, pad_even,
     solid_colors,
 )
+from cari4d.viz.frame_pass import body_normals, draw_frames
 
 
 @dataclass
@@ -193,8 +194,6 @@ class OverlaySink:
         self._piece = (track, hand_positions(track), not body_is_stand_in(track), object_colors(track))
 
     def frame(self, i: int, frame: Frame | None, shared) -> None:
-        from cari4d.viz.frame_pass import body_normals
-
         track, hands, body, obj_rgb = self._piece
         obj = track.object
         normals = body_normals(shared, track, i) if body else None
@@ -228,8 +227,6 @@ def write_overlay_video(track: HOITrack, reader: Sequence[Frame], path: str | Pa
     called after each written frame. The file is written to a temporary name and renamed, so an
     interrupted call leaves no half-written video.
     """
-    from cari4d.viz.frame_pass import draw_frames
-
     total = len(range(0, track.num_frames, max(1, int(stride))))
     sink = OverlaySink(path, camera or reader.camera, stride, cfg)
     draw_frames([track], reader, [sink], stride, None if progress is None else lambda done: progress(done, total))

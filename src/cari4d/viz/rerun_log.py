@@ -32,6 +32,7 @@ from cari4d.geometry.render import vertex_normals
 from cari4d.viz._common import (
     CONTACT_COLOR, HUMAN_COLOR, OBJECT_COLOR, SIDES, body_is_stand_in, hand_positions, object_colors,
 )
+from cari4d.viz.frame_pass import body_normals, draw_frames
 
 RECORDING_NAME = "recording.rrd"
 _IDLE_HAND = (200, 200, 200)
@@ -59,8 +60,6 @@ def write_rerun_recording(track: HOITrack, reader=None, path: str | Path = RECOR
     Frames ``0, stride, ...`` of the track are logged. ``fps`` defaults to the camera's (else 30).
     The file is written under a temporary name and renamed when complete.
     """
-    from cari4d.viz.frame_pass import draw_frames
-
     sink = RerunSink(path, getattr(reader, "camera", None), fps, jpeg_quality, depth, inputs=reader is not None)
     draw_frames([track], reader, [sink], stride)
     return Path(path)
@@ -95,8 +94,6 @@ class RerunSink:
         self._piece = (track, hand_positions(track), not body_is_stand_in(track))
 
     def frame(self, i: int, frame, shared) -> None:
-        from cari4d.viz.frame_pass import body_normals
-
         rr, rec = self.rr, self._rec
         track, hands, body = self._piece
         h, o = track.human, track.object
