@@ -135,10 +135,10 @@ def test_later_masks_are_optional(seq):
 def test_depth_in_metres_is_refused(seq):
     write_png(seq / "depth" / "000001.png", np.full((24, 32), 2, np.uint16))
     with pytest.raises(InputError, match="looks like metres"):
-        open_sequence(seq)[1]
+        open_sequence(seq)[1].depth
     write_png(seq / "depth" / "000001.png", np.full((24, 32), 2, np.uint8))
     with pytest.raises(InputError, match="16-bit PNG"):
-        open_sequence(seq)[1]
+        open_sequence(seq)[1].depth
 
 
 def test_missing_camera_json_uses_60_degrees(seq):

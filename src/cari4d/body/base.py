@@ -132,6 +132,7 @@ class BodyModel(Protocol):
     pose_joint_names: list[str]  # the P bones of ``body_pose``
     hand_joint_names: list[str]  # the H bones per hand of ``hand_pose`` (names without side)
     shape_names: list[str]  # the S shape parameters
+    device: "torch.device"  # where its tensors live: the run's device, chosen once (core/device.py)
 
     def forward(self, params: BodyParams, vertices: "bool | np.ndarray" = True) -> BodyOutput:
         """Pose the body. ``vertices``: True = all vertices, False = joints only (no skinning),

@@ -93,6 +93,43 @@ class Frame:
     human_mask: np.ndarray | None = None  # (H, W) bool
 
 
+class LazyFrame(Frame):
+    """A :class:`Frame` whose arrays are decoded on first use, each at most once.
+
+    ``loaders`` maps field names (rgb, depth, object_mask, human_mask) to functions of no argument
+    that return the array; a field without a loader is None. Assigning a field replaces it
+    without decoding it: stages that take depth or masks from earlier stages, or never look at the
+    colour (the human depth alignment), no longer pay for decoding them (a 640 x 480 PNG is 5-9 ms).
+    """
+
+    def __init__(self, index: int, loaders: dict):
+        self.index = index
+        self._loaders = dict(loaders)
+        self._values: dict = {}
+
+    def __repr__(self) -> str:
+        return f"LazyFrame(index={self.index}, decoded={sorted(self._values)}, pending={sorted(self._loaders)})"
+
+
+def _lazy_field(name: str) -> property:
+    def get(self):
+        values = self._values
+        if name not in values:
+            load = self._loaders.pop(name, None)
+            values[name] = None if load is None else load()
+        return values[name]
+
+    def put(self, value):
+        self._loaders.pop(name, None)
+        self._values[name] = value
+
+    return property(get, put)
+
+
+for _name in ("rgb", "depth", "object_mask", "human_mask"):
+    setattr(LazyFrame, _name, _lazy_field(_name))
+
+
 @dataclass
 class ObjectTrack:
     """Object mesh (metric, object frame) and its pose in every frame."""

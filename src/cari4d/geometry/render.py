@@ -83,10 +83,14 @@ def _rays(camera: Camera) -> np.ndarray:
     return r
 
 
-def _empty(B: int, H: int, W: int) -> RenderOutput:
+def _empty(B: int, H: int, W: int, maps: frozenset | None = None) -> RenderOutput:
+    """Background maps; the ``face`` map when ``maps`` leaves it out is a read-only view of -1 (filling
+    it cost 1.7 ms per call for 240 hypothesis crops, more than some of the ray casts)."""
+    face = np.full((B, H, W), -1, np.int32) if maps is None or "face" in maps else \
+        np.broadcast_to(np.int32(-1), (B, H, W))
     return RenderOutput(
         np.full((B, H, W), -1, np.int16), np.zeros((B, H, W), np.float32), np.zeros((B, H, W, 3), np.float32),
-        np.zeros((B, H, W, 3), np.float32), np.zeros((B, H, W, 3), np.uint8), np.full((B, H, W), -1, np.int32),
+        np.zeros((B, H, W, 3), np.float32), np.zeros((B, H, W, 3), np.uint8), face,
     )
 
 
@@ -149,13 +153,19 @@ def _covered_pixels(camera: Camera, vertices: np.ndarray, faces: np.ndarray, til
     return np.flatnonzero(pixels), keep
 
 
-def _window_mask(camera: Camera, win: np.ndarray) -> np.ndarray:
-    """(K, 4) pixel windows -> (K, H*W) bool."""
-    u = np.arange(camera.width)
-    v = np.arange(camera.height)
-    mu = (u >= win[:, 0:1]) & (u < win[:, 2:3])  # (K, W)
-    mv = (v >= win[:, 1:2]) & (v < win[:, 3:4])  # (K, H)
-    return (mv[:, :, None] & mu[:, None, :]).reshape(len(win), -1)
+def _window_rays(camera: Camera, win: np.ndarray, R32: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, 4) pixel windows and (K, 3, 3) float32 rotations -> (k, pix, dirs): per ray its window's
+    index, its pixel (row-major within each window) and its direction R^T d in the object frame.
+
+    One matmul per window block (5x faster than rotating every pixel of every crop and gathering)."""
+    H, W = camera.height, camera.width
+    grid, index = _rays(camera).reshape(H, W, 3), np.arange(H * W).reshape(H, W)
+    pix, dirs = [], []
+    for k, (u0, v0, u1, v1) in enumerate(win.tolist()):
+        pix.append(index[v0:v1, u0:u1].reshape(-1))
+        dirs.append(grid[v0:v1, u0:u1].reshape(-1, 3) @ R32[k])  # row d @ R = (R^T d)^T
+    sizes = [len(p) for p in pix]
+    return np.repeat(np.arange(len(win)), sizes), np.concatenate(pix), np.concatenate(dirs).astype(np.float32)
 
 
 MAPS = ("instance", "depth", "xyz", "normal", "rgb", "face")
@@ -283,13 +293,13 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
     face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
-    same rays in the camera frame (z = 1). Normals are written in the geometry's frame (the caller
+    same rays in the camera frame (z = 1; needed only for the ``xyz`` map). Normals are written in the geometry's frame (the caller
     rotates them for object-frame geometry); shading uses |n . d|, which rotations keep.
     ``vnormals``: the (V, 3) vertex normals of ``geo`` when the caller has them.
     """
     hit = face >= 0
     idx, face = flat_idx[hit], face[hit].astype(np.int64)
-    t, dirs_cam = t[hit], dirs_cam[hit]
+    t = t[hit]
     mesh = geo.face_mesh[face]
     if "instance" in maps:
         out.instance.reshape(-1)[idx] = mesh
@@ -298,7 +308,7 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
     if "depth" in maps:
         out.depth.reshape(-1)[idx] = t  # direction z = 1, so the ray parameter is the hit's z
     if "xyz" in maps:
-        out.xyz.reshape(-1, 3)[idx] = dirs_cam * t[:, None]
+        out.xyz.reshape(-1, 3)[idx] = dirs_cam[hit] * t[:, None]
     if not maps & {"normal", "rgb"}:
         return
     w = None
@@ -432,7 +442,7 @@ def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray,
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     K, H, W = len(poses), camera.height, camera.width
     geo = _Geometry.from_meshes([MeshInstance(vertices, faces, vertex_colors)])
-    out = _empty(K, H, W)
+    out = _empty(K, H, W, maps)
     if K == 0 or len(geo.faces) == 0:
         return out
     R, tr = poses[:, :3, :3], poses[:, :3, 3]
@@ -444,12 +454,11 @@ def render_object_poses(camera: Camera, vertices: np.ndarray, faces: np.ndarray,
     scene, normals = _OBJECTS.prepared(geo, device, normals=not smooth and bool(maps & {"normal", "rgb"}))
     chunk = max(1, max_rays // (H * W))  # bounds the (chunk, H*W, 3) ray arrays
     for k0 in range(0, K, chunk):
-        k_idx, pix = np.nonzero(_window_mask(camera, windows[k0:k0 + chunk]))
+        k_idx, pix, dirs = _window_rays(camera, windows[k0:k0 + chunk], R32[k0:k0 + chunk])
         k_idx += k0
-        dirs = np.matmul(_rays(camera)[None], R32[k0:k0 + chunk])  # row d @ R = (R^T d)^T
-        dirs = dirs[k_idx - k0, pix]
         face, t, u, v = scene.first_hit(origins_k[k_idx], dirs)
-        _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs, _rays(camera)[pix], smooth, ambient, maps,
+        dirs_cam = _rays(camera)[pix] if "xyz" in maps else None  # a gather the other maps do not need
+        _fill(out, k_idx * (H * W) + pix, geo, face, t, u, v, dirs, dirs_cam, smooth, ambient, maps,
               face_normals=normals)
     if "normal" in maps:
         out.normal = np.matmul(out.normal.reshape(K, H * W, 3), R32.transpose(0, 2, 1)).reshape(K, H, W, 3)

@@ -97,7 +97,6 @@ class HumanFitConfig:
     # was within 15 %.
     w_root_depth: float = 0.0
     root_depth_window: int = 9
-    device: str = "cpu"
     vertex_chunk: int = 64  # frames per skinning call when building the output track
     seed: int = 0
     log_every: int = 0  # 0: silent
@@ -158,7 +157,7 @@ def fit_body_to_observations(obs: HumanObservations, camera: Camera, body_model,
         log.warning("person not detected in %d of %d frames (filled from neighbours; long gaps: %s)",
                     missing, obs.num_frames, obs.long_gaps)
     torch.manual_seed(cfg.seed)
-    dev = torch.device(cfg.device)
+    dev = body_model.device  # the run's device, chosen once: the model was loaded there
     T = obs.num_frames
     mp_idx = mp_joint_index(body_model)
     valid = (mp_idx >= 0).astype(np.float64)

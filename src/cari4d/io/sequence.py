@@ -27,7 +27,7 @@ from cari4d.io.images import (
 from cari4d.io.input_options import (
     NATIVE, VIDEO_SUFFIXES, InputOptions, resize_to, validate_input_options, working_size,
 )
-from cari4d.core.types import Camera, Frame, HOITrack
+from cari4d.core.types import Camera, Frame, HOITrack, LazyFrame
 
 DEFAULT_HFOV_DEG = 60.0
 VIDEO_NAMES = tuple(f"rgb{suffix}" for suffix in VIDEO_SUFFIXES)  # rgb.mp4 ... rgb.webm
@@ -357,16 +357,17 @@ class SequenceReader:
         if not -self._len <= t < self._len:
             raise IndexError(f"frame {t} out of range for {self._len} frames")
         t = t % self._len
+        return LazyFrame(t, {"rgb": lambda: self._checked_rgb(t),
+                             "depth": lambda: self._read(self._depth, t, read_depth),
+                             "object_mask": lambda: self.object_mask(t),
+                             "human_mask": lambda: self.human_mask(t)})
+
+    def _checked_rgb(self, t: int) -> np.ndarray:
         rgb = self.rgb(t)
         if rgb.shape[:2] != self.camera.size:
             raise InputError(f"Frame {t} of {self.path} is {rgb.shape[1]}x{rgb.shape[0]}, not "
                              f"{self.camera.width}x{self.camera.height}; all frames must share one size.")
-        return Frame(
-            index=t, rgb=rgb,
-            depth=self._read(self._depth, t, read_depth),
-            object_mask=self.object_mask(t),
-            human_mask=self.human_mask(t),
-        )
+        return rgb
 
     def __iter__(self):
         for t in range(self._len):

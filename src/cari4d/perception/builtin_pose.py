@@ -89,6 +89,9 @@ class _Model:
     faces: np.ndarray
     colors: np.ndarray | None
 
+    def __post_init__(self):
+        self.points_normals = np.concatenate([self.points, self.normals], -1)  # (N, 6)
+
 
 @dataclass
 class _RoiObs:
@@ -106,12 +109,13 @@ class _RoiObs:
 
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(K, H, W) values, (K, H, W) bool -> (K,) median of each image's masked values (nan if none),
-    by one sort of all images (masked-out pixels sorted to the end as inf)."""
+    """(K, H, W) values, (K, H, W) bool -> (K,) float64 median of each image's masked values (nan if
+    none), by one sort of all images in their own dtype (masked-out pixels sorted to the end as inf;
+    float32 sorts 2x faster than float64)."""
     K = len(values)
-    v = np.sort(np.where(mask, values, np.inf).reshape(K, -1), axis=1)
+    v = np.sort(np.where(mask, values, values.dtype.type(np.inf)).reshape(K, -1), axis=1)
     n = mask.reshape(K, -1).sum(1)
-    lo = v[np.arange(K), np.clip((n - 1) // 2, 0, None)]
+    lo = v[np.arange(K), np.clip((n - 1) // 2, 0, None)].astype(np.float64)
     hi = v[np.arange(K), np.clip(n // 2, 0, None)]
     return np.where(n > 0, (lo + hi) / 2.0, np.nan)
 
@@ -243,8 +247,9 @@ class BuiltinPoseGenerator:
         union = (rend | ro.mask[None]).sum((1, 2))
         iou = inter / np.maximum(union, 1)
         area = rend.sum((1, 2)).astype(np.float64)
-        vv, uu = np.mgrid[0 : rend.shape[1], 0 : rend.shape[2]]
-        cen = np.stack([(rend * uu).sum((1, 2)), (rend * vv).sum((1, 2))], -1) / np.maximum(area, 1)[:, None]
+        # column and row counts times their index: integer sums, as exact as summing u over pixels
+        cen = np.stack([rend.sum(1) @ np.arange(rend.shape[2]), rend.sum(2) @ np.arange(rend.shape[1])],
+                       -1) / np.maximum(area, 1)[:, None]
         both = rend & ro.mask[None]
         depth_term = np.zeros(len(poses))
         med_r = np.full(len(poses), np.nan)
@@ -254,7 +259,7 @@ class BuiltinPoseGenerator:
             res = np.clip(np.abs(rdepth - ro.depth[None]), 0, cfg.depth_clip) / cfg.depth_clip
             n_ok = ok.sum((1, 2))
             depth_term = np.where(n_ok > 0, (res * ok).sum((1, 2)) / np.maximum(n_ok, 1), 1.0)
-            med_r = _masked_median(rdepth, rend & (rdepth > 0))
+            med_r = _masked_median(out.depth, rend & (out.depth > 0))
         color_term = np.zeros(len(poses))
         if color:
             diff = np.abs(_chroma(out.rgb[..., :3]) - ro.chroma[None]).sum(-1) / (2.0 / 3.0)
@@ -310,7 +315,8 @@ class BuiltinPoseGenerator:
             idx = idx.reshape(K, -1, kn)
             dist = dist.reshape(K, -1, kn)
             eye = -np.einsum("kji,kj->ki", R, t)  # camera centre in the object frame
-            mo, no = model.points[idx], model.normals[idx]  # (K, N, kn, 3)
+            pn = model.points_normals[idx]  # (K, N, kn, 6): one gather instead of two
+            mo, no = pn[..., :3], pn[..., 3:]
             front = ((mo - eye[:, None, None]) * no).sum(-1) < 0
             first = np.argmax(front, axis=-1)  # 0 when none is front-facing (rejected below)
             kk, nn = np.ogrid[:K, : q.shape[1]]

@@ -51,14 +51,13 @@ def body_depth_frames(ctx):
 
 def check_inputs(reader, cfg):
     """Start-up checks that would otherwise fail minutes into the run; returns ``cfg`` with the
-    depth source (``auto`` -> ``sensor`` or ``body``) and the shape backend resolved, as run.json
-    records them."""
-    from cari4d.core.device import check_device
+    device (``cuda`` -> ``cuda:N``), the depth source (``auto`` -> ``sensor`` or ``body``) and the
+    shape backend resolved, as run.json records them."""
+    from cari4d.core.device import resolve_device
     from cari4d.perception.depth import resolve_depth_source
     from cari4d.run.object_masks import check_prompt
 
-    check_device(cfg.device)
-    cfg = replace(cfg, depth=resolve_depth_source(reader.has_depth, cfg.depth))
+    cfg = replace(cfg, device=resolve_device(cfg.device), depth=resolve_depth_source(reader.has_depth, cfg.depth))
     if cfg.depth.backend == "body" and cfg.human_fit.w_root_depth == 0:
         # without depth the fit's own depth drifts in crouches: hold it to the PnP solve
         cfg = replace(cfg, human_fit=replace(cfg.human_fit, w_root_depth=BODY_ROOT_DEPTH_WEIGHT))

@@ -1,0 +1,50 @@
+"""LazyFrame: each array decoded on first use and once; an assigned field is never decoded."""
+
+import numpy as np
+
+from cari4d.core.types import Frame, LazyFrame
+
+
+def _counting(value, calls, name):
+    def load():
+        calls.append(name)
+        return value
+    return load
+
+
+def test_fields_decode_once_on_first_use():
+    calls = []
+    rgb = np.zeros((2, 3, 3), np.uint8)
+    f = LazyFrame(4, {"rgb": _counting(rgb, calls, "rgb"), "depth": _counting(np.ones((2, 3)), calls, "depth")})
+    assert isinstance(f, Frame) and f.index == 4 and calls == []
+    assert f.rgb is rgb and f.rgb is rgb
+    assert calls == ["rgb"]
+    assert f.object_mask is None and f.human_mask is None  # no loader: absent, as in Frame
+    assert calls == ["rgb"]
+
+
+def test_assignment_replaces_without_decoding():
+    calls = []
+    f = LazyFrame(0, {"depth": _counting(np.ones((2, 3)), calls, "depth")})
+    f.depth = np.full((2, 3), 2.0)
+    assert float(f.depth[0, 0]) == 2.0 and calls == []
+    f.depth = None
+    assert f.depth is None and calls == []
+
+
+def test_sequence_frames_decode_only_what_is_read(tmp_path, monkeypatch):
+    from cari4d.io import sequence
+    from cari4d.io.sequence import open_sequence, write_sequence
+    from tests.fixtures_io import tiny_camera, tiny_frames
+
+    reader = open_sequence(write_sequence(tmp_path / "seq", tiny_camera(), tiny_frames()))
+    decoded = []
+    real_rgb, real_depth = sequence.read_rgb, sequence.read_depth
+    monkeypatch.setattr(sequence, "read_rgb", lambda p: decoded.append("rgb") or real_rgb(p))
+    monkeypatch.setattr(sequence, "read_depth", lambda p: decoded.append("depth") or real_depth(p))
+    f = reader[2]
+    f.depth = np.zeros((24, 32), np.float32)  # a stage's own depth replaces the file's
+    assert f.human_mask.any() and decoded == []
+    ref = list(tiny_frames())[2]
+    np.testing.assert_array_equal(f.rgb, ref.rgb)
+    assert decoded == ["rgb"]
