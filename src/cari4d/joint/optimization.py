@@ -3,12 +3,13 @@
     L = 200 L_contact + 0.03 L_j2d + 0.002 L_mask + 2.0 L_pen (last 40 % of steps)
         + 1000 L_acc(body joints) + 1000 L_acc(object points) + 100 L_transl_prior
 
-(the paper's weights; the defaults differ in two, on measured evidence: the mask weight converted
-to this implementation's chamfer units, 2.5e-5, and the paper's in-the-wild 2D weight, 0.006; see
-`JointOptConfig` and docs/joint_optimization.md).
+(the paper's weights and its 3 000 steps; the defaults differ on measured evidence: the mask
+weight converted to this implementation's chamfer units, 2.5e-5, the paper's in-the-wild 2D weight,
+0.006, and 300 steps with both acceleration weights at 3 000; see `JointOptConfig` and
+docs/joint_optimization.md).
 
-Adam (lr 1e-3, linear or cosine decay), 3 000 steps, each on a random contiguous window of 192
-frames. Optimised: per-frame object rotation (axis-angle delta or 6D) and translation, body and
+Adam (lr 1e-3, linear or cosine decay), 300 steps by default, each on a random contiguous window
+of 192 frames. Optimised: per-frame object rotation (axis-angle delta or 6D) and translation, body and
 finger pose; global orientation, body translation and shape fixed by default (switchable).
 
 Speed: the loop only needs joints, so it runs the body's joints-only path; for anny it uses an
