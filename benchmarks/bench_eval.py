@@ -1,11 +1,13 @@
 """Speed of `cari4d eval` and the sampling floor of the protocol, on a synthetic sequence.
 
     PYTHONPATH=src python benchmarks/bench_eval.py [--seq SEQ] [--frames 120] [--repeats 3]
-        [--out benchmarks/results/eval.json]
+        [--result RUN/result.npz] [--out benchmarks/results/eval.json]
 
 SEQ is a sequence folder with gt/gt.npz (generated with `cari4d synth` when missing). The
 prediction is the ground truth with its body shifted by 1 cm of Gaussian noise per frame and its
-object moved by 2 cm, so every metric has work to do. Reported, each the median of ``--repeats``
+object moved by 2 cm, so every metric has work to do; with ``--result``, a pipeline's result on
+SEQ instead (its errors are larger, so the nearest-neighbour queries search farther and the union
+terms prune less: the figure a user meets). Reported, each the median of ``--repeats``
 runs in one process (wall and CPU seconds, with the load average: the machine is shared):
 the whole `evaluate` with its defaults (both views, penetration) and its phases; the sampling
 floor, i.e. the chamfers of a perfect prediction (the ground truth against itself).
@@ -53,6 +55,7 @@ def main() -> None:
     ap.add_argument("--seq", type=Path, default=Path("out/bench_eval/seq120"))
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--result", type=Path, default=None, help="a pipeline's result.npz on SEQ as the prediction")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/eval.json"))
     a = ap.parse_args()
 
@@ -66,7 +69,7 @@ def main() -> None:
 
         generate_sequence(a.seq, frames=a.frames, seed=1)
     gt = load_result(a.seq / "gt" / "gt.npz")
-    pred = _prediction(gt)
+    pred = _prediction(gt) if a.result is None else load_result(a.result)
     cfg = M.EvalConfig()
     T = gt.num_frames
     pos = np.arange(T)
@@ -84,7 +87,8 @@ def main() -> None:
     report = {
         "benchmark": "eval", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-        "sequence": str(a.seq), "frames": T, "body_vertices": int(gt.human.vertices.shape[1]),
+        "sequence": str(a.seq), "frames": T,
+        "prediction": "ground truth perturbed (1 cm body, 2 cm object)" if a.result is None else "a pipeline result", "body_vertices": int(gt.human.vertices.shape[1]),
         "body_faces": int(len(gt.human.faces)), "object_vertices": int(len(gt.object.vertices)),
         "samples": cfg.n_samples, "target_s": 5.0,
         "evaluate": total, "phases": {"sampling": sampling, "chamfer_two_views": chamfer, "penetration": penetration},
