@@ -15,7 +15,7 @@ def _counting(value, calls, name):
 def test_fields_decode_once_on_first_use():
     calls = []
     rgb = np.zeros((2, 3, 3), np.uint8)
-    f = LazyFrame(4, {"rgb": _counting(rgb, calls, "rgb"), "depth": _counting(np.ones((2, 3)), calls, "depth")})
+    f = LazyFrame(4, loaders={"rgb": _counting(rgb, calls, "rgb"), "depth": _counting(np.ones((2, 3)), calls, "depth")})
     assert isinstance(f, Frame) and f.index == 4 and calls == []
     assert f.rgb is rgb and f.rgb is rgb
     assert calls == ["rgb"]
@@ -25,7 +25,7 @@ def test_fields_decode_once_on_first_use():
 
 def test_assignment_replaces_without_decoding():
     calls = []
-    f = LazyFrame(0, {"depth": _counting(np.ones((2, 3)), calls, "depth")})
+    f = LazyFrame(0, loaders={"depth": _counting(np.ones((2, 3)), calls, "depth")})
     f.depth = np.full((2, 3), 2.0)
     assert float(f.depth[0, 0]) == 2.0 and calls == []
     f.depth = None
@@ -48,3 +48,17 @@ def test_sequence_frames_decode_only_what_is_read(tmp_path, monkeypatch):
     ref = list(tiny_frames())[2]
     np.testing.assert_array_equal(f.rgb, ref.rgb)
     assert decoded == ["rgb"]
+
+
+def test_replace_and_pickle_give_frames_with_the_arrays():
+    import dataclasses
+    import pickle
+
+    calls = []
+    f = LazyFrame(3, loaders={"rgb": _counting(np.ones((2, 3, 3), np.uint8), calls, "rgb"),
+                              "depth": _counting(np.ones((2, 3), np.float32), calls, "depth")})
+    g = dataclasses.replace(f, depth=np.zeros((2, 3), np.float32))
+    assert g.index == 3 and float(g.depth.sum()) == 0.0 and int(g.rgb.sum()) == 18 and g.human_mask is None
+    assert float(f.depth.sum()) == 6.0  # the original keeps its own
+    h = pickle.loads(pickle.dumps(f))
+    assert type(h) is Frame and h.index == 3 and int(h.rgb.sum()) == 18 and float(h.depth.sum()) == 6.0

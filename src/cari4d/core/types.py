@@ -97,15 +97,23 @@ class LazyFrame(Frame):
     """A :class:`Frame` whose arrays are decoded on first use, each at most once.
 
     ``loaders`` maps field names (rgb, depth, object_mask, human_mask) to functions of no argument
-    that return the array; a field without a loader is None. Assigning a field replaces it
+    that return the array; a field without a loader is None. Without ``loaders`` the fields are
+    the arrays given (as `dataclasses.replace` builds one); pickling gives a plain :class:`Frame`. Assigning a field replaces it
     without decoding it: stages that take depth or masks from earlier stages, or never look at the
     colour (the human depth alignment), no longer pay for decoding them (a 640 x 480 PNG is 5-9 ms).
     """
 
-    def __init__(self, index: int, loaders: dict):
+    def __init__(self, index: int, rgb=None, depth=None, object_mask=None, human_mask=None, *,
+                 loaders: dict | None = None):
         self.index = index
-        self._loaders = dict(loaders)
+        self._loaders = dict(loaders or {})
         self._values: dict = {}
+        if loaders is None:  # plain arrays, e.g. from dataclasses.replace (which reads every field)
+            self._values.update(rgb=rgb, depth=depth, object_mask=object_mask, human_mask=human_mask)
+
+    def __reduce__(self):
+        # the loaders are closures over the reader: a pickled frame carries its arrays instead
+        return Frame, (self.index, self.rgb, self.depth, self.object_mask, self.human_mask)
 
     def __repr__(self) -> str:
         return f"LazyFrame(index={self.index}, decoded={sorted(self._values)}, pending={sorted(self._loaders)})"

@@ -357,10 +357,10 @@ class SequenceReader:
         if not -self._len <= t < self._len:
             raise IndexError(f"frame {t} out of range for {self._len} frames")
         t = t % self._len
-        return LazyFrame(t, {"rgb": lambda: self._checked_rgb(t),
-                             "depth": lambda: self._read(self._depth, t, read_depth),
-                             "object_mask": lambda: self.object_mask(t),
-                             "human_mask": lambda: self.human_mask(t)})
+        return LazyFrame(t, loaders={"rgb": lambda: self._checked_rgb(t),
+                                     "depth": lambda: self._read(self._depth, t, read_depth),
+                                     "object_mask": lambda: self.object_mask(t),
+                                     "human_mask": lambda: self.human_mask(t)})
 
     def _checked_rgb(self, t: int) -> np.ndarray:
         rgb = self.rgb(t)
