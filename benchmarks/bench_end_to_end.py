@@ -17,6 +17,23 @@ import time
 from pathlib import Path
 
 
+def code_version(src: Path) -> str:
+    """The code's folder relative to the working folder, with the repository's commit when it is
+    this repository's src/ ("+changes" when src/ differs from that commit)."""
+    import subprocess
+
+    rel = os.path.relpath(src)
+    root = Path(__file__).resolve().parents[1]
+    if src != root / "src":
+        return rel
+    git = ["git", "-C", str(root)]
+    head = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    if head.returncode:
+        return rel
+    dirty = subprocess.run(git + ["status", "--porcelain", "--", "src"], capture_output=True, text=True).stdout.strip()
+    return f"{rel} ({head.stdout.strip()}{'+changes' if dirty else ''})"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
@@ -54,7 +71,7 @@ def main() -> None:
     result = {
         "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores",
         # relative to the working folder: committed results must not name this machine's paths
-        "code": os.path.relpath(Path(cari4d.__file__).resolve().parents[1]),
+        "code": code_version(Path(cari4d.__file__).resolve().parents[1]),
         "date": time.strftime("%Y-%m-%d %H:%M"), "preset": preset, "settings": args.set,
         "frames": frames, "width": 640, "height": 480,
         "generation_seconds": round(gen_s, 1), "run_seconds": round(total, 1),
