@@ -97,10 +97,11 @@ class LazyFrame(Frame):
     """A :class:`Frame` whose arrays are decoded on first use, each at most once.
 
     ``loaders`` maps field names (rgb, depth, object_mask, human_mask) to functions of no argument
-    that return the array; a field without a loader is None. Without ``loaders`` the fields are
-    the arrays given (as `dataclasses.replace` builds one); pickling gives a plain :class:`Frame`. Assigning a field replaces it
-    without decoding it: stages that take depth or masks from earlier stages, or never look at the
-    colour (the human depth alignment), no longer pay for decoding them (a 640 x 480 PNG is 5-9 ms).
+    that return the array; a field without a loader is None. Without ``loaders`` the fields are the
+    arrays given (as `dataclasses.replace` builds one); pickling gives a plain :class:`Frame`.
+    Assigning a field replaces it without decoding it: stages that take depth or masks from earlier
+    stages, or never look at the colour (the human depth alignment), no longer pay for decoding
+    them (a 640 x 480 PNG is 5-9 ms).
     """
 
     def __init__(self, index: int, rgb=None, depth=None, object_mask=None, human_mask=None, *,

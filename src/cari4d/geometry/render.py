@@ -165,7 +165,7 @@ def _window_rays(camera: Camera, win: np.ndarray, R32: np.ndarray) -> tuple[np.n
         pix.append(index[v0:v1, u0:u1].reshape(-1))
         dirs.append(grid[v0:v1, u0:u1].reshape(-1, 3) @ R32[k])  # row d @ R = (R^T d)^T
     sizes = [len(p) for p in pix]
-    return np.repeat(np.arange(len(win)), sizes), np.concatenate(pix), np.concatenate(dirs).astype(np.float32)
+    return np.repeat(np.arange(len(win)), sizes), np.concatenate(pix), np.concatenate(dirs)
 
 
 MAPS = ("instance", "depth", "xyz", "normal", "rgb", "face")
@@ -293,8 +293,9 @@ def _fill(out: RenderOutput, flat_idx: np.ndarray, geo: _Geometry, face: np.ndar
     """Write hits into ``out`` (flattened over B*H*W at ``flat_idx``).
 
     face/t/u/v from the ray cast; dirs (N, 3) ray directions in the geometry's frame, dirs_cam the
-    same rays in the camera frame (z = 1; needed only for the ``xyz`` map). Normals are written in the geometry's frame (the caller
-    rotates them for object-frame geometry); shading uses |n . d|, which rotations keep.
+    same rays in the camera frame (z = 1; read only for the ``xyz`` map). Normals are written in
+    the geometry's frame (the caller rotates them for object-frame geometry); shading uses
+    |n . d|, which rotations keep.
     ``vnormals``: the (V, 3) vertex normals of ``geo`` when the caller has them.
     """
     hit = face >= 0
