@@ -2,7 +2,7 @@
 
     PYTHONPATH=src python benchmarks/bench_human.py [--out benchmarks/results/human.json]
         [--frames 60] [--seeds 1000,1003,1005] [--width 640 --height 480] [--preset default|fast]
-        [--no-synthetic]
+        [--no-synthetic] [--set SECTION.KEY=VALUE ...]
 
 For each seed a synth-bench sequence (``cari4d.synth.generate_sequence``, the split's family and
 interaction for that seed) is generated with the simulated monocular depth estimate in depth/ and
@@ -126,7 +126,8 @@ def _fit_and_align(obs, cam, body, run_cfg, seq, seq_true, gt, mp_idx, T: int) -
     return r
 
 
-def run_seed(seed: int, frames: int, width: int, height: int, preset: str, synthetic: bool, workdir: Path) -> dict:
+def run_seed(seed: int, frames: int, width: int, height: int, preset: str, synthetic: bool, workdir: Path,
+             settings: tuple[str, ...] = ()) -> dict:
     from cari4d.run.recipes import load_config
     from cari4d.perception.factory import make_human_estimator
     from cari4d.perception.human_pose import observations_from_joints
@@ -134,7 +135,7 @@ def run_seed(seed: int, frames: int, width: int, height: int, preset: str, synth
 
     with Clock() as c:
         cam, seq, seq_true, gt, fam, inter = _load_sequence(seed, frames, width, height, workdir)
-    run_cfg = load_config(fast=preset == "fast")
+    run_cfg = load_config(fast=preset == "fast", settings=settings)
     body = _body_model()
     mp_idx = body.mediapipe_pose_indices()
     T = len(seq)
@@ -201,6 +202,8 @@ def main() -> None:
     ap.add_argument("--preset", choices=("default", "fast"), default="default",
                     help="fit/alignment config of `cari4d run` (default) or of `--fast` / the demo")
     ap.add_argument("--no-synthetic", action="store_true", help="skip the true-joints observation source")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting of the run's configuration, as `cari4d run --set` (repeatable)")
     a = ap.parse_args()
     import torch
 
@@ -208,7 +211,8 @@ def main() -> None:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for s in a.seeds.split(","):
-            results.append(run_seed(int(s), a.frames, a.width, a.height, a.preset, not a.no_synthetic, Path(tmp)))
+            results.append(run_seed(int(s), a.frames, a.width, a.height, a.preset, not a.no_synthetic, Path(tmp),
+                                    tuple(a.set)))
             print(json.dumps(results[-1], indent=1), flush=True)
     out = {"benchmark": "human_track", "machine": f"{platform.processor() or platform.machine()}, "
            f"{os.cpu_count()} CPU cores (shared)", "torch_threads": 1,
