@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bench_end_to_end import code_version  # noqa: E402  (the same commit label as the runs' "code")
 
 
 def export_src(rev: str, dest: Path) -> Path:
@@ -93,11 +95,9 @@ def main() -> None:
     for name, src in versions.items():
         results[name] = run_version(src, seq, a.work / f"run_{name}", a.work / f"{name}.json", a.preset, a.frames)
         print(f"{name}: {results[name]['process_cpu_seconds']} s CPU", flush=True)
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()
     report = {"benchmark": "before_after", "date": time.strftime("%Y-%m-%d %H:%M"), "preset": a.preset,
               "frames": a.frames, "seed": a.seed, "before": a.before,
-              "after": a.after or f"working tree on {head}", "cpus": os.cpu_count(),
+              "after": a.after or f"working tree: {code_version(ROOT / 'src')}", "cpus": os.cpu_count(),
               "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
               "ratios_after_over_before": ratios(results["before"], results["after"]), "runs": results}
     a.out.parent.mkdir(parents=True, exist_ok=True)

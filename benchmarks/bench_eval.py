@@ -87,8 +87,8 @@ def main() -> None:
     report = {
         "benchmark": "eval", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-        "sequence": str(a.seq), "frames": T,
-        "prediction": "ground truth perturbed (1 cm body, 2 cm object)" if a.result is None else "a pipeline result", "body_vertices": int(gt.human.vertices.shape[1]),
+        "sequence": str(a.seq), "frames": T, "body_vertices": int(gt.human.vertices.shape[1]),
+        "prediction": "ground truth perturbed (1 cm body, 2 cm object)" if a.result is None else "a pipeline result",
         "body_faces": int(len(gt.human.faces)), "object_vertices": int(len(gt.object.vertices)),
         "samples": cfg.n_samples, "target_s": 5.0,
         "evaluate": total, "phases": {"sampling": sampling, "chamfer_two_views": chamfer, "penetration": penetration},
