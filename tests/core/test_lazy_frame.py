@@ -62,3 +62,27 @@ def test_replace_and_pickle_give_frames_with_the_arrays():
     assert float(f.depth.sum()) == 6.0  # the original keeps its own
     h = pickle.loads(pickle.dumps(f))
     assert type(h) is Frame and h.index == 3 and int(h.rgb.sum()) == 18 and float(h.depth.sum()) == 6.0
+
+
+def test_window_frames_stay_lazy_and_carry_the_start_mask(tmp_path, monkeypatch):
+    from cari4d.io import sequence
+    from cari4d.io.frame_window import FrameWindow
+    from cari4d.io.sequence import open_sequence, write_sequence
+    from tests.fixtures_io import tiny_camera, tiny_frames
+
+    seq = write_sequence(tmp_path / "seq", tiny_camera(), tiny_frames())
+    (seq / "masks" / "object" / "000001.png").unlink()  # the window's start frame has no mask of its own
+    reader = open_sequence(seq)
+    start = np.zeros((24, 32), bool)
+    start[1:3, 1:3] = True
+    window = FrameWindow(reader, 1, 4, start_mask=start)
+    decoded = []
+    real_rgb = sequence.read_rgb
+    monkeypatch.setattr(sequence, "read_rgb", lambda p: decoded.append("rgb") or real_rgb(p))
+    f = window[0]
+    assert isinstance(f, LazyFrame) and f.index == 0 and decoded == []
+    np.testing.assert_array_equal(f.object_mask, start)
+    np.testing.assert_array_equal(window[1].object_mask, list(tiny_frames())[2].object_mask)
+    assert decoded == []
+    np.testing.assert_array_equal(f.rgb, list(tiny_frames())[1].rgb)
+    assert decoded == ["rgb"]

@@ -8,9 +8,11 @@ where the previous window's left off; a mask of the sequence's own wins over it.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from cari4d.core.types import Frame
+from cari4d.core.types import Frame, LazyFrame
 
 
 class FrameWindow:
@@ -61,8 +63,12 @@ class FrameWindow:
     def __getitem__(self, t: int) -> Frame:
         frame = self.reader[self._global(t)]
         local = t % len(self)
-        mask = self._start_mask.copy() if local == 0 and self._start_mask is not None else frame.object_mask
-        return Frame(index=local, rgb=frame.rgb, depth=frame.depth, object_mask=mask, human_mask=frame.human_mask)
+        # lazy as the reader's frames: a window's stages decode only what they read
+        loaders = {name: functools.partial(getattr, frame, name)
+                   for name in ("rgb", "depth", "object_mask", "human_mask")}
+        if local == 0 and self._start_mask is not None:
+            loaders["object_mask"] = self._start_mask.copy
+        return LazyFrame(local, loaders=loaders)
 
     def __iter__(self):
         for t in range(len(self)):
