@@ -151,7 +151,7 @@ def test_glb_stride_keeps_file_small(tmp_path):
     np.testing.assert_array_equal(_accessor(gltf, binary, s_w["output"]).reshape(3, 2), np.eye(3, 2, -1))
 
 
-_VALIDATOR_DIR = Path(os.environ.get("CARI4D_GLTF_VALIDATOR_DIR", "/tmp/gltfval"))  # npm install --prefix DIR gltf-validator
+_VALIDATOR_DIR = Path(os.environ.get("CARI4D_GLTF_VALIDATOR_DIR", Path(__file__).resolve().parents[2] / ".tools" / "npm"))
 _VALIDATE_JS = """
 const validator = require('gltf-validator');
 const asset = new Uint8Array(require('fs').readFileSync(process.argv[2]));
@@ -161,7 +161,7 @@ validator.validateBytes(asset).then((r) => console.log(JSON.stringify({errors: r
 
 
 @pytest.mark.skipif(shutil.which("node") is None or not (_VALIDATOR_DIR / "node_modules" / "gltf-validator").is_dir(),
-                    reason="Khronos glTF validator not installed (npm install --prefix /tmp/gltfval gltf-validator)")
+                    reason="Khronos glTF validator not installed (bash scripts/browser_tools.sh)")
 @pytest.mark.parametrize("T", [4, 1])
 def test_glb_passes_khronos_validator(tmp_path, T):
     path = write_animated_glb(_wobbly_track(T), tmp_path / "scene.glb", fps=30.0, camera=make_reader().camera)

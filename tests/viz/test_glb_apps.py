@@ -13,10 +13,10 @@ from cari4d.viz.glb import write_animated_glb
 
 from viz.viz_scene import make_reader, make_track
 
-_NPM_DIR = Path(os.environ.get("CARI4D_GLTF_VALIDATOR_DIR", "/tmp/gltfval"))
+_NPM_DIR = Path(os.environ.get("CARI4D_GLTF_VALIDATOR_DIR", Path(__file__).resolve().parents[2] / ".tools" / "npm"))
 
 
-_THREE = _NPM_DIR / "node_modules" / "three"  # npm install --prefix /tmp/gltfval three
+_THREE = _NPM_DIR / "node_modules" / "three"  # bash scripts/browser_tools.sh
 _VIEWER = """<!DOCTYPE html><html><head><meta charset="utf-8"><script type="importmap">
 {"imports": {"three": "THREE/build/three.module.js", "three/addons/": "THREE/examples/jsm/"}}</script></head>
 <body><pre id="out">loading</pre><script type="module">
@@ -52,7 +52,7 @@ def _wobbly_track(T):
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None or not _THREE.is_dir(),
-                    reason="chromium or three.js not installed (apt-get install chromium; npm install --prefix /tmp/gltfval three)")
+                    reason="chromium or three.js not installed (bash scripts/browser_tools.sh)")
 def test_glb_plays_in_threejs_in_headless_chromium(tmp_path):
     """three.js's GLTFLoader (what browser glTF viewers use) loads the file and plays the animation:
     at each time the body's morphed vertices are that frame's (glTF y-up axes) and the object sits
