@@ -226,7 +226,7 @@ def view(result: Path = typer.Argument(..., help="an output folder or its result
 @app.command()
 @_user_errors
 def export(
-    result: Path = typer.Argument(..., help="result.npz"),
+    result: Path = typer.Argument(..., help="an output folder or its result.npz"),
     out: Path = typer.Option(..., "--out", "-o"),
     format: str = typer.Option("ply", help="ply | glb | smpl"),
 ) -> None:

@@ -56,7 +56,7 @@ def test_glb_export(tmp_path):
 
     track = _track(T=3)
     save_result(tmp_path / "result.npz", track)
-    (path,) = export_cli(tmp_path / "result.npz", tmp_path / "out", "glb")
+    (path,) = export_cli(tmp_path, tmp_path / "out", "glb")  # the run's folder stands for its result.npz
     assert path == tmp_path / "out" / "scene.glb"
     gltf, binary = read_glb(path)
     # one body node whose mesh has the first frame as its base and a morph target per later frame

@@ -61,13 +61,14 @@ def test_overlay_frame_count_size_and_colours(tmp_path):
         # the side view shows the object in orange somewhere
         side = img[:47, 63:126].reshape(-1, 3)
         assert sum(_is_orange(p) for p in side) >= 3
-    # contact marker: the left palm is in contact in odd frames only
-    palm_uv = np.round(cam.project(track.human.joints[:, 3])).astype(int)
+    # contact marker: a ring around the left palm, in contact in odd frames only
+    palm_uv = cam.project(track.human.joints[:, 3])
+    yy, xx = np.mgrid[:47, :63]
     for t in range(4):
-        u, v = palm_uv[t]
-        r, g, b = video[t][v, u].astype(int)
-        in_contact = g > 150 and g > r + 60 and g > b + 60
-        assert in_contact == (t % 2 == 1), (t, (r, g, b))
+        ring = np.abs(np.hypot(xx - palm_uv[t, 0], yy - palm_uv[t, 1]) - 3.0) < 1.0  # radius 4, minus the edge
+        r, g, b = video[t][:47, :63][ring].astype(int).T
+        green = (g > 150) & (g > r + 60) & (g > b + 60)
+        assert (green.mean() > 0.3) == (t % 2 == 1), (t, green.mean())
 
 
 def test_the_object_is_tinted_over_the_input_whatever_its_own_colours(tmp_path):
@@ -93,3 +94,17 @@ def test_overlay_stride(tmp_path):
     video = VideoReader(path)
     assert len(video) == 3 and (video.height, video.width) == (48, 128)
     assert abs(video.fps - reader.camera.fps / 2) < 1e-6
+
+
+def test_a_contact_marker_is_a_ring_that_leaves_the_hand_visible():
+    from cari4d.viz.overlay import _markers
+    from cari4d.viz._common import CONTACT_COLOR
+
+    img = np.full((60, 80, 3), 200, np.uint8)
+    _markers(img, np.array([[40.0, 30.0], [np.nan, 5.0]]), radius=12.0)
+    d = np.hypot(*(np.mgrid[:60, :80] - np.array([30.0, 40.0])[:, None, None]))
+    assert (img[d < 7] == 200).all()  # inside the ring: the input untouched (the hand, the grasp)
+    assert (img[d > 13] == 200).all()  # outside: untouched, and the NaN row drew nothing
+    assert (img[(d > 8.5) & (d < 10.5)] == CONTACT_COLOR).all()  # the green ring
+    for edge in ((d > 7.5) & (d < 8.5), (d > 11.5) & (d < 12.5)):  # dark on both sides of it
+        assert (img[edge].max(-1) < 60).all()

@@ -4,8 +4,8 @@ Left half: the input frame, the body (blue) and the object (orange, whatever its
 that it stands out from the real one) rendered from the input camera and blended over it. Right
 half: the same meshes (the object in its own colours) from a virtual camera that
 orbits 90 degrees about the vertical (camera y) axis through the scene centre, at a distance that
-keeps the whole track in view. Green dots mark the hands whose contact probability exceeds the
-threshold, in both views.
+keeps the whole track in view. Green rings mark the hands whose contact probability exceeds the
+threshold, in both views; the hand stays visible inside them.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from cari4d.viz.frame_pass import body_normals, draw_frames
 class OverlayConfig:
     alpha: float = 0.6  # opacity of the rendered meshes over the input frame
     contact_threshold: float = 0.5  # a hand with contact probability above this gets a marker
-    marker_radius_frac: float = 0.012  # marker radius as a fraction of the image diagonal
+    marker_radius_frac: float = 0.02  # marker ring radius as a fraction of the image diagonal
     side_angle_deg: float = 90.0  # orbit of the side camera about the vertical axis
     side_margin: float = 0.8  # the scene spans at most this fraction of the side view
     side_background: tuple[int, int, int] = (40, 40, 48)
@@ -75,12 +75,14 @@ def side_view(camera: Camera, points: np.ndarray, angle_deg: float = 90.0, margi
 
 
 def _markers(img: np.ndarray, uv: np.ndarray, radius: float) -> np.ndarray:
-    """Draws filled dots with a dark rim at pixel positions uv (K, 2) (NaN rows skipped), in place.
-    Each dot is drawn by PIL on its own patch of the image: converting the whole frame to PIL and
+    """Draws a green ring with dark edges around each pixel position uv (K, 2) (NaN rows skipped), in
+    place. A ring rather than a dot, so that the hand and the grasp stay visible inside the marker.
+    Each ring is drawn by PIL on its own patch of the image: converting the whole frame to PIL and
     back cost more than the rest of the compositing."""
     from PIL import Image, ImageDraw
 
     H, W = img.shape[:2]
+    width = max(2, int(round(radius / 4)))
     pad = int(np.ceil(radius)) + 2
     for u, v in uv:
         if not (np.isfinite(u) and np.isfinite(v)):
@@ -90,8 +92,10 @@ def _markers(img: np.ndarray, uv: np.ndarray, radius: float) -> np.ndarray:
         if x1 <= x0 or y1 <= y0:
             continue
         patch = Image.fromarray(np.ascontiguousarray(img[y0:y1, x0:x1]))
-        ImageDraw.Draw(patch).ellipse((u - x0 - radius, v - y0 - radius, u - x0 + radius, v - y0 + radius),
-                                      fill=CONTACT_COLOR, outline=(0, 0, 0), width=max(1, int(radius / 4)))
+        draw = ImageDraw.Draw(patch)
+        box = (u - x0 - radius, v - y0 - radius, u - x0 + radius, v - y0 + radius)
+        draw.ellipse(box, outline=(0, 0, 0), width=width + 2)  # the dark edges: visible on any input
+        draw.ellipse((box[0] + 1, box[1] + 1, box[2] - 1, box[3] - 1), outline=CONTACT_COLOR, width=width)
         img[y0:y1, x0:x1] = np.asarray(patch)
     return img
 
@@ -139,7 +143,7 @@ def overlay_frame(camera: Camera, rgb: np.ndarray, human_vertices: np.ndarray, h
 
     cfg = cfg or OverlayConfig()
     H, W = camera.height, camera.width
-    radius = max(2.0, cfg.marker_radius_frac * float(np.hypot(H, W)))
+    radius = max(4.0, cfg.marker_radius_frac * float(np.hypot(H, W)))
     # Over the input the object is tinted in one colour: in its own colours a misplaced object
     # would blend into the real one and the alignment could not be judged. The side view shows
     # its own colours.

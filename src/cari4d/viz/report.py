@@ -84,7 +84,7 @@ def _overlay_section(out_dir: Path, video: Path | None, stills: dict | None = No
     except ValueError:
         rel = str(video)
     parts.append(f'<p>Full video: <a href="{html.escape(rel)}">{html.escape(rel)}</a> ({size / 1e6:.1f} MB; '
-                 "left: input with the reconstruction, right: side view, green dots: hands in contact)</p>")
+                 "left: input with the reconstruction, right: side view, green rings: hands in contact)</p>")
     return "".join(parts)
 
 
