@@ -82,9 +82,17 @@ def _entry(module: str, attr: str, command: str):
         raise
 
 
-@app.command()
+# Unknown --SECTION.KEY options reach the command as ctx.args: the flags generated from the typed
+# config (cari4d.run.config_flags), resolved and checked there.
+_CONFIG_FLAGS = {"allow_extra_args": True, "ignore_unknown_options": True}
+_FLAGS_EPILOG = ("Every setting is also a flag generated from the typed configuration: --SECTION.KEY VALUE, "
+                 "e.g. --joint-opt.n-steps 500 or --no-temporal.enabled (`cari4d config flags` lists them).")
+
+
+@app.command(context_settings=_CONFIG_FLAGS, epilog=_FLAGS_EPILOG)
 @_user_errors
 def run(
+    ctx: typer.Context,
     seq: Path = typer.Argument(..., help="a video file (mp4, mov, avi, mkv, webm) or a sequence folder "
                                          "(rgb.mp4 or rgb/, optional camera.json, depth/, masks/)"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder (result.npz, cache/, run.json, ...)"),
@@ -120,7 +128,7 @@ def run(
     """Reconstruct one sequence."""
     run_cli = _entry("cari4d.apps.run", "run_cli", "run")
     run_cli(seq, out, from_stage=from_stage, config_path=config, device=device, fast=fast, outputs=outputs,
-            preset=preset, settings=settings or (), depth=depth, fov=fov, fx=fx, max_size=max_size,
+            preset=preset, settings=settings or (), config_flags=ctx.args, depth=depth, fov=fov, fx=fx, max_size=max_size,
             object_mask=object_mask, object_mesh=object_mesh, object_box=object_box, object_point=object_point,
             object_frame=object_frame, shape=shape, rrd_depth=rrd_depth, body_model=body_model)
 
@@ -144,16 +152,28 @@ config_app = typer.Typer(no_args_is_help=True, help="The configuration a run use
 app.add_typer(config_app, name="config")
 
 
-@config_app.command("show")
+@config_app.command("show", context_settings=_CONFIG_FLAGS, epilog=_FLAGS_EPILOG)
 @_user_errors
 def config_show(
+    ctx: typer.Context,
     preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
     config: Optional[Path] = typer.Option(None, "--config", help="JSON file overriding config fields"),
     settings: Optional[List[str]] = typer.Option(None, "--set", help=_SET_HELP),
 ) -> None:
-    """Print the effective configuration (preset, then --config, then --set) as JSON, without running."""
+    """Print the effective configuration (preset, then --config, then --set and the generated flags) as
+    JSON, without running."""
     show_config_cli = _entry("cari4d.apps.config_show", "show_config_cli", "config show")
-    show_config_cli(preset, config_path=config, settings=settings or ())
+    show_config_cli(preset, config_path=config, settings=settings or (), config_flags=ctx.args)
+
+
+@config_app.command("flags")
+@_user_errors
+def config_flags(
+    preset: Optional[str] = typer.Option(None, "--preset", help=_PRESET_HELP + "; default: default"),
+) -> None:
+    """List every setting as the flag `cari4d run` takes for it, with its type and the preset's value."""
+    list_flags_cli = _entry("cari4d.apps.config_show", "list_flags_cli", "config flags")
+    list_flags_cli(preset)
 
 
 @app.command()

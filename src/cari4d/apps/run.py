@@ -1,6 +1,7 @@
 """`cari4d run`: one sequence or video, with the config file, preset, device and input flags of the
 command line. The order: the preset (``--preset``, ``--fast``), the ``--config`` file, the ``--set``
-options, then the named flags (``--depth``, ``--body-model``, ...)."""
+options and the flags generated from the config (``--joint-opt.n-steps 500``), then the named flags
+(``--depth``, ``--body-model``, ...)."""
 
 from __future__ import annotations
 
@@ -58,11 +59,14 @@ def _choice(flag: str, path: tuple[str, ...], value: str) -> str:
 
 
 def run_cli(seq: Path, out: Path, from_stage=None, config_path=None, device="cpu", fast=False, outputs=True,
-            preset=None, settings=(), **flags) -> None:
+            preset=None, settings=(), config_flags=(), **flags) -> None:
+    """``config_flags``: the generated --SECTION.KEY flags (`cari4d.run.config_flags`), after --set."""
     from rich.console import Console
 
-    cfg = load_config(config_path, device=device, fast=fast, preset=preset, settings=settings,
-                      overrides=flag_overrides(**flags))
+    from cari4d.run.config_flags import settings_from_flags
+
+    cfg = load_config(config_path, device=device, fast=fast, preset=preset,
+                      settings=[*settings, *settings_from_flags(config_flags)], overrides=flag_overrides(**flags))
     track = run_sequence(seq, out, cfg, from_stage=from_stage, outputs=outputs)
     # a long video's windowed run returns no track (it is never whole in memory): run.json says
     frames = track.num_frames if track is not None else json.loads((out / "run.json").read_text())["frames"]

@@ -109,6 +109,18 @@ def _setting(where: str, key: str) -> str:
     return f"{where} {key}" if where.startswith("--") and " " not in where else f"{where}.{key}"
 
 
+def _wrong_kind(current: Any, value: Any) -> bool:
+    """Whether ``value`` cannot replace a true/false, integer or number field's ``current`` value
+    (``true`` is not a step count, ``0.5`` not an integer; an integer is a number)."""
+    if isinstance(current, bool):
+        return not isinstance(value, bool)
+    if isinstance(current, int):
+        return isinstance(value, bool) or not isinstance(value, int)
+    if isinstance(current, float):
+        return isinstance(value, bool) or not isinstance(value, (int, float))
+    return False
+
+
 def apply_overrides(obj: Any, overrides: dict, where: str = "config") -> Any:
     """A copy of dataclass `obj` with nested `overrides` applied; an unknown name, or a value that a
     ``Literal`` field does not allow, is an InputError. ``where`` starts the message: a file, or a
@@ -125,7 +137,7 @@ def apply_overrides(obj: Any, overrides: dict, where: str = "config") -> Any:
                                  f"inside it: {', '.join(sorted(f.name for f in dataclasses.fields(current)))}.")
             changes[key] = apply_overrides(current, value, _setting(where, key))
             continue
-        if isinstance(current, (bool, int, float)) and isinstance(value, str):
+        if _wrong_kind(current, value):
             kind = {bool: "true or false", int: "an integer"}.get(type(current), "a number")
             raise InputError(f"{_setting(where, key)}: {value!r} is not {kind} (now {current!r}).")
         allowed = choices(type(obj), key)
