@@ -133,9 +133,10 @@ def run(
             object_frame=object_frame, shape=shape, rrd_depth=rrd_depth, body_model=body_model)
 
 
-@app.command()
+@app.command(context_settings=_CONFIG_FLAGS, epilog=_FLAGS_EPILOG)
 @_user_errors
 def demo(
+    ctx: typer.Context,
     out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="output folder"),
     frames: int = typer.Option(120, help="length of the synthetic demo sequence (a whole interaction in 4 s at 30 fps; fewer frames play it faster than a person moves)"),
     seed: int = typer.Option(0, help="seed of the synthetic sequence"),
@@ -145,7 +146,10 @@ def demo(
 ) -> None:
     """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""
     run_demo = _entry("cari4d.apps.demo", "run_demo", "demo")
-    run_demo(out, frames=frames, seed=seed, preset=preset, settings=settings or (), body_model=body_model)
+    from cari4d.run.config_flags import settings_from_flags
+
+    settings = [*(settings or ()), *settings_from_flags(ctx.args)]
+    run_demo(out, frames=frames, seed=seed, preset=preset, settings=settings, body_model=body_model)
 
 
 config_app = typer.Typer(no_args_is_help=True, help="The configuration a run uses.")

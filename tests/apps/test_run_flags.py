@@ -137,10 +137,11 @@ def test_demo_takes_preset_set_and_body_model(tmp_path, monkeypatch):
     out = tmp_path / "demo"
     assert CliRunner().invoke(app, ["demo", "--out", str(out / "a")]).exit_code == 0
     res = CliRunner().invoke(app, ["demo", "--out", str(out / "b"), "--preset", "smoke",
-                                   "--set", "joint_opt.n_steps=4", "--body-model", "smplh"])
+                                   "--set", "joint_opt.n_steps=4", "--body-model", "smplh", "--joint-opt.lr", "0.5"])
     assert res.exit_code == 0, res.output
     assert seen[0] == recipe("fast")  # the demo's default preset
     assert seen[1].joint_opt.n_steps == 4 and seen[1].refine.enabled is False and seen[1].body_model == "smplh"
+    assert seen[1].joint_opt.lr == 0.5  # a flag generated from the config
     bad = CliRunner().invoke(app, ["demo", "--out", str(out / "c"), "--preset", "slow"])
     _one_sentence_error(bad, "--preset 'slow'")
     assert not (out / "c").exists()  # before generating anything
