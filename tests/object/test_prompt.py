@@ -125,6 +125,16 @@ def test_box_refusals_name_the_flag(scene, box, words):
     assert str(err.value).replace("e.g. ", "").count(". ") == 0 and str(err.value).endswith(".")  # one sentence
 
 
+def test_a_small_box_is_cut_with_at_least_crop_min_px_of_surroundings():
+    """A 15 x 41 px bottle on synth-bench 02 grown by half its side left GrabCut 8 px of background
+    on each side; it kept 8 of the bottle's 481 pixels (benchmarks/bench_object_from_video.py)."""
+    from cari4d.object.prompt import _crop_of
+
+    assert _crop_of((150, 100, 165, 141), 0.5, 320, 240, 24) == (126, 76, 189, 165)
+    assert _crop_of((150, 100, 165, 141), 0.5, 320, 240) == (142, 80, 173, 161)  # half the side alone
+    assert _crop_of((100, 50, 200, 150), 0.5, 320, 240, 24) == (50, 0, 250, 200)  # large: half the side
+
+
 def test_grabcut_finding_nothing_says_so():
     flat = np.full((H // 2, W // 2, 3), 128, np.uint8)  # nothing to tell apart
     with pytest.raises(InputError, match="found no object inside --object-box .*--object-mask"):

@@ -1,7 +1,8 @@
 """The object's mask in one frame from a user prompt (a box or a point), or proposed with no prompt.
 
 Box (``--object-box X0,Y0,X1,Y1``, pixels): GrabCut (OpenCV, ``grabcut_iterations`` = 5) on a crop
-of the box grown by ``crop_margin`` = 0.5 of its width / height on each side (clipped to the frame;
+of the box grown by ``crop_margin`` = 0.5 of its width / height on each side, at least
+``crop_min_px`` = 24 px (clipped to the frame;
 a crop over ``grabcut_max_side`` = 480 px is cut downscaled to it, for speed): outside the box
 definite background, inside probable foreground, the person's pixels definite background, as the
 mask is the object's VISIBLE part (a hand over it is not object). The largest 8-connected component
@@ -71,6 +72,9 @@ POINT_EXAMPLE = "--object-point 190,140"
 class PromptConfig:
     grabcut_iterations: int = 5
     crop_margin: float = 0.5  # of the box's width / height, each side
+    # ... and at least this many pixels: a small box (a 15 x 41 px bottle) grown by half its side
+    # leaves GrabCut too few background pixels to model the surroundings (it kept 8 of 481 pixels).
+    crop_min_px: int = 24
     min_box_side: float = 4.0  # px, after clipping
     grabcut_max_side: int = 480  # px; a larger crop is cut downscaled to this long side
     max_person_fraction: float = 0.9
@@ -149,9 +153,9 @@ def _diagonal(shape) -> float:
     return float(math.hypot(shape[0], shape[1]))
 
 
-def _crop_of(rect, margin: float, W: int, H: int) -> tuple[int, int, int, int]:
+def _crop_of(rect, margin: float, W: int, H: int, min_px: int = 0) -> tuple[int, int, int, int]:
     x0, y0, x1, y1 = rect
-    mx, my = int(round(margin * (x1 - x0))), int(round(margin * (y1 - y0)))
+    mx, my = (max(min_px, int(round(margin * side))) for side in (x1 - x0, y1 - y0))
     return max(0, x0 - mx), max(0, y0 - my), min(W, x1 + mx), min(H, y1 + my)
 
 
@@ -163,7 +167,10 @@ def _grabcut(image: np.ndarray, rect, person: np.ndarray, cfg: PromptConfig, see
     definite foreground) can be marked; an empty mask where OpenCV cannot model the two sides.
     """
     (H, W), (x0, y0, x1, y1) = image.shape[:2], rect
-    cx0, cy0, cx1, cy1 = _crop_of(rect, cfg.crop_margin if margin is None else margin, W, H)
+    if margin is None:
+        cx0, cy0, cx1, cy1 = _crop_of(rect, cfg.crop_margin, W, H, cfg.crop_min_px)
+    else:
+        cx0, cy0, cx1, cy1 = _crop_of(rect, margin, W, H)
     labels = np.full((cy1 - cy0, cx1 - cx0), cv2.GC_BGD, np.uint8)
     labels[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0] = cv2.GC_PR_FGD
     if not (labels == cv2.GC_BGD).any():  # the box is the whole frame: its own rim is the background sample
