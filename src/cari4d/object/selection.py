@@ -30,6 +30,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from cari4d.object.flow import FlowConfig
+from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
 from cari4d.object.rest import object_unmoved
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -87,6 +89,9 @@ class SelectionConfig:
     rest_rgb_diff: float = 8.0
     rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below the anchor's / a tracked pose's
     rest_min_pixels: int = 50  # fewer unoccluded object pixels than this: no judgement, track instead
+    # Texture flow (ours, issue "Object rotation"): tracking starts from the previous pose moved by
+    # the object's feature tracks (`cari4d.object.flow`), then from the previous pose if that fails.
+    flow: FlowConfig = field(default_factory=FlowConfig)
 
 
 @dataclass
@@ -97,35 +102,10 @@ class SelectionResult:
     chosen: np.ndarray  # (T,) int rank of the chosen candidate in that frame's pool, -1 when tracked
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
-    # (T,) str: carried (frame 0 from a start pose) / track / rest / register / reregister:N / jump /
+    # (T,) str: carried (frame 0 from a start pose) / flow (tracked from the texture flow's start) /
+    # track / rest / register / reregister:N / jump /
     # backward / forward-track / top1 / interpolated
     source: np.ndarray | None = None
-
-
-def occlusion_aware_iou(rendered: np.ndarray, observed: np.ndarray, human: np.ndarray | None) -> np.ndarray:
-    """rendered (K, H, W) bool, observed (H, W) bool, human (H, W) bool | None -> (K,) IoU with the human
-    pixels removed from both masks (0 where both are empty)."""
-    free = np.ones(observed.shape, bool) if human is None else ~human
-    mj = rendered & free[None]
-    mo = (observed & free)[None]
-    inter = (mj & mo).sum((1, 2))
-    union = (mj | mo).sum((1, 2))
-    return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
-
-
-def visibility_of(rendered: np.ndarray, human: np.ndarray | None) -> np.ndarray:
-    """(K, H, W) rendered masks -> (K,) fraction not covered by the human mask (0 when nothing renders)."""
-    area = rendered.sum((1, 2))
-    if human is None:
-        return (area > 0).astype(np.float64)
-    free = (rendered & ~human[None]).sum((1, 2))
-    return np.where(area > 0, free / np.maximum(area, 1), 0.0)
-
-
-def _downsample_mask(m: np.ndarray, f: int, h: int, w: int) -> np.ndarray:
-    if f == 1:
-        return m[:h, :w].astype(bool)
-    return m[: h * f, : w * f].reshape(h, f, w, f).mean((1, 3)) >= 0.5
 
 
 def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
@@ -237,7 +217,8 @@ class _Selector:
         recent = self.last_visible is not None and (t - self.last_visible) <= self.cfg.reliable_recent_frames
         return bool(self.vis[prev] >= self.cfg.reliable_visibility or recent)
 
-    def pick(self, hyps, iou, vis, iou_thr, prev_R, elapsed, vis_thr=None) -> int | None:
+    def passing(self, hyps, iou, vis, iou_thr, prev_R, elapsed, vis_thr=None) -> np.ndarray:
+        """(K,) bool: the candidates that pass the IoU (and visibility) and the temporal filters."""
         ok = iou >= iou_thr
         if vis_thr is not None:
             ok &= vis >= vis_thr
@@ -246,7 +227,10 @@ class _Selector:
 
             thr = np.radians(self.cfg.rot_base_deg + elapsed * self.cfg.angular_velocity_deg)
             ok &= geodesic_angle(hyps.poses[:, :3, :3], prev_R[None]) < thr
-        idx = np.nonzero(ok)[0]
+        return ok
+
+    def pick(self, hyps, iou, vis, iou_thr, prev_R, elapsed, vis_thr=None) -> int | None:
+        idx = np.nonzero(self.passing(hyps, iou, vis, iou_thr, prev_R, elapsed, vis_thr))[0]
         return int(idx[0]) if len(idx) else None
 
     def record(self, t, pose, iou, vis, reliable, chosen, source):
@@ -277,13 +261,43 @@ class _Selector:
         self._rest_anchor = anchor
         return anchor[0]
 
-    def _track_from(self, t: int, pose: np.ndarray, gate: bool):
+    def _track_from(self, t: int, pose: np.ndarray, gate: bool, flow: bool = False):
         """(candidates, iou, visibility, index of the first that passes the tracking filters or None)
-        of frame t tracked from ``pose``; ``gate``: the rotation must stay near ``pose``'s."""
+        of frame t tracked from ``pose``; ``gate``: the rotation must stay near ``pose``'s. ``flow``
+        (``pose`` is the texture flow's prediction): ``pose`` itself is a candidate too, and of the
+        passing candidates that explain the mask about as well as the best (``flow.iou_slack``) the
+        one whose rendered texture agrees best with the image wins: where the mask and the depth
+        cannot tell rotations apart (a symmetric object turning), the texture can."""
         cfg = self.cfg
-        h = self.gen.track(self._frame(t)[0], self.mesh, pose)
+        obs = self._frame(t)[0]
+        h = self.gen.track(obs, self.mesh, pose)
+        if flow:
+            h = PoseHypotheses(np.concatenate([pose[None], h.poses]), np.concatenate([[np.inf], h.scores]),
+                               np.concatenate([np.array(["flow"], dtype=object), h.mode]))
         iou, vis = self.evaluate(t, h)
-        j = self.pick(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), pose[:3, :3] if gate else None, 1)
+        ok = self.passing(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), pose[:3, :3] if gate else None, 1)
+        if not ok.any():
+            return h, iou, vis, None
+        if not flow:
+            return h, iou, vis, int(np.argmax(ok))
+        from cari4d.object.flow import polish_by_texture, texture_agreement
+
+        min_iou = iou[ok].max() - cfg.flow.iou_slack
+        idx = np.nonzero(ok & (iou >= min_iou))[0]
+
+        def agree_of(poses):
+            return texture_agreement(self.camera, self.mesh, poses, obs.rgb, obs.mask, obs.human_mask)
+
+        agree = agree_of(h.poses[idx])
+        j = int(idx[np.argmax(agree)])
+        if agree.max() > -1.0 and cfg.flow.polish_steps_deg:
+            centre = np.asarray(self.mesh.vertices, np.float64).mean(0)
+            polished = polish_by_texture(h.poses[j], float(agree.max()), lambda p: self.evaluate(t, PoseHypotheses(
+                p, np.zeros(len(p))))[0], agree_of, min_iou, centre, cfg.flow.polish_steps_deg)
+            h = PoseHypotheses(np.concatenate([polished[None], h.poses]), np.concatenate([[np.inf], h.scores]),
+                               np.concatenate([np.array(["flow"], dtype=object), h.mode]))
+            iou, vis = self.evaluate(t, h)
+            j = 0
         return h, iou, vis, j
 
     def try_track(self, t: int, prev: int | None) -> bool:
@@ -298,8 +312,14 @@ class _Selector:
         # the safety-net registration catches tracking drift, which a held pose does not have
         if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
+        gate, start = self.temporal_gate(t, prev), self._flow_start(t, prev)
         obs, _, _ = self._frame(t)
-        h, iou, vis, j = self._track_from(t, self.poses[prev], self.temporal_gate(t, prev))
+        source = "track"
+        h, iou, vis, j = self._track_from(t, start if start is not None else self.poses[prev], gate, start is not None)
+        if start is not None and j is not None:
+            source = "flow"
+        elif start is not None:  # the flow's start explains nothing: track from the previous pose
+            h, iou, vis, j = self._track_from(t, self.poses[prev], gate)
         if anchor is not None:
             held = PoseHypotheses(self.poses[anchor][None], np.zeros(1), np.array(["rest"], dtype=object))
             hi, hv = self.evaluate(t, held)
@@ -317,8 +337,18 @@ class _Selector:
             self._rest_anchor = (t, obs)  # the masks say it moved after all
         if j is None:
             return False
-        self.record(t, h.poses[j], iou[j], vis[j], True, -1, "track")
+        self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
         return True
+
+    def _flow_start(self, t: int, prev: int) -> np.ndarray | None:
+        """Frame t's tracking start predicted from frame ``prev`` by the texture flow, or None."""
+        if not self.cfg.flow.enabled:
+            return None
+        from cari4d.object.flow import flow_pose
+
+        before, now = self._frame(prev)[0], self._frame(t)[0]  # the cache holds prev: read it first
+        return flow_pose(self.camera, self.mesh, self.poses[prev], before.rgb, now.rgb, before.mask,
+                         before.human_mask, self.cfg.flow)
 
     def try_start(self) -> bool:
         """Frame 0 tracked from ``start_pose`` (the pose a long video's previous window gave this

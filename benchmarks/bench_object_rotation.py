@@ -1,0 +1,111 @@
+"""The object's rotation through turns (issue: object rotation), on synth-bench: the texture flow on
+and off, with the true mesh and with the mesh built from frame 0's depth (no template).
+
+Variants, each a full `cari4d run` (fast preset unless --full):
+
+- ``template_flow``: the default, the sequence's object_mesh.ply as the template;
+- ``template_noflow``: the same with ``selection.flow.enabled = false`` (tracking from the
+  previous pose only, as before the flow);
+- ``rgbd_flow`` / ``rgbd_noflow``: the same on a view of the sequence without object_mesh.ply,
+  so that the object's mesh is built from frame 0's depth (``rgbd`` shape) and has its own frame.
+
+The template variants share the stages before the object track with ``--seed-runs`` (earlier
+runs named SEQ_on, e.g. bench_human_temporal's); each ``noflow`` variant shares its ``flow``
+variant's. Recorded per sequence and variant: the rotation error since frame 0 per frame in the
+camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
+paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), and the
+object track's seconds per frame.
+
+    python benchmarks/bench_object_rotation.py --data DATA/synth-bench --out out/bench_rotation \\
+        --seed-runs out/bench_temporal/runs --only 00,04,10
+
+Writes OUT/object_rotation.json (resumes from it).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
+
+_NOFLOW = {"selection": {"flow": {"enabled": False}}}
+VARIANTS = {"template_flow": {}, "template_noflow": _NOFLOW, "rgbd_flow": {}, "rgbd_noflow": _NOFLOW}
+
+
+def without_mesh(seq: Path, work: Path) -> Path:
+    """A view of ``seq`` (symlinks) without its object mesh: the run builds one from the depth."""
+    view = work / "input" / seq.name
+    view.mkdir(parents=True, exist_ok=True)
+    for item in seq.iterdir():
+        link = view / item.name
+        if not item.name.startswith("object_mesh") and not link.exists():
+            link.symlink_to(item.resolve())
+    return view
+
+
+def rotation_errors(result: Path, gt: Path) -> dict:
+    """Camera-frame rotation error since frame 0 per frame: mean, 95th percentile, max."""
+    from cari4d.eval.measures import relative_rotation_error_deg
+
+    r, g = np.load(result), np.load(gt)
+    sym = str(g["object_symmetry"]) if "object_symmetry" in g.files else "none"
+    err = relative_rotation_error_deg(np.asarray(r["object_pose"], np.float64)[:, :3, :3],
+                                      np.asarray(g["object_pose"], np.float64)[:, :3, :3], sym)
+    return {"rot_rel_mean_deg": float(err.mean()), "rot_rel_p95_deg": float(np.percentile(err, 95)),
+            "rot_rel_max_deg": float(err.max()), "symmetry": sym}
+
+
+def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
+    out = work / "runs" / f"{seq.name}_{variant}"
+    shape, _, flow = variant.partition("_")
+    src = seq if shape == "template" else without_mesh(seq, work)
+    if flow == "noflow":
+        seed = work / "runs" / f"{seq.name}_{shape}_flow"
+    else:
+        seed = seeds / f"{seq.name}_on" if seeds is not None and shape == "template" else None
+    info = run_variant(src, out, VARIANTS[variant], seed, fast)
+    frames = int(info["frames"])
+    return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
+            "frames": frames, "rotation": rotation_errors(out / "result.npz", seq / "gt" / "gt.npz"),
+            "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames}
+
+
+def summarise(rows: dict) -> dict:
+    out = {}
+    for v in VARIANTS:
+        got = [r[v] for r in rows.values() if v in r]
+        if not got:
+            continue
+        s = {"sequences": len(got)}
+        for key in ("rot_rel_mean_deg", "rot_rel_p95_deg", "rot_rel_max_deg"):
+            s[key] = float(np.mean([g["rotation"][key] for g in got]))
+        for key in ("cd_o", "rot_err_rel"):
+            vals = [g["means"].get(key) for g in got if g["means"].get(key) is not None]
+            s[key] = float(np.mean(vals)) if vals else None
+        s["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
+        out[v] = s
+    return out
+
+
+def main() -> None:
+    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_rotation", ",".join(VARIANTS))
+    ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
+    args = ap.parse_args()
+    from cari4d.apps.benchmark import split_sequences
+
+    seqs = split_sequences("synth-bench", args.data.parent, only=args.only.split(","))
+
+    def show(name, variant, row):
+        print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rotation"].items()},
+              {k: round(float(row["means"][k]), 2) for k in ("cd_o", "rot_err_rel") if k in row["means"]},
+              f"{row['object_track_seconds_per_frame']:.2f} s/frame", flush=True)
+
+    run_all("object_rotation", seqs, args.variants.split(","), args.out / "object_rotation.json",
+            set(filter(None, args.redo.split(","))), lambda seq, v: row_of(seq, args.out, args.seed_runs, v, not args.full),
+            summarise, {"preset": "default" if args.full else "fast", "variants": VARIANTS}, show)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,204 @@
+"""The object's motion between two frames from its texture: feature tracks lifted onto the mesh.
+
+The silhouette and the depth of a compact or near-symmetric object barely change while it turns,
+so a tracker that follows them lags behind a turn or slides into a symmetric twin. The image
+texture does move with the object. `flow_pose` predicts the object's pose in the next frame:
+
+1. the mesh rendered at the previous pose gives, for every pixel of its visible surface, the
+   object-frame point seen there (where the observed mask, not covered by the person, agrees);
+2. corners there (``cv2.goodFeaturesToTrack``, up to ``max_points``) are tracked into the next
+   frame by pyramidal Lucas-Kanade and back (forward-backward error <= ``fb_max_px``);
+3. ``cv2.solvePnPRansac`` from those object points to their tracked pixels, started at the previous
+   pose, and a Levenberg-Marquardt polish on the inliers (reprojection <= ``ransac_px``).
+
+No prediction (None) with fewer than ``min_inliers`` inliers, or under ``min_inlier_ratio`` of the
+tracks: a plain-coloured object, one hidden by the hand, or a cut. The selection then tracks from
+the previous pose as before (`cari4d.object.selection`, docs/object_track.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from cari4d.core.types import Camera
+
+
+@dataclass
+class FlowConfig:
+    enabled: bool = True
+    max_points: int = 150
+    min_distance_px: int = 4
+    quality: float = 0.01  # of goodFeaturesToTrack's strongest corner
+    erode_px: int = 2  # features this far inside the visible surface (its outline is not texture)
+    # A small window: on a small object a large one takes in the outline, which does not move
+    # with a turning object and drags the tracks towards no motion (a spinning cylinder 40 px
+    # wide: 2.1 deg mean error per 6 deg step with 15 px and 3 levels, 0.9 with 9 px and 2).
+    lk_window: int = 9
+    lk_levels: int = 2
+    fb_max_px: float = 1.0
+    ransac_px: float = 2.0
+    min_inliers: int = 12
+    min_inlier_ratio: float = 0.5
+    # The selection keeps, of the candidates tracked from the prediction whose IoU is within this of
+    # the best one's, the nearest to the prediction (`cari4d.object.selection`).
+    iou_slack: float = 0.02
+    # Then a pattern search over small turns about the object's axes (through its centre), each
+    # step kept when the texture agrees better and the IoU stays within the slack of the best.
+    polish_steps_deg: tuple[float, ...] = (4.0, 2.0, 1.0)
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    if rgb.ndim == 3 and rgb.shape[-1] >= 3:
+        return cv2.cvtColor(np.ascontiguousarray(rgb[..., :3]), cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(rgb.reshape(rgb.shape[:2]))
+
+
+def surface_points(camera: Camera, pose: np.ndarray, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(N, 3) object-frame points seen at pixels ``uv`` (N, 2) of a render of depth ``depth`` (H, W)."""
+    z = depth[np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1),
+              np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)]
+    cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx * z, (uv[:, 1] - camera.cy) / camera.fy * z, z], -1)
+    return (cam - pose[:3, 3]) @ pose[:3, :3]  # R^T (x - t), row-wise
+
+
+def _seen_surface(camera: Camera, mesh, pose: np.ndarray, observed: np.ndarray | None,
+                  person: np.ndarray | None, erode_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (H, W) uint8 of pixels whose texture belongs to the object, depth (H, W) of the render)."""
+    from cari4d.geometry.render import render_object_poses
+
+    out = render_object_poses(camera, mesh.vertices, mesh.faces, pose[None], maps=("instance", "depth"))
+    seen = out.instance[0] >= 0
+    if observed is not None:
+        seen &= np.asarray(observed, bool)
+    if person is not None:
+        seen &= ~np.asarray(person, bool)
+    mask = seen.astype(np.uint8) * 255
+    if erode_px > 0:
+        mask = cv2.erode(mask, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
+    return mask, out.depth[0]
+
+
+def _tracks(prev_gray: np.ndarray, gray: np.ndarray, mask: np.ndarray, cfg: FlowConfig):
+    """(points in the previous frame (N, 2), the same tracked into the next (N, 2)) that pass the
+    forward-backward check, or None."""
+    corners = cv2.goodFeaturesToTrack(prev_gray, cfg.max_points, cfg.quality, cfg.min_distance_px, mask=mask)
+    if corners is None or len(corners) < cfg.min_inliers:
+        return None
+    lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    p0 = corners.astype(np.float32)
+    p1, ok1, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, p0, None, **lk)
+    back, ok2, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, p1, None, **lk)
+    good = (ok1[:, 0] == 1) & (ok2[:, 0] == 1) & (np.linalg.norm(back - p0, axis=-1)[:, 0] <= cfg.fb_max_px)
+    if good.sum() < cfg.min_inliers:
+        return None
+    return p0[good, 0].astype(np.float64), p1[good, 0].astype(np.float64)
+
+
+def flow_pose(camera: Camera, mesh, prev_pose: np.ndarray, prev_rgb: np.ndarray, rgb: np.ndarray,
+              prev_mask: np.ndarray | None = None, prev_person: np.ndarray | None = None,
+              cfg: FlowConfig | None = None) -> np.ndarray | None:
+    """The object's pose (4, 4) in the frame of ``rgb`` predicted from its pose ``prev_pose`` in the
+    frame of ``prev_rgb`` by its texture's motion, or None (see the module docstring)."""
+    cfg = cfg or FlowConfig()
+    prev_pose = np.asarray(prev_pose, np.float64)
+    mask, depth = _seen_surface(camera, mesh, prev_pose, prev_mask, prev_person, cfg.erode_px)
+    tracks = _tracks(_gray(prev_rgb), _gray(rgb), mask, cfg)
+    if tracks is None:
+        return None
+    p0, p1 = tracks
+    model = surface_points(camera, prev_pose, p0, depth)
+    rvec0, _ = cv2.Rodrigues(prev_pose[:3, :3])
+    K = camera.K
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            model, p1, K, None, rvec0.copy(), prev_pose[:3, 3].reshape(3, 1).copy(), useExtrinsicGuess=True,
+            iterationsCount=100, reprojectionError=cfg.ransac_px, confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
+    except cv2.error:
+        return None
+    if not ok or inliers is None or len(inliers) < max(cfg.min_inliers, cfg.min_inlier_ratio * len(p0)):
+        return None
+    idx = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(model[idx], p1[idx], K, None, rvec, tvec)
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+    pose[:3, 3] = tvec[:, 0]
+    return pose if np.all(np.isfinite(pose)) and pose[2, 3] > 0 else None
+
+
+def texture_agreement(camera: Camera, mesh, poses: np.ndarray, rgb: np.ndarray, mask: np.ndarray,
+                      person: np.ndarray | None = None, side: int = 96) -> np.ndarray:
+    """(K,) normalised cross-correlation of the brightness of the mesh rendered at each pose with
+    the image's, over the pixels the render and the observed mask share (and the person does not
+    cover), in a crop of the mask's box at most ``side`` px; -1 where fewer than 20 pixels are
+    shared. Brightness, not colour: it tells apart the rotations of a symmetric object whose
+    silhouette, depth and mean colour are all alike."""
+    from cari4d.geometry.render import render_object_poses
+
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    ys, xs = np.nonzero(mask)
+    if len(ys) < 20 or getattr(mesh, "vertex_colors", None) is None:
+        return np.full(len(poses), -1.0)
+    x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+    k = min(1.0, side / max(x1 - x0, y1 - y0))
+    size = (max(1, round((y1 - y0) * k)), max(1, round((x1 - x0) * k)))
+    crop = camera.crop((float(x0), float(y0), float(x1), float(y1)), size)
+    out = render_object_poses(crop, mesh.vertices, mesh.faces, poses, vertex_colors=mesh.vertex_colors,
+                              maps=("instance", "rgb"))
+    resize = lambda a, interp: cv2.resize(a, size[::-1], interpolation=interp)  # noqa: E731
+    observed = resize(_gray(rgb[y0:y1, x0:x1]).astype(np.float32), cv2.INTER_AREA)
+    free = resize(np.asarray(mask[y0:y1, x0:x1], np.uint8), cv2.INTER_NEAREST) > 0
+    if person is not None:
+        free &= resize(np.asarray(person[y0:y1, x0:x1], np.uint8), cv2.INTER_NEAREST) == 0
+    scores = np.full(len(poses), -1.0)
+    for i in range(len(poses)):
+        both = free & (out.instance[i] >= 0)
+        if both.sum() < 20:
+            continue
+        a = _gray(out.rgb[i]).astype(np.float64)[both]
+        b = observed[both].astype(np.float64)
+        a, b = a - a.mean(), b - b.mean()
+        scores[i] = float((a * b).sum() / max(np.sqrt((a * a).sum() * (b * b).sum()), 1e-9))
+    return scores
+
+
+def _turns(pose: np.ndarray, centre: np.ndarray, step_deg: float) -> np.ndarray:
+    """(6, 4, 4): ``pose`` turned by +-``step_deg`` about each object axis through ``centre``."""
+    from cari4d.perception.object_pose import rotvec_to_matrix
+
+    out = np.repeat(pose[None], 6, 0)
+    for i, (axis, sign) in enumerate((a, s) for a in range(3) for s in (1.0, -1.0)):
+        rv = np.zeros(3)
+        rv[axis] = sign * np.radians(step_deg)
+        R = rotvec_to_matrix(rv)
+        out[i, :3, :3] = pose[:3, :3] @ R
+        out[i, :3, 3] = pose[:3, 3] + pose[:3, :3] @ (centre - R @ centre)  # the centre stays put
+    return out
+
+
+def polish_by_texture(pose: np.ndarray, agreement: float, iou_of, agree_of, min_iou: float,
+                      centre: np.ndarray, steps_deg=(4.0, 2.0, 1.0)) -> np.ndarray:
+    """``pose`` turned, step by step, to where the rendered texture agrees best with the image
+    (``agree_of(poses) -> (K,)``) while the silhouette still explains the mask (``iou_of(poses) ->
+    (K,)`` >= ``min_iou``); ``agreement``: the start's own."""
+    best, best_agree = np.asarray(pose, np.float64), agreement
+    for step in steps_deg:
+        for _ in range(3):  # a few moves per step size: turns of up to ~3 steps
+            cand = _turns(best, centre, step)
+            ok = iou_of(cand) >= min_iou
+            if not ok.any():
+                break
+            agree = np.where(ok, -np.inf, 0.0)
+            agree[ok] = agree_of(cand[ok])
+            k = int(np.argmax(agree))
+            if agree[k] <= best_agree + 1e-4:
+                break
+            best, best_agree = cand[k], float(agree[k])
+    return best
+
