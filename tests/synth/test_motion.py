@@ -81,12 +81,36 @@ def test_one_hand_grasp_uses_the_right_hand_only(body):
     assert not m.contacts[:, 0].any() and m.contacts[:, 1].sum() >= 4
 
 
-@pytest.mark.parametrize("interaction", ["lift_carry", "one_hand", "push", "rotate"])
+@pytest.mark.parametrize("interaction", ["lift_carry", "one_hand", "push", "rotate", "turn"])
 @pytest.mark.parametrize("frames", [3, 4])
 def test_very_short_sequences_are_scripted(body, interaction, frames):
     obj = make_object("box", 1)
     m = animate(obj, body, interaction, frames, seed=5)
     assert m.object_pose.shape == (frames, 4, 4) and np.isfinite(m.joints).all()
+
+
+def test_a_turn_turns_the_held_box_90_to_180_degrees_about_the_axis_between_the_hands(body):
+    from cari4d.eval.measures import rotation_error_deg
+
+    obj = make_object("box", 2)
+    m = animate(obj, body, "turn", 40, seed=2, cfg=MotionConfig(fps=10.0))  # 4 s: the turn takes 1-2 s
+    P, held = m.object_pose, np.flatnonzero(m.attached)
+    turned = rotation_error_deg(P[:, :3, :3], np.repeat(P[:1, :3, :3], len(P), 0))
+    assert 90.0 - 1.0 < turned.max() < 180.0 + 1.0
+    # turned while held, about the line between the palms: they keep their place in the object
+    # frame and their distance to the pivot, the wrists turn
+    palms = m.joints[:, [body.palm_index("left"), body.palm_index("right")]]
+    loc = np.einsum("tij,tnj->tni", np.linalg.inv(P)[:, :3, :3], palms) + np.linalg.inv(P)[:, None, :3, 3]
+    assert np.abs(loc[held] - loc[held[0]]).max() < 2e-3
+    axis = palms[held, 1] - palms[held, 0]
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    R0 = P[held[0], :3, :3]
+    for i, t in enumerate(held):
+        rel = P[t, :3, :3] @ R0.T
+        assert np.linalg.norm(rel @ axis[0] - axis[i]) < 0.05  # the axis is (nearly) what turned it
+    assert (m.contacts[held].all(1)).mean() > 0.9
+    # put down as turned: it ends where it stood, turned
+    assert turned[-1] > 89.0 and abs(P[-1, 2, 3] - P[0, 2, 3]) < 0.25
 
 
 def test_too_few_frames_is_a_clear_error(body):

@@ -262,6 +262,11 @@ SPLITS: dict[str, list[dict]] = {
          "frames": 150, "view": "upper"},
         {"name": "13_bottle_one_hand_arm", "seed": 1013, "family": "bottle", "interaction": "one_hand",
          "frames": 150, "view": "arm"},
+    ] + [
+        # Turns (issue "Object rotation"): held in both hands and turned 90-180 degrees in 1-2 s
+        # about the axis between them; 240 frames so that the turn fits after the lift.
+        {"name": f"{i}_{fam}_turn", "seed": 1000 + i, "family": fam, "interaction": "turn", "frames": 240}
+        for i, fam in ((14, "box"), (15, "crate"), (16, "irregular"))
     ],
 }
 

@@ -22,9 +22,11 @@ import numpy as np
 from cari4d.core.errors import InputError
 from cari4d.synth import mocap
 from cari4d.synth.objects import SynthObject
-from cari4d.synth.script import Timeline, body_world_rotation, pose_matrix, script, transform
+from cari4d.synth.script import Timeline, body_world_rotation, pose_matrix, rotvec_to_mat, script, transform
 
-INTERACTIONS = ("lift_carry", "one_hand", "push", "rotate")
+# "turn" (90-180 degrees about the grasp axis, issue "Object rotation") is only ever asked for by
+# name (the split's turning sequences): adding it below would change the draws of existing seeds.
+INTERACTIONS = ("lift_carry", "one_hand", "push", "rotate", "turn")
 # The scripts cut a sequence into approach / grasp / move phases; fewer frames leave a phase empty.
 MIN_FRAMES = 3
 
@@ -341,7 +343,10 @@ def _attached_object_pose(tl: Timeline, palms: np.ndarray, T: int) -> np.ndarray
             xa /= np.linalg.norm(xa, axis=-1, keepdims=True)
             za = np.array([0.0, 0.0, 1.0]) - xa[:, 2:3] * xa
             za /= np.linalg.norm(za, axis=-1, keepdims=True)
-            H = pose_matrix(np.stack([xa, np.cross(za, xa), za], -1), o)
+            M = np.stack([xa, np.cross(za, xa), za], -1)
+            if tl.roll is not None:  # a turn about the grasp axis: the wrists turn, the palms stay
+                M = M @ rotvec_to_mat(tl.roll[:, None] * np.array([1.0, 0.0, 0.0]))
+            H = pose_matrix(M, o)
         else:
             # One hand: the palm point is fixed in the object frame and the orientation follows the
             # script (the IK leaves the hand's twist about the palm normal free, which would

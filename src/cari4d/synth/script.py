@@ -72,6 +72,9 @@ class Timeline:
     grasp_local: np.ndarray  # (2, 3) object-frame targets (left, right)
     normal_local: np.ndarray  # (2, 3)
     statics: list
+    # (T,) radians the object is turned about the axis through the two grasp points (interaction
+    # "turn"): the two-hand attachment cannot see it in the palms' positions, only in the wrists
+    roll: np.ndarray | None = None
 
 
 def _walk_path(p0, p1, n):
@@ -104,6 +107,7 @@ class _Tracks:
     approach: np.ndarray  # (T,)
     attach: np.ndarray  # (T,)
     obj_pose: np.ndarray  # (T, 4, 4)
+    roll: np.ndarray | None = None  # (T,) see Timeline.roll
 
 
 @dataclass
@@ -154,12 +158,12 @@ def script(obj: SynthObject, interaction: str, T: int, rng, cfg) -> Timeline:
                  np.zeros(T, int), np.repeat(rest0[None], T, 0))
     st = _Setting(t, obj, interaction, one, heading0, f0, rest0, stand, stand_d, grasp, [1] if one else [0, 1])
     _approach(tr, st, start)
-    if interaction in ("lift_carry", "rotate", "one_hand"):
-        _hold_and_put_down(tr, st, rng)
+    if interaction in ("lift_carry", "rotate", "one_hand", "turn"):
+        _hold_and_put_down(tr, st, rng, cfg)
     else:
         _push(tr, st, rng)
     return Timeline(T, tr.root, tr.heading, np.clip(tr.crouch, 0, 1), tr.obj_pose, tr.weight, tr.approach,
-                    tr.attach, grasp, normal, statics)
+                    tr.attach, grasp, normal, statics, tr.roll)
 
 
 def _grasp_points(obj: SynthObject, interaction: str, one: bool):
@@ -246,7 +250,26 @@ def _hold_pose(tr: _Tracks, st: _Setting, rng, hold_z: float, l1: float):
     return pose_matrix(hold_R, hold_pos), hold_R
 
 
-def _hold_and_put_down(tr: _Tracks, st: _Setting, rng) -> None:
+def _turn(tr: _Tracks, st: _Setting, rng, hold: np.ndarray, start: float, fps: float) -> np.ndarray:
+    """The held poses ``hold`` (T, 4, 4) turned by 90-180 degrees (either way) in 1-2 s from
+    ``start`` about the axis through the two grasp points, as hands turn a box over; the turn is
+    kept. Records the angle in ``tr.roll``."""
+    T = len(st.t)
+    amp = rng.choice([-1, 1]) * np.radians(rng.uniform(90.0, 180.0))
+    span = rng.uniform(1.0, 2.0) * fps / max(T - 1, 1)
+    tr.roll = amp * ramp(st.t, start, start + span)
+    ends = transform(hold, st.grasp[None].repeat(T, 0))  # (T, 2, 3) the grasp points held
+    axis = ends[:, 1] - ends[:, 0]
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    pivot = ends.mean(1)
+    Rs = rotvec_to_mat(tr.roll[:, None] * axis)
+    out = hold.copy()
+    out[:, :3, :3] = Rs @ hold[:, :3, :3]
+    out[:, :3, 3] = pivot + np.einsum("tij,tj->ti", Rs, hold[:, :3, 3] - pivot)
+    return out
+
+
+def _hold_and_put_down(tr: _Tracks, st: _Setting, rng, cfg) -> None:
     """Lift the object (both hands or one), carry it along an arc (lift_carry) or spin it in place
     (rotate, one_hand), put it down, release and step back."""
     t, one, obj, rest0, low = st.t, st.one, st.obj, st.rest0, st.low
@@ -263,6 +286,13 @@ def _hold_and_put_down(tr: _Tracks, st: _Setting, rng) -> None:
     p_end = c1 + 0.13 if carry else min(l1 + 0.45, 0.85)
     # Put down: back to the support (a new pedestal if it had one) under the hold position.
     down_at = hold[-1].copy() if carry else rest0.copy()
+    if st.interaction == "turn":  # put down as turned, its lowest point where it stood
+        hold = _turn(tr, st, rng, hold, l1 + 0.02, cfg.fps)
+        hold_R = hold[:, :3, :3]
+        p_end = 0.88
+        bottom = lambda R: (obj.vertices @ R.T)[:, 2].min()  # noqa: E731
+        down_at[:3, :3] = hold_R[-1]
+        down_at[2, 3] = rest0[2, 3] + bottom(rest0[:3, :3]) - bottom(hold_R[-1])
     low_put = low
     if carry:
         # Put down on the floor: a second pedestal would stand between camera and person.
