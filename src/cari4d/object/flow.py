@@ -202,3 +202,26 @@ def polish_by_texture(pose: np.ndarray, agreement: float, iou_of, agree_of, min_
             best, best_agree = cand[k], float(agree[k])
     return best
 
+
+def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.ndarray, cfg: FlowConfig, iou_of):
+    """(candidates, index): of the passing candidates ``ok`` whose IoU is within ``cfg.iou_slack``
+    of the best, the one whose texture agrees best with the observation ``obs``, polished by
+    `polish_by_texture` (the polished pose is put first, mode "polished"; ``iou_of(poses)`` scores
+    its steps). Without texture to compare, the first of them."""
+    from cari4d.perception.object_pose import PoseHypotheses
+
+    min_iou = iou[ok].max() - cfg.iou_slack
+    idx = np.nonzero(ok & (iou >= min_iou))[0]
+
+    def agree_of(poses):
+        return texture_agreement(camera, mesh, poses, obs.rgb, obs.mask, obs.human_mask)
+
+    agree = agree_of(hyps.poses[idx])
+    j = int(idx[np.argmax(agree)])
+    if agree.max() <= -1.0 or not cfg.polish_steps_deg:
+        return hyps, j
+    centre = np.asarray(mesh.vertices, np.float64).mean(0)
+    best = polish_by_texture(hyps.poses[j], float(agree.max()), iou_of, agree_of, min_iou, centre, cfg.polish_steps_deg)
+    return PoseHypotheses(np.concatenate([best[None], hyps.poses]), np.concatenate([[np.inf], hyps.scores]),
+                          np.concatenate([np.array(["polished"], dtype=object), hyps.mode])), 0
+

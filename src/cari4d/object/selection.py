@@ -30,68 +30,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cari4d.object.flow import FlowConfig
+from cari4d.object.hidden import interpolate_runs
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
 from cari4d.object.rest import object_unmoved
+from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (its home for users: here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
-
-
-@dataclass
-class SelectionConfig:
-    iou_threshold: float = 0.5  # delta_m
-    jump_iou_threshold: float = 0.5  # forward-jump target (demo: 0.3)
-    jump_visibility: float = 0.7
-    rot_base_deg: float = 13.0  # delta_R = rot_base + elapsed frames x angular velocity
-    angular_velocity_deg: float = 2.5  # per frame at 30 fps (demo: 0.1)
-    reliable_visibility: float = 0.7  # demo: 0.5
-    reliable_recent_frames: int = 15  # demo: 30
-    reregister_attempts: int = 5
-    relaxed_iou_min: float = 0.08
-    jump_frames: int = 30  # S
-    pool_rgb_only: bool = True  # pool RGB-only registrations with the RGB-D ones
-    pool_cluster_deg: float = 10.0
-    pool_cluster_dist: float = 0.1
-    include_tracked: bool = False  # also offer the pose tracked from the previous frame (not in the paper)
-    backward_filter: bool = True
-    iou_max_side: int = 160  # masks are compared at this resolution (longer side, px)
-    # Not in the paper: unreliable frames where the object is (almost) hidden get the pose
-    # interpolated between the reliable frames around them (slerp + linear), instead of whatever the
-    # tracker held without seeing anything.
-    interpolate_hidden: bool = True
-    hidden_visibility: float = 0.1
-    # Speed (not in the paper, which registers every frame: ``register_every_frame=True``). By default a
-    # frame whose previous frame is reliable is first tracked from that pose (the generator's cheap
-    # ``track``: previous pose + perturbations); its candidates go through the same IoU + temporal
-    # filters, with IoU >= ``track_iou_threshold`` (stricter than delta_m, so a drifting track falls
-    # back early). Only when none passes does the frame get the paper's full registration. Every
-    # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
-    register_every_frame: bool = False
-    track_iou_threshold: float = 0.6
-    # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
-    # by more than this fraction (median over the pixels where both see the object, the human's
-    # excluded) gets IoU 0. Mask IoU alone accepted a box 2.4x too far away on a 300-frame sequence,
-    # and RGB-only candidates, placed by their silhouette, sit off the depth by the scale search's
-    # error (-7 % on the demo: 21 cm at 2.8 m). The mesh scale and the RGB-D candidates are fitted to
-    # this same depth map, so its global error cancels; what is left is its local warp (<= 3 % in
-    # the synthetic estimate) and edge blur, which the median ignores. 0 disables.
-    depth_gate_rel: float = 0.05
-    register_interval: int = 30
-    # Rest hold (ours, issue "Object rotation"): while the image of the object is unchanged since
-    # the frame where it was last seen moving (its mask, where no person covers it in either frame,
-    # overlaps that frame's with IoU >= rest_mask_iou, and its colour differs by at most
-    # rest_rgb_diff levels on average), the pose of that frame is kept. Tracking re-ran the ICP on
-    # every frame's noisy depth and let a resting box wander by 16-18 mm (synth-bench 00, 05).
-    # The held pose must explain the frame's mask as well as it explained the anchor's, and no
-    # tracked candidate may beat it by rest_iou_margin (slow motion the image test cannot see).
-    # rest_mask_iou = 0 disables it.
-    rest_mask_iou: float = 0.95
-    rest_rgb_diff: float = 8.0
-    rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below the anchor's / a tracked pose's
-    rest_min_pixels: int = 50  # fewer unoccluded object pixels than this: no judgement, track instead
-    # Texture flow (ours, issue "Object rotation"): tracking starts from the previous pose moved by
-    # the object's feature tracks (`cari4d.object.flow`), then from the previous pose if that fails.
-    flow: FlowConfig = field(default_factory=FlowConfig)
 
 
 @dataclass
@@ -103,9 +47,11 @@ class SelectionResult:
     jumps: list[dict] = field(default_factory=list)  # {"gap_start", "target", "chain", "backward_frames", ...}
     iou: np.ndarray | None = None  # (T,) occlusion-aware IoU of the chosen pose
     # (T,) str: carried (frame 0 from a start pose) / flow (tracked from the texture flow's start) /
-    # track / rest / register / reregister:N / jump /
+    # flip (its twin, chosen by texture) / track / rest / register / reregister:N / jump /
     # backward / forward-track / top1 / interpolated
     source: np.ndarray | None = None
+    # (T,) bool: a half-turned twin explains the mask as well and the texture does not decide
+    ambiguous: np.ndarray | None = None
 
 
 def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
@@ -280,24 +226,12 @@ class _Selector:
             return h, iou, vis, None
         if not flow:
             return h, iou, vis, int(np.argmax(ok))
-        from cari4d.object.flow import polish_by_texture, texture_agreement
+        from cari4d.object.flow import pick_by_texture
 
-        min_iou = iou[ok].max() - cfg.flow.iou_slack
-        idx = np.nonzero(ok & (iou >= min_iou))[0]
-
-        def agree_of(poses):
-            return texture_agreement(self.camera, self.mesh, poses, obs.rgb, obs.mask, obs.human_mask)
-
-        agree = agree_of(h.poses[idx])
-        j = int(idx[np.argmax(agree)])
-        if agree.max() > -1.0 and cfg.flow.polish_steps_deg:
-            centre = np.asarray(self.mesh.vertices, np.float64).mean(0)
-            polished = polish_by_texture(h.poses[j], float(agree.max()), lambda p: self.evaluate(t, PoseHypotheses(
-                p, np.zeros(len(p))))[0], agree_of, min_iou, centre, cfg.flow.polish_steps_deg)
-            h = PoseHypotheses(np.concatenate([polished[None], h.poses]), np.concatenate([[np.inf], h.scores]),
-                               np.concatenate([np.array(["flow"], dtype=object), h.mode]))
+        h, j = pick_by_texture(self.camera, self.mesh, obs, h, iou, ok, cfg.flow,
+                               lambda p: self.evaluate(t, PoseHypotheses(p, np.zeros(len(p))))[0])
+        if h.mode[0] == "polished":
             iou, vis = self.evaluate(t, h)
-            j = 0
         return h, iou, vis, j
 
     def try_track(self, t: int, prev: int | None) -> bool:
@@ -462,29 +396,8 @@ class _Selector:
 
     def interpolate_hidden(self):
         """Slerp / lerp over runs of unreliable, hidden frames bounded by reliable frames on both sides."""
-        import roma
-        import torch
-
         hidden = ~self.reliable & (self.vis < self.cfg.hidden_visibility) & self.done
-        good = np.nonzero(self.reliable)[0]
-        t = 0
-        while t < self.T:
-            if not hidden[t]:
-                t += 1
-                continue
-            end = t
-            while end + 1 < self.T and hidden[end + 1]:
-                end += 1
-            before, after = good[good < t], good[good > end]
-            if len(before) and len(after):
-                a, b = int(before[-1]), int(after[0])
-                w = (np.arange(t, end + 1) - a) / (b - a)
-                q = roma.rotmat_to_unitquat(torch.from_numpy(self.poses[[a, b], :3, :3]))
-                qs = roma.utils.unitquat_slerp(q[0:1], q[1:2], torch.from_numpy(w))[:, 0]
-                self.poses[t : end + 1, :3, :3] = roma.unitquat_to_rotmat(qs).numpy()
-                self.poses[t : end + 1, :3, 3] = (1 - w)[:, None] * self.poses[a, :3, 3] + w[:, None] * self.poses[b, :3, 3]
-                self.source[t : end + 1] = "interpolated"
-            t = end + 1
+        interpolate_runs(self.poses, hidden, self.reliable, self.source)
 
     def run(self) -> SelectionResult:
         t = 0
@@ -503,7 +416,27 @@ class _Selector:
             self.reliable[missing] = False
         if self.cfg.interpolate_hidden:
             self.interpolate_hidden()
-        return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source)
+        ambiguous = self.check_flips() if self.cfg.flips.enabled else np.zeros(self.T, bool)
+        return SelectionResult(self.poses, self.vis, self.reliable, self.chosen, self.jumps, self.iou, self.source,
+                               ambiguous)
+
+    def check_flips(self) -> np.ndarray:
+        """Half-turned twins that explain a frame as well: replaced where the texture prefers them
+        (``source`` "flip"), else the frame is marked ambiguous (`cari4d.object.flips`)."""
+        from cari4d.object.flips import check_flips
+        from cari4d.object.flow import texture_agreement
+
+        def agree_of(t, poses):
+            obs = self._frame(t)[0]
+            return texture_agreement(self.camera, self.mesh, poses, obs.rgb, obs.mask, obs.human_mask)
+
+        textured = getattr(self.mesh, "vertex_colors", None) is not None
+        flipped, ambiguous = check_flips(
+            self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
+            lambda t, p: self.evaluate(t, PoseHypotheses(p, np.zeros(len(p))))[0], agree_of if textured else None,
+            np.asarray(self.mesh.vertices, np.float64).mean(0), self.cfg.flips)
+        self.source[flipped] = "flip"
+        return ambiguous
 
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,

@@ -409,6 +409,8 @@ def assemble_result(ctx) -> HOITrack:
     sel = ctx.outputs["object_track"]
     if getattr(sel, "iou", None) is not None:
         extras["object_iou"] = np.asarray(sel.iou)
+    if getattr(sel, "ambiguous", None) is not None:
+        extras["object_pose_ambiguous"] = np.asarray(sel.ambiguous, bool)
     return HOITrack(frames=np.arange(T), object=obj, human=human, contacts=np.asarray(ctx.outputs["contacts"]),
                     extras=extras)
 

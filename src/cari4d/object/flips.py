@@ -1,0 +1,70 @@
+"""Flips of near-symmetric objects: the pose turned 180 degrees that explains the mask as well.
+
+A box, a crate or a bottle turned half a turn about one of its axes has the same silhouette (and
+nearly the same depth), so the tracked or registered pose can be its twin; the paper lists these
+flips as its limitation 2. Per frame (`check_flips`), the three twins of the chosen pose (half
+turns about the object's axes through its centre) are scored like any candidate: the IoU of their
+silhouette (occlusion-aware, the selection's) and, for those within ``iou_slack`` of the chosen
+pose's, the agreement of their rendered texture with the image (`flow.texture_agreement`). A twin
+whose agreement beats the chosen pose's by ``margin`` replaces it (the flip is resolved); where
+neither side wins by that much the frame is marked ambiguous (``object_pose_ambiguous`` in
+result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
+well marks the frame ambiguous and nothing is replaced.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class FlipConfig:
+    enabled: bool = True
+    iou_slack: float = 0.02  # a twin this close to the chosen pose's IoU is a rival
+    margin: float = 0.1  # texture agreement (normalised cross-correlation) one side must win by
+    min_visibility: float = 0.3  # frames with less of the object seen are not judged
+
+
+def twins(pose: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(3, 4, 4): ``pose`` turned half a turn about each of its object axes through ``centre``."""
+    out = np.repeat(np.asarray(pose, np.float64)[None], 3, 0)
+    for axis in range(3):
+        R = -np.eye(3)
+        R[axis, axis] = 1.0  # a half turn about that axis
+        out[axis, :3, :3] = pose[:3, :3] @ R
+        out[axis, :3, 3] = pose[:3, 3] + pose[:3, :3] @ (centre - R @ centre)
+    return out
+
+
+def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judged: np.ndarray,
+                iou_of: Callable[[int, np.ndarray], np.ndarray],
+                agree_of: Callable[[int, np.ndarray], np.ndarray] | None, centre: np.ndarray,
+                cfg: FlipConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(flipped (T,) bool, ambiguous (T,) bool); ``poses`` is updated in place where a twin wins.
+
+    ``iou_of(t, poses (K, 4, 4)) -> (K,)`` and ``agree_of(t, poses) -> (K,)`` score frame t's
+    candidates (``agree_of`` None: no texture); ``judged``: the frames to look at."""
+    T = len(poses)
+    flipped, ambiguous = np.zeros(T, bool), np.zeros(T, bool)
+    for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
+        tw = twins(poses[t], centre)
+        rivals = tw[iou_of(t, tw) >= iou[t] - cfg.iou_slack]
+        if not len(rivals):
+            continue
+        if agree_of is None:
+            ambiguous[t] = True
+            continue
+        agree = agree_of(t, np.concatenate([poses[t][None], rivals]))
+        if agree[0] <= -1.0:  # too little seen to compare
+            ambiguous[t] = True
+            continue
+        k = int(np.argmax(agree[1:]))
+        if agree[1 + k] > agree[0] + cfg.margin:
+            poses[t] = rivals[k]
+            flipped[t] = True
+        elif agree[1 + k] > agree[0] - cfg.margin:
+            ambiguous[t] = True
+    return flipped, ambiguous

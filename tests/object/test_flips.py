@@ -1,0 +1,83 @@
+"""Flips (`cari4d.object.flips`): a box's half-turned twin has its silhouette; the texture tells
+them apart and the flip is undone; without texture the frame is marked ambiguous."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from cari4d.core.types import Camera
+from cari4d.geometry.render import render_object_poses
+from cari4d.geometry.rotations import geodesic_angle
+from cari4d.object.flips import FlipConfig, check_flips, twins
+from cari4d.object.flow import texture_agreement
+from cari4d.object.overlap import occlusion_aware_iou
+from cari4d.perception.object_pose import rotvec_to_matrix
+
+from object.test_flow import _speckled
+
+
+def _scene(grey=False):
+    import trimesh
+
+    cam = Camera.from_fov(240, 180, 60)
+    mesh = _speckled(trimesh.creation.box((0.24, 0.16, 0.1)), seed=3)
+    if grey:
+        mesh = replace(mesh, vertex_colors=np.full_like(mesh.vertex_colors, 160))
+    pose = np.eye(4)
+    pose[:3, :3] = rotvec_to_matrix(np.array([0.5, -0.3, 0.2]))
+    pose[:3, 3] = [0.02, -0.01, 0.7]
+    out = render_object_poses(cam, mesh.vertices, mesh.faces, pose[None], vertex_colors=mesh.vertex_colors)
+    return cam, mesh, pose, out.rgb[0], out.instance[0] >= 0
+
+
+def _scorers(cam, mesh, rgb, mask):
+    def iou_of(t, poses):
+        rend = render_object_poses(cam, mesh.vertices, mesh.faces, poses, maps=("instance",)).instance >= 0
+        return occlusion_aware_iou(rend, mask, None)
+
+    def agree_of(t, poses):
+        return texture_agreement(cam, mesh, poses, rgb, mask)
+
+    return iou_of, agree_of
+
+
+def test_twins_are_half_turns_about_the_axes_through_the_centre():
+    pose = np.eye(4)
+    pose[:3, :3] = rotvec_to_matrix(np.array([0.3, 0.2, -0.1]))
+    pose[:3, 3] = [0.1, 0.0, 1.0]
+    centre = np.array([0.01, 0.02, -0.03])
+    tw = twins(pose, centre)
+    np.testing.assert_allclose(np.degrees(geodesic_angle(tw[:, :3, :3], pose[None, :3, :3])), 180.0, atol=1e-6)
+    for P in tw:  # the centre stays where it was
+        np.testing.assert_allclose(P[:3, :3] @ centre + P[:3, 3], pose[:3, :3] @ centre + pose[:3, 3], atol=1e-12)
+
+
+def test_a_flipped_textured_box_is_turned_back_by_its_texture():
+    cam, mesh, true_pose, rgb, mask = _scene()
+    iou_of, agree_of = _scorers(cam, mesh, rgb, mask)
+    wrong = twins(true_pose, np.zeros(3))[2]  # half a turn about its own z: the same silhouette
+    assert iou_of(0, wrong[None])[0] > 0.97
+    poses = wrong[None].copy()
+    flipped, ambiguous = check_flips(poses, np.array([iou_of(0, wrong[None])[0]]), np.ones(1), np.ones(1, bool),
+                                     iou_of, agree_of, np.zeros(3), FlipConfig())
+    assert flipped[0] and not ambiguous[0]
+    assert np.degrees(geodesic_angle(poses[0, :3, :3], true_pose[:3, :3])) < 1e-6
+    # the right pose is kept as it is
+    poses = true_pose[None].copy()
+    flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(1), np.ones(1, bool), iou_of, agree_of,
+                                     np.zeros(3), FlipConfig())
+    assert not flipped[0] and not ambiguous[0] and np.array_equal(poses[0], true_pose)
+
+
+def test_without_texture_a_twin_as_good_marks_the_frame_ambiguous():
+    cam, mesh, true_pose, rgb, mask = _scene(grey=True)
+    iou_of, agree_of = _scorers(cam, mesh, rgb, mask)
+    for agree in (agree_of, None):  # a plain mesh, or no colours at all
+        poses = true_pose[None].copy()
+        flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(1), np.ones(1, bool), iou_of, agree,
+                                         np.zeros(3), FlipConfig())
+        assert ambiguous[0] and not flipped[0] and np.array_equal(poses[0], true_pose)
+    # a frame too little seen is not judged
+    flipped, ambiguous = check_flips(true_pose[None].copy(), iou_of(0, true_pose[None]), np.array([0.1]),
+                                     np.ones(1, bool), iou_of, None, np.zeros(3), FlipConfig())
+    assert not ambiguous[0]
