@@ -122,5 +122,5 @@ def test_the_selection_follows_a_spin_that_silhouette_and_depth_cannot_see():
         errors[flow] = [_angle(res.poses[t], gt[t]) for t in range(T)]
         if flow:
             assert set(res.source[1:]) == {"flow"}, res.source
-    assert max(errors[True]) < 3.0, errors[True]
+    assert max(errors[True]) < 6.0 and np.mean(errors[True]) < 2.0, errors[True]
     assert errors[False][-1] > 60.0, errors[False]  # the plain tracker lost the spin

@@ -45,8 +45,8 @@ class FlowConfig:
     # The selection keeps, of the candidates tracked from the prediction whose IoU is within this of
     # the best one's, the nearest to the prediction (`cari4d.object.selection`).
     iou_slack: float = 0.02
-    # Then a pattern search over small turns about the object's axes (through its centre), each
-    # step kept when the texture agrees better and the IoU stays within the slack of the best.
+    # Then a pattern search over small turns about the object's axes (through its centre), one
+    # move per step size, kept when the texture agrees better and the IoU stays within the slack.
     polish_steps_deg: tuple[float, ...] = (4.0, 2.0, 1.0)
 
 
@@ -183,22 +183,22 @@ def _turns(pose: np.ndarray, centre: np.ndarray, step_deg: float) -> np.ndarray:
 
 
 def polish_by_texture(pose: np.ndarray, agreement: float, iou_of, agree_of, min_iou: float,
-                      centre: np.ndarray, steps_deg=(4.0, 2.0, 1.0)) -> np.ndarray:
-    """``pose`` turned, step by step, to where the rendered texture agrees best with the image
-    (``agree_of(poses) -> (K,)``) while the silhouette still explains the mask (``iou_of(poses) ->
-    (K,)`` >= ``min_iou``); ``agreement``: the start's own."""
+                      centre: np.ndarray, steps_deg=(4.0, 2.0, 1.0), min_gain: float = 0.005) -> np.ndarray:
+    """``pose`` turned, one step of each size, to where the rendered texture agrees better with the
+    image (``agree_of(poses) -> (K,)``, by more than ``min_gain``) while the silhouette still
+    explains the mask (``iou_of(poses) -> (K,)`` >= ``min_iou``); ``agreement``: the start's own.
+    Bounded (at most the sum of the steps per frame): a mesh whose colours are only roughly right
+    (one built from a single frame) must not be turned far by them."""
     best, best_agree = np.asarray(pose, np.float64), agreement
-    for step in steps_deg:
-        for _ in range(3):  # a few moves per step size: turns of up to ~3 steps
-            cand = _turns(best, centre, step)
-            ok = iou_of(cand) >= min_iou
-            if not ok.any():
-                break
-            agree = np.where(ok, -np.inf, 0.0)
-            agree[ok] = agree_of(cand[ok])
-            k = int(np.argmax(agree))
-            if agree[k] <= best_agree + 1e-4:
-                break
+    for step in steps_deg:  # one move per step size: the polish turns the pose by at most their sum
+        cand = _turns(best, centre, step)
+        ok = iou_of(cand) >= min_iou
+        if not ok.any():
+            continue
+        agree = np.full(len(cand), -np.inf)
+        agree[ok] = agree_of(cand[ok])
+        k = int(np.argmax(agree))
+        if agree[k] > best_agree + min_gain:
             best, best_agree = cand[k], float(agree[k])
     return best
 
