@@ -48,7 +48,8 @@ def test_every_setting_has_a_flag_that_sets_it():
 
 @pytest.mark.parametrize("args, says", [
     (["--joint-opt.n-stepz", "3"], "--joint-opt.n-stepz: there is no setting 'n_stepz' in joint_opt"),
-    (["--bogus", "1"], "no setting 'bogus' at the top level"),
+    (["--bogus", "1"], "--bogus is neither an option of this command (see --help) nor a setting"),
+    (["--bogus.x", "1"], "--bogus.x: there is no setting 'bogus' at the top level"),
     (["--joint-opt", "3"], "--joint-opt is a group of settings"),
     (["--temporal.enabled.x", "1"], "temporal.enabled is one setting, not a group"),
     (["--joint-opt.n-steps"], "--joint-opt.n-steps needs a value"),

@@ -56,6 +56,9 @@ def _resolve(name: str, cfg: RunConfig) -> tuple[str, bool]:
         if not dataclasses.is_dataclass(node):
             raise InputError(f"--{name}: {'.'.join(path)} is one setting, not a group; {_LIST_HINT}.")
         known = [f.name for f in dataclasses.fields(node)]
+        if part not in known and not path and len(parts) == 1:
+            raise InputError(f"--{name} is neither an option of this command (see --help) nor a setting "
+                             f"(top-level settings: {', '.join(known)}); {_LIST_HINT}.")
         if part not in known:
             where = f"in {'.'.join(path)}" if path else "at the top level"
             raise InputError(f"--{name}: there is no setting {part!r} {where} (known: {', '.join(known)}); "
