@@ -207,7 +207,9 @@ def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.nda
     """(candidates, index): of the passing candidates ``ok`` whose IoU is within ``cfg.iou_slack``
     of the best, the one whose texture agrees best with the observation ``obs``, polished by
     `polish_by_texture` (the polished pose is put first, mode "polished"; ``iou_of(poses)`` scores
-    its steps). Without texture to compare, the first of them."""
+    its steps). ``hyps.poses[0]`` is the predicted start. Without texture to compare, the start
+    itself while it explains the mask as well (what the mask and the depth cannot see, it keeps),
+    else the refined candidate nearest it."""
     from cari4d.perception.object_pose import PoseHypotheses
 
     min_iou = iou[ok].max() - cfg.iou_slack
@@ -217,8 +219,15 @@ def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.nda
         return texture_agreement(camera, mesh, poses, obs.rgb, obs.mask, obs.human_mask)
 
     agree = agree_of(hyps.poses[idx])
+    if agree.max() <= -1.0:  # no texture to compare: the start, else the candidate nearest it
+        if idx[0] == 0:
+            return hyps, 0
+        from cari4d.geometry.rotations import geodesic_angle
+
+        angle = geodesic_angle(hyps.poses[idx, :3, :3], hyps.poses[:1, :3, :3])
+        return hyps, int(idx[np.argmin(angle)])
     j = int(idx[np.argmax(agree)])
-    if agree.max() <= -1.0 or not cfg.polish_steps_deg:
+    if not cfg.polish_steps_deg:
         return hyps, j
     centre = np.asarray(mesh.vertices, np.float64).mean(0)
     best = polish_by_texture(hyps.poses[j], float(agree.max()), iou_of, agree_of, min_iou, centre, cfg.polish_steps_deg)

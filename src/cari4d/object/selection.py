@@ -68,8 +68,9 @@ def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
 
 
 class _Selector:
-    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None):
+    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None, hands=None):
         self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
+        self.hands = hands
         self.start_pose = None if start_pose is None else np.asarray(start_pose, np.float64)
         self.human_masks = human_masks
         self.progress = progress
@@ -242,17 +243,21 @@ class _Selector:
         if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
             self._rest_anchor = None
             return False
-        anchor = self.at_rest(t, prev)
+        start, source = self._predicted_start(t, prev)
+        if source == "hand":  # the hand turns it: not at rest, however alike its images (a plain spin)
+            self._rest_anchor = (t, self._frame(t)[0])
+            anchor = None
+        else:
+            anchor = self.at_rest(t, prev)
         # the safety-net registration catches tracking drift, which a held pose does not have
         if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
-        gate, start = self.temporal_gate(t, prev), self._flow_start(t, prev)
+        gate = self.temporal_gate(t, prev)
         obs, _, _ = self._frame(t)
-        source = "track"
         h, iou, vis, j = self._track_from(t, start if start is not None else self.poses[prev], gate, start is not None)
-        if start is not None and j is not None:
-            source = "flow"
-        elif start is not None:  # the flow's start explains nothing: track from the previous pose
+        if start is None or j is None:
+            source = "track"
+        if start is not None and j is None:  # the predicted start explains nothing: track from the previous pose
             h, iou, vis, j = self._track_from(t, self.poses[prev], gate)
         if anchor is not None:
             held = PoseHypotheses(self.poses[anchor][None], np.zeros(1), np.array(["rest"], dtype=object))
@@ -274,15 +279,24 @@ class _Selector:
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
         return True
 
-    def _flow_start(self, t: int, prev: int) -> np.ndarray | None:
-        """Frame t's tracking start predicted from frame ``prev`` by the texture flow, or None."""
-        if not self.cfg.flow.enabled:
-            return None
-        from cari4d.object.flow import flow_pose
-
+    def _predicted_start(self, t: int, prev: int) -> tuple[np.ndarray | None, str]:
+        """(frame t's tracking start predicted from frame ``prev``, by what: "flow", the texture's
+        motion, or "hand", the holding hand's turn), or (None, "")."""
         before, now = self._frame(prev)[0], self._frame(t)[0]  # the cache holds prev: read it first
-        return flow_pose(self.camera, self.mesh, self.poses[prev], before.rgb, now.rgb, before.mask,
-                         before.human_mask, self.cfg.flow)
+        if self.cfg.flow.enabled:
+            from cari4d.object.flow import flow_pose
+
+            pose = flow_pose(self.camera, self.mesh, self.poses[prev], before.rgb, now.rgb, before.mask,
+                             before.human_mask, self.cfg.flow)
+            if pose is not None:
+                return pose, "flow"
+        if self.cfg.hand.enabled and self.hands is not None:
+            from cari4d.object.hand_cue import hand_turn, turned
+
+            R = hand_turn(self.hands, prev, t, before.mask, self.cfg.hand)
+            if R is not None:
+                return turned(self.poses[prev], R, np.asarray(self.mesh.vertices, np.float64).mean(0)), "hand"
+        return None, ""
 
     def try_start(self) -> bool:
         """Frame 0 tracked from ``start_pose`` (the pose a long video's previous window gave this
@@ -441,14 +455,15 @@ class _Selector:
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,
                         human_masks=None, progress: Callable[[int, int], None] | None = None,
-                        start_pose: np.ndarray | None = None) -> SelectionResult:
+                        start_pose: np.ndarray | None = None, hands=None) -> SelectionResult:
     """Per-frame object poses by hypothesis selection with forward jumps and backward tracking.
 
     frames: T frames (``object_mask`` required where the object is visible, ``depth`` optional);
     mesh: metric mesh (``vertices (V, 3)``, ``faces``, ``vertex_colors``); generator: a
     :class:`~cari4d.perception.object_pose.PoseHypothesisGenerator`; human_masks: (T, H, W) bool or
     None (then ``frame.human_mask``); progress(done, total) is called after each frame is decided;
-    start_pose: (4, 4) the pose frame 0 is tracked from (a long video's previous window), or None.
+    start_pose: (4, 4) the pose frame 0 is tracked from (a long video's previous window), or None;
+    hands: the person's `~cari4d.object.hand_cue.HandLandmarks` (the hand-turn cue), or None.
     """
     return _Selector(frames, camera, mesh, generator, cfg or SelectionConfig(), human_masks, progress,
-                     start_pose).run()
+                     start_pose, hands).run()

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from cari4d.object.flips import FlipConfig
 from cari4d.object.flow import FlowConfig
+from cari4d.object.hand_cue import HandCueConfig
 
 
 @dataclass
@@ -63,5 +64,8 @@ class SelectionConfig:
     # Texture flow (ours, issue "Object rotation"): tracking starts from the previous pose moved by
     # the object's feature tracks (`cari4d.object.flow`), then from the previous pose if that fails.
     flow: FlowConfig = field(default_factory=FlowConfig)
+    # ... and where the flow has no prediction, from the previous pose turned with the hand that
+    # holds the object (its palm landmarks' rotation, `cari4d.object.hand_cue`).
+    hand: HandCueConfig = field(default_factory=HandCueConfig)
     # Flips (ours): each frame's half-turned twins judged by silhouette and texture (`object.flips`).
     flips: FlipConfig = field(default_factory=FlipConfig)

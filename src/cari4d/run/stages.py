@@ -221,10 +221,15 @@ def scale(ctx) -> ScaleOutput:
 def object_track(ctx):
     from cari4d.object.selection import select_object_track
 
+    from cari4d.object.hand_cue import HandLandmarks
+
     mesh = ctx.outputs["scale"].mesh
     start = None if ctx.carry is None else ctx.carry.pose
+    obs = ctx.outputs["human_observe"]
+    hands = None if obs.hands3d is None else HandLandmarks(obs.hands2d, obs.hands3d, obs.hands_conf)
     return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
-                               human_masks=object_occluders(ctx), progress=ctx.progress, start_pose=start)
+                               human_masks=object_occluders(ctx), progress=ctx.progress, start_pose=start,
+                               hands=hands)
 
 
 @dataclass
