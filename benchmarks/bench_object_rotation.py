@@ -3,21 +3,21 @@ and off, with the true mesh and with the mesh built from frame 0's depth (no tem
 
 Variants, each a full `cari4d run` (fast preset unless --full):
 
-- ``template_flow``: the default, the sequence's object_mesh.ply as the template;
-- ``template_noflow``: the same with ``selection.flow.enabled = false`` (tracking from the
-  previous pose only, as before the flow);
-- ``rgbd_flow`` / ``rgbd_noflow``: the same on a view of the sequence without object_mesh.ply,
-  so that the object's mesh is built from frame 0's depth (``rgbd`` shape) and has its own frame.
+- ``template``: the default, the sequence's object_mesh.ply as the template, both cues on;
+- ``template_notexture``: without the texture cue (``selection.flow.enabled = false``);
+- ``template_nohand``: without the hand-turn cue (``selection.hand.enabled = false``);
+- ``template_nocues``: without both (tracking from the previous pose only, as before them);
+- ``rgbd`` and its ``rgbd_no*``: the same on a view of the sequence without object_mesh.ply, so
+  that the object's mesh is built from frame 0's depth (``rgbd`` shape) and has its own frame.
 
-The template variants share the stages before the object track with ``--seed-runs`` (earlier
-runs named SEQ_on, e.g. bench_human_temporal's); each ``noflow`` variant shares its ``flow``
-variant's. Recorded per sequence and variant: the rotation error since frame 0 per frame in the
+The default variants share the stages before the object track with ``--seed-runs`` (earlier
+runs named SEQ_on, e.g. bench_human_temporal's); each ablation shares its default's. Recorded per sequence and variant: the rotation error since frame 0 per frame in the
 camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
 paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), and the
 object track's seconds per frame.
 
     python benchmarks/bench_object_rotation.py --data DATA/synth-bench --out out/bench_rotation \\
-        --seed-runs out/bench_temporal/runs --only 00,04,10
+        --seed-runs out/bench_temporal/runs --only 14,15,16
 
 Writes OUT/object_rotation.json (resumes from it).
 """
@@ -30,8 +30,10 @@ import numpy as np
 
 from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
 
-_NOFLOW = {"selection": {"flow": {"enabled": False}}}
-VARIANTS = {"template_flow": {}, "template_noflow": _NOFLOW, "rgbd_flow": {}, "rgbd_noflow": _NOFLOW}
+_OFF = {"texture": {"flow": {"enabled": False}}, "hand": {"hand": {"enabled": False}},
+        "cues": {"flow": {"enabled": False}, "hand": {"enabled": False}}}
+VARIANTS = {f"{shape}{'_no' + cue if cue else ''}": {"selection": _OFF[cue]} if cue else {}
+            for shape in ("template", "rgbd") for cue in ("", "texture", "hand", "cues")}
 
 
 def without_mesh(seq: Path, work: Path) -> Path:
@@ -59,10 +61,10 @@ def rotation_errors(result: Path, gt: Path) -> dict:
 
 def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
     out = work / "runs" / f"{seq.name}_{variant}"
-    shape, _, flow = variant.partition("_")
+    shape, _, ablation = variant.partition("_")
     src = seq if shape == "template" else without_mesh(seq, work)
-    if flow == "noflow":
-        seed = work / "runs" / f"{seq.name}_{shape}_flow"
+    if ablation:
+        seed = work / "runs" / f"{seq.name}_{shape}"
     else:
         seed = seeds / f"{seq.name}_on" if seeds is not None and shape == "template" else None
     info = run_variant(src, out, VARIANTS[variant], seed, fast)
