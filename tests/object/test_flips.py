@@ -81,3 +81,23 @@ def test_without_texture_a_twin_as_good_marks_the_frame_ambiguous():
     flipped, ambiguous = check_flips(true_pose[None].copy(), iou_of(0, true_pose[None]), np.array([0.1]),
                                      np.ones(1, bool), iou_of, None, np.zeros(3), FlipConfig())
     assert not ambiguous[0]
+
+
+def test_a_segment_arriving_half_turned_at_a_gap_is_turned_back_as_one():
+    from cari4d.object.flips import half_turns, segment_flip
+
+    before = np.eye(4)
+    before[:3, :3] = rotvec_to_matrix(np.array([0.3, -0.2, 0.1]))
+    before[:3, 3] = [0.0, 0.1, 1.0]
+    centre = np.array([0.02, 0.0, -0.01])
+    moved = before.copy()
+    moved[:3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(8.0), 0.0])) @ before[:3, :3]  # 8 deg later
+    for k, M in enumerate(half_turns(centre)):
+        arrived = moved @ M  # the segment took the twin about axis k
+        fix = segment_flip(before, arrived, centre)
+        assert fix is not None
+        np.testing.assert_allclose((arrived @ fix)[:3, :3], moved[:3, :3], atol=1e-9)
+    assert segment_flip(before, moved, centre) is None  # a consistent segment is left alone
+    quarter = moved.copy()
+    quarter[:3, :3] = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ moved[:3, :3]
+    assert segment_flip(before, quarter, centre) is None  # not a half turn: no twin gains 90 deg

@@ -10,6 +10,11 @@ whose agreement beats the chosen pose's by ``margin`` replaces it (the flip is r
 neither side wins by that much the frame is marked ambiguous (``object_pose_ambiguous`` in
 result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
 well marks the frame ambiguous and nothing is replaced.
+
+Across a gap (`segment_flip`): the frames tracked back from a forward jump's target start from
+that registration, which may have taken the twin (the temporal gate's allowance grows with the
+frames jumped, 13 + 2.5 per frame, enough to pass a twin); where the segment's first frame is
+half a turn from the frame before the gap and its twin is not, the whole segment is turned.
 """
 
 from __future__ import annotations
@@ -28,15 +33,34 @@ class FlipConfig:
     min_visibility: float = 0.3  # frames with less of the object seen are not judged
 
 
-def twins(pose: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(3, 4, 4): ``pose`` turned half a turn about each of its object axes through ``centre``."""
-    out = np.repeat(np.asarray(pose, np.float64)[None], 3, 0)
+def half_turns(centre: np.ndarray) -> np.ndarray:
+    """(3, 4, 4) object-frame transforms: half a turn about each object axis through ``centre``
+    (``pose @ M`` is the pose's twin)."""
+    out = np.repeat(np.eye(4)[None], 3, 0)
     for axis in range(3):
         R = -np.eye(3)
-        R[axis, axis] = 1.0  # a half turn about that axis
-        out[axis, :3, :3] = pose[:3, :3] @ R
-        out[axis, :3, 3] = pose[:3, 3] + pose[:3, :3] @ (centre - R @ centre)
+        R[axis, axis] = 1.0
+        out[axis, :3, :3] = R
+        out[axis, :3, 3] = centre - R @ centre
     return out
+
+
+def twins(pose: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(3, 4, 4): ``pose`` turned half a turn about each of its object axes through ``centre``."""
+    return np.asarray(pose, np.float64)[None] @ half_turns(centre)
+
+
+def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, min_gain_deg: float = 90.0):
+    """The half turn M (4, 4) that makes the first pose of a segment, ``first @ M``, continue the
+    pose ``before`` it by at least ``min_gain_deg`` less rotation than ``first`` does, or None: a
+    segment tracked back from a jump target that took its twin arrives turned half round."""
+    from cari4d.geometry.rotations import geodesic_angle
+
+    M = half_turns(centre)
+    now = float(np.degrees(geodesic_angle(first[None, :3, :3], before[None, :3, :3]))[0])
+    turned = np.degrees(geodesic_angle((first[None] @ M)[:, :3, :3], before[None, :3, :3]))
+    k = int(np.argmin(turned))
+    return M[k] if turned[k] < now - min_gain_deg else None
 
 
 def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judged: np.ndarray,

@@ -390,6 +390,23 @@ class _Selector:
         if self.jumps:
             self.jumps[-1]["backward_passed"] = int(passed)
 
+    def mend_flip(self, stop: int, start: int) -> None:
+        """Frames ``stop..start`` (a jump's target and the frames tracked back from it) turned half
+        round as one when they arrive at the gap turned half round from the pose before it, and the
+        target's twin explains its mask as well (`cari4d.object.flips.segment_flip`)."""
+        from cari4d.object.flips import segment_flip
+
+        prev = self.last_done(stop)
+        if prev is None or not self.cfg.flips.enabled:
+            return
+        M = segment_flip(self.poses[prev], self.poses[stop], np.asarray(self.mesh.vertices, np.float64).mean(0))
+        if M is None:
+            return
+        twin = self.poses[start] @ M
+        if self.evaluate(start, PoseHypotheses(twin[None], np.zeros(1)))[0][0] >= self.iou[start] - self.cfg.flips.iou_slack:
+            self.poses[stop:start + 1] = self.poses[stop:start + 1] @ M
+            self.source[stop:start + 1] = "flip"
+
     def track_forward_to_end(self, start: int):
         """No usable future frame: track forwards from the last pose (or hold top-1) to the end."""
         prev = self.last_done(start)
@@ -424,6 +441,7 @@ class _Selector:
                 self.track_forward_to_end(t)
                 break
             self.track_backward(k, t)
+            self.mend_flip(t, k)
             t = k + 1
         if not self.done.all():  # nothing could ever be registered (e.g. the object is never seen)
             missing = ~self.done
