@@ -53,7 +53,13 @@ def test_every_flag_a_message_names_exists():
     import re
     from pathlib import Path
 
-    known = _options_of_every_command() | OTHER_TOOLS
+    from cari4d.run.config import RunConfig
+    from cari4d.run.config_flags import flag_rows
+
+    # the flags generated from the config (`--joint-opt.n-steps`, `--no-temporal.enabled`): the
+    # pattern below stops at the dot, so their first part stands for them
+    generated = {flag.split(".")[0] for flag, _, _ in flag_rows(RunConfig())}
+    known = _options_of_every_command() | OTHER_TOOLS | generated | {"--no-" + f[2:] for f in generated} | {"--no-"}
     src = Path(__file__).resolve().parents[1] / "src" / "cari4d"
     named = {m for p in src.rglob("*.py") for m in re.findall(r"(?<![\w-])--[a-z][a-z0-9-]+", p.read_text())}
     assert named - known == set(), "messages name flags that no command has"
