@@ -3,7 +3,7 @@
 A box, a crate or a bottle turned half a turn about one of its axes has the same silhouette (and
 nearly the same depth), so the tracked or registered pose can be its twin; the paper lists these
 flips as its limitation 2. Per frame (`check_flips`), the three twins of the chosen pose (half
-turns about the object's axes through its centre) are scored like any candidate: the IoU of their
+turns about the mesh's principal axes through its centroid, `principal_axes`) are scored like any candidate: the IoU of their
 silhouette (occlusion-aware, the selection's) and, for those within ``iou_slack`` of the chosen
 pose's, the agreement of their rendered texture with the image (`flow.texture_agreement`). A twin
 whose agreement beats the chosen pose's by ``margin`` replaces it (the flip is resolved); where
@@ -33,30 +33,40 @@ class FlipConfig:
     min_visibility: float = 0.3  # frames with less of the object seen are not judged
 
 
-def half_turns(centre: np.ndarray) -> np.ndarray:
-    """(3, 4, 4) object-frame transforms: half a turn about each object axis through ``centre``
-    (``pose @ M`` is the pose's twin)."""
+def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (3,), axes (3, 3) as columns): the mesh's centroid and principal axes, the axes
+    about which a near-symmetric shape has its twins (a box's own axes, a blob's long one)."""
+    v = np.asarray(vertices, np.float64)
+    centre = v.mean(0)
+    return centre, np.linalg.eigh(np.cov((v - centre).T))[1]
+
+
+def half_turns(centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
+    """(3, 4, 4) object-frame transforms: half a turn about each of ``axes`` (columns; default the
+    object frame's) through ``centre`` (``pose @ M`` is the pose's twin)."""
+    axes = np.eye(3) if axes is None else np.asarray(axes, np.float64)
     out = np.repeat(np.eye(4)[None], 3, 0)
-    for axis in range(3):
-        R = -np.eye(3)
-        R[axis, axis] = 1.0
-        out[axis, :3, :3] = R
-        out[axis, :3, 3] = centre - R @ centre
+    for k in range(3):
+        a = axes[:, k] / np.linalg.norm(axes[:, k])
+        R = 2.0 * np.outer(a, a) - np.eye(3)
+        out[k, :3, :3] = R
+        out[k, :3, 3] = centre - R @ centre
     return out
 
 
-def twins(pose: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(3, 4, 4): ``pose`` turned half a turn about each of its object axes through ``centre``."""
-    return np.asarray(pose, np.float64)[None] @ half_turns(centre)
+def twins(pose: np.ndarray, centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
+    """(3, 4, 4): ``pose`` turned half a turn about each of ``axes`` through ``centre``."""
+    return np.asarray(pose, np.float64)[None] @ half_turns(centre, axes)
 
 
-def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, min_gain_deg: float = 90.0):
+def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, axes: np.ndarray | None = None,
+                 min_gain_deg: float = 90.0):
     """The half turn M (4, 4) that makes the first pose of a segment, ``first @ M``, continue the
     pose ``before`` it by at least ``min_gain_deg`` less rotation than ``first`` does, or None: a
     segment tracked back from a jump target that took its twin arrives turned half round."""
     from cari4d.geometry.rotations import geodesic_angle
 
-    M = half_turns(centre)
+    M = half_turns(centre, axes)
     now = float(np.degrees(geodesic_angle(first[None, :3, :3], before[None, :3, :3]))[0])
     turned = np.degrees(geodesic_angle((first[None] @ M)[:, :3, :3], before[None, :3, :3]))
     k = int(np.argmin(turned))
@@ -66,7 +76,7 @@ def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, min_
 def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judged: np.ndarray,
                 iou_of: Callable[[int, np.ndarray], np.ndarray],
                 agree_of: Callable[[int, np.ndarray], np.ndarray] | None, centre: np.ndarray,
-                cfg: FlipConfig) -> tuple[np.ndarray, np.ndarray]:
+                cfg: FlipConfig, axes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(flipped (T,) bool, ambiguous (T,) bool); ``poses`` is updated in place where a twin wins.
 
     ``iou_of(t, poses (K, 4, 4)) -> (K,)`` and ``agree_of(t, poses) -> (K,)`` score frame t's
@@ -74,7 +84,7 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     T = len(poses)
     flipped, ambiguous = np.zeros(T, bool), np.zeros(T, bool)
     for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
-        tw = twins(poses[t], centre)
+        tw = twins(poses[t], centre, axes)
         rivals = tw[iou_of(t, tw) >= iou[t] - cfg.iou_slack]
         if not len(rivals):
             continue

@@ -394,12 +394,12 @@ class _Selector:
         """Frames ``stop..start`` (a jump's target and the frames tracked back from it) turned half
         round as one when they arrive at the gap turned half round from the pose before it, and the
         target's twin explains its mask as well (`cari4d.object.flips.segment_flip`)."""
-        from cari4d.object.flips import segment_flip
+        from cari4d.object.flips import principal_axes, segment_flip
 
         prev = self.last_done(stop)
         if prev is None or not self.cfg.flips.enabled:
             return
-        M = segment_flip(self.poses[prev], self.poses[stop], np.asarray(self.mesh.vertices, np.float64).mean(0))
+        M = segment_flip(self.poses[prev], self.poses[stop], *principal_axes(self.mesh.vertices))
         if M is None:
             return
         twin = self.poses[start] @ M
@@ -455,7 +455,7 @@ class _Selector:
     def check_flips(self) -> np.ndarray:
         """Half-turned twins that explain a frame as well: replaced where the texture prefers them
         (``source`` "flip"), else the frame is marked ambiguous (`cari4d.object.flips`)."""
-        from cari4d.object.flips import check_flips
+        from cari4d.object.flips import check_flips, principal_axes
         from cari4d.object.flow import texture_agreement
 
         def agree_of(t, poses):
@@ -463,10 +463,11 @@ class _Selector:
             return texture_agreement(self.camera, self.mesh, poses, obs.rgb, obs.mask, obs.human_mask)
 
         textured = getattr(self.mesh, "vertex_colors", None) is not None
+        centre, axes = principal_axes(self.mesh.vertices)
         flipped, ambiguous = check_flips(
             self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
             lambda t, p: self.evaluate(t, PoseHypotheses(p, np.zeros(len(p))))[0], agree_of if textured else None,
-            np.asarray(self.mesh.vertices, np.float64).mean(0), self.cfg.flips)
+            centre, self.cfg.flips, axes)
         self.source[flipped] = "flip"
         return ambiguous
 
