@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
+from variant_runs import metric_means, run_all, run_variant, stage_seconds, variant_arguments
 
 VARIANTS = {"rest_on": {}, "rest_off": {"selection": {"rest_mask_iou": 0.0}}}
 
@@ -79,10 +79,7 @@ def summarise(rows: dict) -> dict:
         for key in ("rotation_change_max_deg", "translation_change_max_mm"):
             s[f"{key}_worst"] = float(max(r[key] for r in rest)) if rest else None
             s[f"{key}_mean"] = float(np.mean([r[key] for r in rest])) if rest else None
-        for key in ("cd_o", "rot_err_rel", "acc_o"):
-            vals = [g["means"].get(key) for g in got if g["means"].get(key) is not None]
-            s[key] = float(np.mean(vals)) if vals else None
-        s["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
+        s.update(metric_means(got, ("cd_o", "rot_err_rel", "acc_o")))
         out[v] = s
     return out
 

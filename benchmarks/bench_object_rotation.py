@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from variant_runs import run_all, run_variant, stage_seconds, variant_arguments
+from variant_runs import metric_means, run_all, run_variant, stage_seconds, variant_arguments
 
 _OFF = {"texture": {"flow": {"enabled": False}}, "hand": {"hand": {"enabled": False}},
         "cues": {"flow": {"enabled": False}, "hand": {"enabled": False}}}
@@ -83,10 +83,7 @@ def summarise(rows: dict) -> dict:
         s = {"sequences": len(got)}
         for key in ("rot_rel_mean_deg", "rot_rel_p95_deg", "rot_rel_max_deg"):
             s[key] = float(np.mean([g["rotation"][key] for g in got]))
-        for key in ("cd_o", "rot_err_rel"):
-            vals = [g["means"].get(key) for g in got if g["means"].get(key) is not None]
-            s[key] = float(np.mean(vals)) if vals else None
-        s["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
+        s.update(metric_means(got, ("cd_o", "rot_err_rel")))
         out[v] = s
     return out
 

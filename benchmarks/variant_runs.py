@@ -65,3 +65,17 @@ def variant_arguments(description: str, out: str, variants: str) -> argparse.Arg
     ap.add_argument("--full", action="store_true", help="the default preset instead of the fast one")
     ap.add_argument("--redo", default="", help="variants to rerun although the JSON has them")
     return ap
+
+
+def metric_means(got: list[dict], keys) -> dict:
+    """Per key the mean over the rows' paper-protocol means (None when no row has it), and the
+    object track's seconds per frame."""
+    import numpy as np
+
+    out = {}
+    for key in keys:
+        vals = [g["means"].get(key) for g in got if g["means"].get(key) is not None]
+        out[key] = float(np.mean(vals)) if vals else None
+    out["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
+    return out
+
