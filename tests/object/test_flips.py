@@ -57,11 +57,16 @@ def test_a_flipped_textured_box_is_turned_back_by_its_texture():
     iou_of, agree_of = _scorers(cam, mesh, rgb, mask)
     wrong = twins(true_pose, np.zeros(3))[2]  # half a turn about its own z: the same silhouette
     assert iou_of(0, wrong[None])[0] > 0.97
-    poses = wrong[None].copy()
-    flipped, ambiguous = check_flips(poses, np.array([iou_of(0, wrong[None])[0]]), np.ones(1), np.ones(1, bool),
+    poses = np.repeat(wrong[None], 3, 0)  # three frames tracked flipped (the image is the same)
+    flipped, ambiguous = check_flips(poses, np.full(3, iou_of(0, wrong[None])[0]), np.ones(3), np.ones(3, bool),
                                      iou_of, agree_of, np.zeros(3), FlipConfig())
-    assert flipped[0] and not ambiguous[0]
-    assert np.degrees(geodesic_angle(poses[0, :3, :3], true_pose[:3, :3])) < 1e-6
+    assert flipped.all() and not ambiguous.any()
+    assert np.degrees(geodesic_angle(poses[:, :3, :3], true_pose[None, :3, :3])).max() < 1e-6
+    # one flipped frame between right ones: a lone winner is not trusted, only marked
+    poses = np.stack([true_pose, wrong, true_pose])
+    flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(3), np.ones(3, bool), iou_of, agree_of,
+                                     np.zeros(3), FlipConfig())
+    assert not flipped.any() and ambiguous.tolist() == [False, True, False] and np.array_equal(poses[1], wrong)
     # the right pose is kept as it is
     poses = true_pose[None].copy()
     flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(1), np.ones(1, bool), iou_of, agree_of,

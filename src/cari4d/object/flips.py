@@ -6,7 +6,8 @@ flips as its limitation 2. Per frame (`check_flips`), the three twins of the cho
 turns about the mesh's principal axes through its centroid, `principal_axes`) are scored like any candidate: the IoU of their
 silhouette (occlusion-aware, the selection's) and, for those within ``iou_slack`` of the chosen
 pose's, the agreement of their rendered texture with the image (`flow.texture_agreement`). A twin
-whose agreement beats the chosen pose's by ``margin`` replaces it (the flip is resolved); where
+whose agreement beats the chosen pose's by ``margin`` on ``min_run`` consecutive frames replaces
+it there (the flip is resolved; a lone winner is marked ambiguous instead); where
 neither side wins by that much the frame is marked ambiguous (``object_pose_ambiguous`` in
 result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
 well marks the frame ambiguous and nothing is replaced.
@@ -31,6 +32,10 @@ class FlipConfig:
     iou_slack: float = 0.02  # a twin this close to the chosen pose's IoU is a rival
     margin: float = 0.1  # texture agreement (normalised cross-correlation) one side must win by
     min_visibility: float = 0.3  # frames with less of the object seen are not judged
+    # a twin replaces the pose only on runs of this many consecutive frames that prefer the same
+    # twin: a flipped track stays flipped until its next registration, a lone winner is noise (on
+    # synth-bench 15 one frame of a crate was turned upside down by it)
+    min_run: int = 3
 
 
 def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,23 +87,30 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     ``iou_of(t, poses (K, 4, 4)) -> (K,)`` and ``agree_of(t, poses) -> (K,)`` score frame t's
     candidates (``agree_of`` None: no texture); ``judged``: the frames to look at."""
     T = len(poses)
-    flipped, ambiguous = np.zeros(T, bool), np.zeros(T, bool)
+    winner, ambiguous = np.full(T, -1), np.zeros(T, bool)
+    M = half_turns(centre, axes)
     for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
-        tw = twins(poses[t], centre, axes)
-        rivals = tw[iou_of(t, tw) >= iou[t] - cfg.iou_slack]
-        if not len(rivals):
+        tw = poses[t][None] @ M
+        rival = np.flatnonzero(iou_of(t, tw) >= iou[t] - cfg.iou_slack)
+        if not len(rival):
             continue
-        if agree_of is None:
-            ambiguous[t] = True
-            continue
-        agree = agree_of(t, np.concatenate([poses[t][None], rivals]))
-        if agree[0] <= -1.0:  # too little seen to compare
+        agree = None if agree_of is None else agree_of(t, np.concatenate([poses[t][None], tw[rival]]))
+        if agree is None or agree[0] <= -1.0:  # no texture, or too little seen to compare
             ambiguous[t] = True
             continue
         k = int(np.argmax(agree[1:]))
         if agree[1 + k] > agree[0] + cfg.margin:
-            poses[t] = rivals[k]
-            flipped[t] = True
+            winner[t] = rival[k]
         elif agree[1 + k] > agree[0] - cfg.margin:
             ambiguous[t] = True
+    flipped = np.zeros(T, bool)
+    starts = np.flatnonzero(np.diff(np.r_[-2, winner]) != 0)
+    for a, b in zip(starts, np.r_[starts[1:], T]):  # runs of one winning twin
+        if winner[a] < 0:
+            continue
+        if b - a >= cfg.min_run:
+            poses[a:b] = poses[a:b] @ M[winner[a]]
+            flipped[a:b] = True
+        else:
+            ambiguous[a:b] = True
     return flipped, ambiguous
