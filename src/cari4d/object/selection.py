@@ -33,7 +33,7 @@ import numpy as np
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
 from cari4d.object.rest import object_unmoved
-from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (its home for users: here)
+from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
 
