@@ -104,3 +104,15 @@ def random_rotation(rng: np.random.Generator | int | None, n: int) -> np.ndarray
     q = rng.standard_normal((n, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return roma.unitquat_to_rotmat(_torch().from_numpy(q)).numpy()
+
+
+def turn_about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms turning by ``R`` (..., 3, 3) about the point ``centre``: in an
+    object's frame, ``pose @ turn_about(R, c)`` turns the object about its point ``c``."""
+    R = np.asarray(R, np.float64)
+    out = np.zeros(R.shape[:-2] + (4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = centre - R @ np.asarray(centre, np.float64)
+    out[..., 3, 3] = 1.0
+    return out
+

@@ -49,14 +49,11 @@ def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def half_turns(centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
     """(3, 4, 4) object-frame transforms: half a turn about each of ``axes`` (columns; default the
     object frame's) through ``centre`` (``pose @ M`` is the pose's twin)."""
-    axes = np.eye(3) if axes is None else np.asarray(axes, np.float64)
-    out = np.repeat(np.eye(4)[None], 3, 0)
-    for k in range(3):
-        a = axes[:, k] / np.linalg.norm(axes[:, k])
-        R = 2.0 * np.outer(a, a) - np.eye(3)
-        out[k, :3, :3] = R
-        out[k, :3, 3] = centre - R @ centre
-    return out
+    from cari4d.geometry.rotations import turn_about
+
+    a = np.eye(3) if axes is None else np.asarray(axes, np.float64)
+    a = (a / np.linalg.norm(a, axis=0)).T  # (3, 3) one axis per row
+    return turn_about(2.0 * a[:, :, None] * a[:, None, :] - np.eye(3), centre)
 
 
 def twins(pose: np.ndarray, centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:

@@ -170,16 +170,11 @@ def texture_agreement(camera: Camera, mesh, poses: np.ndarray, rgb: np.ndarray, 
 
 def _turns(pose: np.ndarray, centre: np.ndarray, step_deg: float) -> np.ndarray:
     """(6, 4, 4): ``pose`` turned by +-``step_deg`` about each object axis through ``centre``."""
+    from cari4d.geometry.rotations import turn_about
     from cari4d.perception.object_pose import rotvec_to_matrix
 
-    out = np.repeat(pose[None], 6, 0)
-    for i, (axis, sign) in enumerate((a, s) for a in range(3) for s in (1.0, -1.0)):
-        rv = np.zeros(3)
-        rv[axis] = sign * np.radians(step_deg)
-        R = rotvec_to_matrix(rv)
-        out[i, :3, :3] = pose[:3, :3] @ R
-        out[i, :3, 3] = pose[:3, 3] + pose[:3, :3] @ (centre - R @ centre)  # the centre stays put
-    return out
+    steps = np.radians(step_deg) * np.concatenate([np.eye(3), -np.eye(3)])[[0, 3, 1, 4, 2, 5]]
+    return pose[None] @ turn_about(np.stack([rotvec_to_matrix(rv) for rv in steps]), centre)
 
 
 def polish_by_texture(pose: np.ndarray, agreement: float, iou_of, agree_of, min_iou: float,
@@ -231,6 +226,5 @@ def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.nda
         return hyps, j
     centre = np.asarray(mesh.vertices, np.float64).mean(0)
     best = polish_by_texture(hyps.poses[j], float(agree.max()), iou_of, agree_of, min_iou, centre, cfg.polish_steps_deg)
-    return PoseHypotheses(np.concatenate([best[None], hyps.poses]), np.concatenate([[np.inf], hyps.scores]),
-                          np.concatenate([np.array(["polished"], dtype=object), hyps.mode])), 0
+    return PoseHypotheses.concat([PoseHypotheses(best[None], [np.inf], ["polished"]), hyps]), 0
 

@@ -219,8 +219,7 @@ class _Selector:
         obs = self._frame(t)[0]
         h = self.gen.track(obs, self.mesh, pose)
         if flow:
-            h = PoseHypotheses(np.concatenate([pose[None], h.poses]), np.concatenate([[np.inf], h.scores]),
-                               np.concatenate([np.array(["flow"], dtype=object), h.mode]))
+            h = PoseHypotheses.concat([PoseHypotheses(pose[None], [np.inf], ["flow"]), h])
         iou, vis = self.evaluate(t, h)
         ok = self.passing(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), pose[:3, :3] if gate else None, 1)
         if not ok.any():
