@@ -198,11 +198,12 @@ def polish_by_texture(pose: np.ndarray, agreement: float, iou_of, agree_of, min_
     return best
 
 
-def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.ndarray, cfg: FlowConfig, iou_of):
+def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.ndarray, cfg: FlowConfig, iou_of,
+                    centre: np.ndarray):
     """(candidates, index): of the passing candidates ``ok`` whose IoU is within ``cfg.iou_slack``
     of the best, the one whose texture agrees best with the observation ``obs``, polished by
     `polish_by_texture` (the polished pose is put first, mode "polished"; ``iou_of(poses)`` scores
-    its steps). ``hyps.poses[0]`` is the predicted start. Without texture to compare, the start
+    its steps, turning about the object point ``centre``). ``hyps.poses[0]`` is the predicted start. Without texture to compare, the start
     itself while it explains the mask as well (what the mask and the depth cannot see, it keeps),
     else the refined candidate nearest it."""
     from cari4d.perception.object_pose import PoseHypotheses
@@ -224,7 +225,6 @@ def pick_by_texture(camera: Camera, mesh, obs, hyps, iou: np.ndarray, ok: np.nda
     j = int(idx[np.argmax(agree)])
     if not cfg.polish_steps_deg:
         return hyps, j
-    centre = np.asarray(mesh.vertices, np.float64).mean(0)
     best = polish_by_texture(hyps.poses[j], float(agree.max()), iou_of, agree_of, min_iou, centre, cfg.polish_steps_deg)
     return PoseHypotheses.concat([PoseHypotheses(best[None], [np.inf], ["polished"]), hyps]), 0
 

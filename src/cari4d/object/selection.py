@@ -23,6 +23,7 @@ at least every ``register_interval`` frames. ``register_every_frame=True`` is th
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 from dataclasses import dataclass, field
@@ -124,6 +125,17 @@ class _Selector:
         if gate:
             iou = np.where(self._depth_consistent(obs, om, hs, out.depth, rend), iou, 0.0)
         return iou, visibility_of(rend, hs)
+
+    @functools.cached_property
+    def _principal(self) -> tuple[np.ndarray, np.ndarray]:
+        """The point the rotation cues turn the object about, and the axes of its half-turned twins."""
+        from cari4d.object.flips import principal_axes
+
+        return principal_axes(self.mesh.vertices)
+
+    def iou_of(self, t: int, poses: np.ndarray) -> np.ndarray:
+        """(K,) the occlusion-aware IoU of poses (K, 4, 4) in frame t."""
+        return self.evaluate(t, PoseHypotheses(poses, np.zeros(len(poses))))[0]
 
     def _depth_consistent(self, obs, om, hs, depth, rend) -> np.ndarray:
         """(K,) bool: the candidate's rendered depth matches the observed depth where both see the object."""
@@ -228,8 +240,8 @@ class _Selector:
             return h, iou, vis, int(np.argmax(ok))
         from cari4d.object.flow import pick_by_texture
 
-        h, j = pick_by_texture(self.camera, self.mesh, obs, h, iou, ok, cfg.flow,
-                               lambda p: self.evaluate(t, PoseHypotheses(p, np.zeros(len(p))))[0])
+        h, j = pick_by_texture(self.camera, self.mesh, obs, h, iou, ok, cfg.flow, lambda p: self.iou_of(t, p),
+                               self._principal[0])
         if h.mode[0] == "polished":
             iou, vis = self.evaluate(t, h)
         return h, iou, vis, j
@@ -281,6 +293,9 @@ class _Selector:
     def _predicted_start(self, t: int, prev: int) -> tuple[np.ndarray | None, str]:
         """(frame t's tracking start predicted from frame ``prev``, by what: "flow", the texture's
         motion, or "hand", the holding hand's turn), or (None, "")."""
+        hand = self.cfg.hand.enabled and self.hands is not None
+        if not (self.cfg.flow.enabled or hand):
+            return None, ""
         before, now = self._frame(prev)[0], self._frame(t)[0]  # the cache holds prev: read it first
         if self.cfg.flow.enabled:
             from cari4d.object.flow import flow_pose
@@ -289,12 +304,12 @@ class _Selector:
                              before.human_mask, self.cfg.flow)
             if pose is not None:
                 return pose, "flow"
-        if self.cfg.hand.enabled and self.hands is not None:
+        if hand:
             from cari4d.object.hand_cue import hand_turn, turned
 
             R = hand_turn(self.hands, prev, t, before.mask, self.cfg.hand)
             if R is not None:
-                return turned(self.poses[prev], R, np.asarray(self.mesh.vertices, np.float64).mean(0)), "hand"
+                return turned(self.poses[prev], R, self._principal[0]), "hand"
         return None, ""
 
     def try_start(self) -> bool:
@@ -393,16 +408,15 @@ class _Selector:
         """Frames ``stop..start`` (a jump's target and the frames tracked back from it) turned half
         round as one when they arrive at the gap turned half round from the pose before it, and the
         target's twin explains its mask as well (`cari4d.object.flips.segment_flip`)."""
-        from cari4d.object.flips import principal_axes, segment_flip
+        from cari4d.object.flips import segment_flip
 
         prev = self.last_done(stop)
         if prev is None or not self.cfg.flips.enabled:
             return
-        M = segment_flip(self.poses[prev], self.poses[stop], *principal_axes(self.mesh.vertices))
+        M = segment_flip(self.poses[prev], self.poses[stop], *self._principal)
         if M is None:
             return
-        twin = self.poses[start] @ M
-        if self.evaluate(start, PoseHypotheses(twin[None], np.zeros(1)))[0][0] >= self.iou[start] - self.cfg.flips.iou_slack:
+        if self.iou_of(start, (self.poses[start] @ M)[None])[0] >= self.iou[start] - self.cfg.flips.iou_slack:
             self.poses[stop:start + 1] = self.poses[stop:start + 1] @ M
             self.source[stop:start + 1] = "flip"
 
@@ -454,7 +468,7 @@ class _Selector:
     def check_flips(self) -> np.ndarray:
         """Half-turned twins that explain a frame as well: replaced where the texture prefers them
         (``source`` "flip"), else the frame is marked ambiguous (`cari4d.object.flips`)."""
-        from cari4d.object.flips import check_flips, principal_axes
+        from cari4d.object.flips import check_flips
         from cari4d.object.flow import texture_agreement
 
         def agree_of(t, poses):
@@ -462,11 +476,9 @@ class _Selector:
             return texture_agreement(self.camera, self.mesh, poses, obs.rgb, obs.mask, obs.human_mask)
 
         textured = getattr(self.mesh, "vertex_colors", None) is not None
-        centre, axes = principal_axes(self.mesh.vertices)
-        flipped, ambiguous = check_flips(
-            self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
-            lambda t, p: self.evaluate(t, PoseHypotheses(p, np.zeros(len(p))))[0], agree_of if textured else None,
-            centre, self.cfg.flips, axes)
+        flipped, ambiguous = check_flips(self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
+                                         self.iou_of, agree_of if textured else None, self._principal[0],
+                                         self.cfg.flips, self._principal[1])
         self.source[flipped] = "flip"
         return ambiguous
 
