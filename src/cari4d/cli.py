@@ -206,7 +206,7 @@ def synth(
 @app.command(name="eval")
 @_user_errors
 def eval_cmd(
-    pred: Path = typer.Argument(..., help="result.npz"),
+    pred: Path = typer.Argument(..., help="result.npz, or the output folder holding it"),
     gt: Path = typer.Argument(..., help="ground truth gt.npz"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="JSON file for the metrics"),
     per_frame: bool = typer.Option(False, help="include per-frame values in the JSON"),

@@ -18,11 +18,6 @@ def _target(out: Path, suffix: str, default_name: str) -> Path:
     return out if out.suffix == suffix else out / default_name
 
 
-def _result_file(path: Path) -> Path:
-    """A run's output folder stands for the result.npz inside it (as for `cari4d view`)."""
-    return path / "result.npz" if path.is_dir() and (path / "result.npz").is_file() else path
-
-
 def export_cli(result_path: str | Path, out: str | Path, format: str = "ply", fps: float = 30.0) -> list[Path]:
     """`cari4d export RESULT --out OUT --format ply|glb|smpl`; returns the written files. RESULT is
     a result.npz or the output folder holding one."""
@@ -31,7 +26,7 @@ def export_cli(result_path: str | Path, out: str | Path, format: str = "ply", fp
     fmt = format.lower()
     if fmt not in FORMATS:
         raise InputError(f"Unknown export format {format!r}; choose one of {', '.join(FORMATS)}.")
-    track = load_result(_result_file(Path(result_path)))
+    track = load_result(result_path)
     out = Path(out)
     if fmt == "ply":
         written = export_ply(track, out)

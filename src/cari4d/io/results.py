@@ -117,9 +117,11 @@ def save_result(path: str | Path, track: HOITrack) -> Path:
 def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
     """The validated arrays of a result file."""
     path = Path(path)
+    if path.is_dir() and (path / "result.npz").is_file():  # a run's output folder stands for its result
+        path = path / "result.npz"
     if path.is_dir():
-        raise InputError(f"{path} is a folder, not a result file; give the result file inside it "
-                         f"({path / 'result.npz'}).")
+        raise InputError(f"{path} is a folder, not a result file, and holds no result.npz; give the output "
+                         "folder of `cari4d run` or the result file inside it.")
     if not path.is_file():
         raise InputError(f"Result file {path} does not exist; check the path "
                          "(`cari4d run SEQ --out OUT` writes OUT/result.npz).")
