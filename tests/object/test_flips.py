@@ -8,7 +8,7 @@ import numpy as np
 from cari4d.core.types import Camera
 from cari4d.geometry.render import render_object_poses
 from cari4d.geometry.rotations import geodesic_angle
-from cari4d.object.flips import FlipConfig, check_flips, twins
+from cari4d.object.flips import FlipConfig, check_flips, half_turns
 from cari4d.object.flow import texture_agreement
 from cari4d.object.overlap import occlusion_aware_iou
 from cari4d.perception.object_pose import rotvec_to_matrix
@@ -46,7 +46,7 @@ def test_twins_are_half_turns_about_the_axes_through_the_centre():
     pose[:3, :3] = rotvec_to_matrix(np.array([0.3, 0.2, -0.1]))
     pose[:3, 3] = [0.1, 0.0, 1.0]
     centre = np.array([0.01, 0.02, -0.03])
-    tw = twins(pose, centre)
+    tw = pose[None] @ half_turns(centre)  # its twins
     np.testing.assert_allclose(np.degrees(geodesic_angle(tw[:, :3, :3], pose[None, :3, :3])), 180.0, atol=1e-6)
     for P in tw:  # the centre stays where it was
         np.testing.assert_allclose(P[:3, :3] @ centre + P[:3, 3], pose[:3, :3] @ centre + pose[:3, 3], atol=1e-12)
@@ -55,7 +55,7 @@ def test_twins_are_half_turns_about_the_axes_through_the_centre():
 def test_a_flipped_textured_box_is_turned_back_by_its_texture():
     cam, mesh, true_pose, rgb, mask = _scene()
     iou_of, agree_of = _scorers(cam, mesh, rgb, mask)
-    wrong = twins(true_pose, np.zeros(3))[2]  # half a turn about its own z: the same silhouette
+    wrong = true_pose @ half_turns(np.zeros(3))[2]  # half a turn about its own z: the same silhouette
     assert iou_of(0, wrong[None])[0] > 0.97
     poses = np.repeat(wrong[None], 3, 0)  # three frames tracked flipped (the image is the same)
     flipped, ambiguous = check_flips(poses, np.full(3, iou_of(0, wrong[None])[0]), np.ones(3), np.ones(3, bool),
@@ -89,7 +89,7 @@ def test_without_texture_a_twin_as_good_marks_the_frame_ambiguous():
 
 
 def test_a_segment_arriving_half_turned_at_a_gap_is_turned_back_as_one():
-    from cari4d.object.flips import half_turns, segment_flip
+    from cari4d.object.flips import segment_flip
 
     before = np.eye(4)
     before[:3, :3] = rotvec_to_matrix(np.array([0.3, -0.2, 0.1]))

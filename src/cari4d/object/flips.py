@@ -56,11 +56,6 @@ def half_turns(centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray
     return turn_about(2.0 * a[:, :, None] * a[:, None, :] - np.eye(3), centre)
 
 
-def twins(pose: np.ndarray, centre: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
-    """(3, 4, 4): ``pose`` turned half a turn about each of ``axes`` through ``centre``."""
-    return np.asarray(pose, np.float64)[None] @ half_turns(centre, axes)
-
-
 def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, axes: np.ndarray | None = None,
                  min_gain_deg: float = 90.0):
     """The half turn M (4, 4) that makes the first pose of a segment, ``first @ M``, continue the
