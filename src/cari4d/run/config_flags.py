@@ -52,7 +52,7 @@ def flag_rows(cfg: RunConfig) -> list[tuple[str, str, str]]:
 def _resolve(name: str, cfg: RunConfig) -> tuple[str, bool]:
     """A flag's name (without ``--``) -> (dotted field path, whether the field is true/false)."""
     node, parts, path = cfg, name.replace("-", "_").split("."), []
-    for i, part in enumerate(parts):
+    for part in parts:
         if not dataclasses.is_dataclass(node):
             raise InputError(f"--{name}: {'.'.join(path)} is one setting, not a group; {_LIST_HINT}.")
         known = [f.name for f in dataclasses.fields(node)]
@@ -99,14 +99,13 @@ def settings_from_flags(args: Sequence[str], cfg: RunConfig | None = None) -> li
             if not is_bool:
                 raise InputError(f"{token} needs a value ({_flag(path)} VALUE); only true/false settings "
                                  "take a bare flag or --no-.")
-            items.append((f"{path}={'false' if negated else 'true'}", path))
-            i += 1
+            raw, used = ("false" if negated else "true"), 1
         elif eq:
-            items.append((f"{path}={value}", path))
-            i += 1
+            raw, used = value, 1
         elif i + 1 < len(args):
-            items.append((f"{path}={args[i + 1]}", path))
-            i += 2
+            raw, used = args[i + 1], 2
         else:
             raise InputError(f"{token} needs a value ({_flag(path)} VALUE).")
-    return [_checked(item, path, cfg) for item, path in items]
+        items.append(_checked(f"{path}={raw}", path, cfg))
+        i += used
+    return items
