@@ -146,10 +146,8 @@ def demo(
 ) -> None:
     """Generate a short synthetic sequence, reconstruct it, and print metrics against its ground truth."""
     run_demo = _entry("cari4d.apps.demo", "run_demo", "demo")
-    from cari4d.run.config_flags import settings_from_flags
-
-    settings = [*(settings or ()), *settings_from_flags(ctx.args)]
-    run_demo(out, frames=frames, seed=seed, preset=preset, settings=settings, body_model=body_model)
+    run_demo(out, frames=frames, seed=seed, preset=preset, settings=settings or (), body_model=body_model,
+             config_flags=ctx.args)
 
 
 config_app = typer.Typer(no_args_is_help=True, help="The configuration a run uses.")

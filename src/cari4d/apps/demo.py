@@ -6,18 +6,21 @@ from pathlib import Path
 
 
 def run_demo(out: Path, frames: int = 120, seed: int = 0, preset: str = "fast", settings=(),
-             body_model: str | None = None) -> dict:
+             body_model: str | None = None, config_flags=()) -> dict:
     """Generate (or reuse) ``out/sequence``, reconstruct it into ``out/result`` with recipe ``preset``
-    (the fast one by default), the ``--set`` options ``settings`` and ``body_model``, and print metrics."""
+    (the fast one by default), the ``--set`` options ``settings``, the generated flags
+    ``config_flags`` and ``body_model``, and print metrics."""
     from rich.console import Console
 
     from cari4d.apps.run import flag_overrides
+    from cari4d.run.config_flags import settings_from_flags
     from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
     from cari4d.synth import generate_sequence
 
     # bad flags: one sentence before any work
-    cfg = load_config(None, preset=preset, settings=settings, overrides=flag_overrides(body_model=body_model))
+    cfg = load_config(None, preset=preset, settings=[*settings, *settings_from_flags(config_flags)],
+                      overrides=flag_overrides(body_model=body_model))
     console = Console()
     out = Path(out)
     seq = out / "sequence"

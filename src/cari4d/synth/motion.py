@@ -25,7 +25,8 @@ from cari4d.synth.objects import SynthObject
 from cari4d.synth.script import Timeline, body_world_rotation, pose_matrix, rotvec_to_mat, script, transform
 
 # "turn" (90-180 degrees about the grasp axis, issue "Object rotation") is only ever asked for by
-# name (the split's turning sequences): adding it below would change the draws of existing seeds.
+# name (the split's turning sequences): it is not in FAMILY_INTERACTIONS, where it would change
+# what existing seeds draw.
 INTERACTIONS = ("lift_carry", "one_hand", "push", "rotate", "turn")
 # The scripts cut a sequence into approach / grasp / move phases; fewer frames leave a phase empty.
 MIN_FRAMES = 3
