@@ -107,12 +107,14 @@ def random_rotation(rng: np.random.Generator | int | None, n: int) -> np.ndarray
 
 
 def turn_about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) rigid transforms turning by ``R`` (..., 3, 3) about the point ``centre``: in an
-    object's frame, ``pose @ turn_about(R, c)`` turns the object about its point ``c``."""
+    """(..., 4, 4) rigid transforms turning by ``R`` (..., 3, 3) about the point ``centre`` (..., 3):
+    ``turn_about(R, c) @ pose`` turns a posed object about the camera-frame point ``c``, and
+    ``pose @ turn_about(R, c)`` about its own point ``c``."""
     R = np.asarray(R, np.float64)
-    out = np.zeros(R.shape[:-2] + (4, 4))
+    centre = np.asarray(centre, np.float64)
+    out = np.zeros(np.broadcast_shapes(R.shape[:-2], centre.shape[:-1]) + (4, 4))
     out[..., :3, :3] = R
-    out[..., :3, 3] = centre - R @ np.asarray(centre, np.float64)
+    out[..., :3, 3] = centre - (R @ centre[..., None])[..., 0]
     out[..., 3, 3] = 1.0
     return out
 

@@ -83,8 +83,6 @@ def hand_turn(hands: HandLandmarks, prev: int, t: int, prev_mask: np.ndarray,
 
 def turned(pose: np.ndarray, R: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """``pose`` turned by the camera-frame rotation ``R`` about the object point ``centre``."""
-    out = np.array(pose, np.float64)
-    c = pose[:3, :3] @ centre + pose[:3, 3]
-    out[:3, :3] = R @ pose[:3, :3]
-    out[:3, 3] = c - out[:3, :3] @ centre
-    return out
+    from cari4d.geometry.rotations import turn_about
+
+    return turn_about(R, pose[:3, :3] @ centre + pose[:3, 3]) @ pose

@@ -3,9 +3,9 @@
 Box (``--object-box X0,Y0,X1,Y1``, pixels): GrabCut (OpenCV, ``grabcut_iterations`` = 5) on a crop
 of the box grown by ``crop_margin`` = 0.5 of its width / height on each side, at least
 ``crop_min_px`` = 24 px (clipped to the frame; a crop over ``grabcut_max_side`` = 480 px is cut
-downscaled to it, for speed): outside the box definite background, inside probable foreground, the person's pixels definite background, as the
-mask is the object's VISIBLE part (a hand over it is not object). The largest 8-connected component
-is kept with any other of ``keep_fraction`` = 0.2 of its area (a hand across the object cuts it in
+downscaled to it, for speed): outside the box definite background, inside probable foreground,
+the person's pixels definite background, as the mask is the object's VISIBLE part (a hand over
+it is not object). The largest 8-connected component is kept with any other of ``keep_fraction`` = 0.2 of its area (a hand across the object cuts it in
 two); holes are filled, person pixels removed. A box partly outside the frame is clipped. Refused
 (InputError): a box wholly outside, a side under ``min_box_side`` = 4 px after clipping, a box at
 least ``max_person_fraction`` = 0.9 person, a result under ``min_pixels`` = 16 pixels.
@@ -164,7 +164,8 @@ def _grabcut(image: np.ndarray, rect, person: np.ndarray, cfg: PromptConfig, see
     definite foreground) can be marked; an empty mask where OpenCV cannot model the two sides.
     """
     (H, W), (x0, y0, x1, y1) = image.shape[:2], rect
-    cx0, cy0, cx1, cy1 = _crop_of(rect, *((cfg.crop_margin, W, H, cfg.crop_min_px) if margin is None else (margin, W, H)))
+    margin, min_px = (cfg.crop_margin, cfg.crop_min_px) if margin is None else (margin, 0)
+    cx0, cy0, cx1, cy1 = _crop_of(rect, margin, W, H, min_px)
     labels = np.full((cy1 - cy0, cx1 - cx0), cv2.GC_BGD, np.uint8)
     labels[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0] = cv2.GC_PR_FGD
     if not (labels == cv2.GC_BGD).any():  # the box is the whole frame: its own rim is the background sample

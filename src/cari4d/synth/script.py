@@ -262,11 +262,9 @@ def _turn(tr: _Tracks, st: _Setting, rng, hold: np.ndarray, start: float, fps: f
     axis = ends[:, 1] - ends[:, 0]
     axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
     pivot = ends.mean(1)
-    Rs = rotvec_to_mat(tr.roll[:, None] * axis)
-    out = hold.copy()
-    out[:, :3, :3] = Rs @ hold[:, :3, :3]
-    out[:, :3, 3] = pivot + np.einsum("tij,tj->ti", Rs, hold[:, :3, 3] - pivot)
-    return out
+    from cari4d.geometry.rotations import turn_about
+
+    return turn_about(rotvec_to_mat(tr.roll[:, None] * axis), pivot) @ hold
 
 
 def _hold_and_put_down(tr: _Tracks, st: _Setting, rng, cfg) -> None:
