@@ -12,8 +12,10 @@ texture does move with the object. `flow_pose` predicts the object's pose in the
    pose, and a Levenberg-Marquardt polish on the inliers (reprojection <= ``ransac_px``).
 
 No prediction (None) with fewer than ``min_inliers`` inliers, or under ``min_inlier_ratio`` of the
-tracks: a plain-coloured object, one hidden by the hand, or a cut. The selection then tracks from
-the previous pose as before (`cari4d.object.selection`, docs/object_track.md).
+tracks: a plain-coloured object, one hidden by the hand, or a cut. The selection then tries the
+holding hand's turn (`cari4d.object.hand_cue`), else tracks from the previous pose as before
+(`cari4d.object.selection`, docs/object_track.md). `texture_agreement`, `polish_by_texture` and
+`pick_by_texture` choose among the candidates tracked from the prediction.
 """
 
 from __future__ import annotations
@@ -42,8 +44,8 @@ class FlowConfig:
     ransac_px: float = 2.0
     min_inliers: int = 12
     min_inlier_ratio: float = 0.5
-    # The selection keeps, of the candidates tracked from the prediction whose IoU is within this of
-    # the best one's, the nearest to the prediction (`cari4d.object.selection`).
+    # The candidates tracked from the prediction (and the prediction) whose IoU is within this of
+    # the best one's are compared by their texture's agreement with the image (`pick_by_texture`).
     iou_slack: float = 0.02
     # Then a pattern search over small turns about the object's axes (through its centre), one
     # move per step size, kept when the texture agrees better and the IoU stays within the slack.
