@@ -31,20 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from variant_runs import sequence_view
+
 VARIANTS = {
     "sensor": {"depth": {"backend": "sensor"}},
     "body": {"depth": {"backend": "body"}},
     "body_nocam": {"depth": {"backend": "auto"}},
 }
-
-
-def _without_depth_and_camera(seq: Path, dst: Path) -> Path:
-    """A view of ``seq`` with only rgb, masks, the object mesh and gt (symbolic links)."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for p in seq.iterdir():
-        if p.name not in ("depth", "camera.json") and not (dst / p.name).exists():
-            (dst / p.name).symlink_to(p.resolve())
-    return dst
 
 
 def _diag(v: np.ndarray) -> float:
@@ -69,7 +62,9 @@ def run_variant(seq: Path, work: Path, variant: str, fast: bool) -> dict:
     from cari4d.run.recipes import load_config
     from cari4d.run.runner import run_sequence
 
-    src = _without_depth_and_camera(seq, work / "input" / seq.name) if variant == "body_nocam" else seq
+    src = seq
+    if variant == "body_nocam":  # only rgb, masks, the object mesh and gt
+        src = sequence_view(seq, work / "input" / seq.name, lambda name: name not in ("depth", "camera.json"))
     out = work / "runs" / f"{seq.name}_{variant}"
     cfg = load_config(None, fast=fast, overrides=VARIANTS[variant])
     t0 = time.process_time()

@@ -34,17 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from variant_runs import sequence_view
+
 VARIANTS = ("template", "silhouette", "bare")
 MIN_GT_PIXELS = 50
-
-
-def _bare_view(seq: Path, dst: Path) -> Path:
-    """A view of ``seq`` with rgb/, camera.json and gt/ only (symbolic links)."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for name in ("rgb", "camera.json", "gt"):
-        if not (dst / name).exists():
-            (dst / name).symlink_to((seq / name).resolve())
-    return dst
 
 
 def _gt_mask(seq: Path, t: int) -> np.ndarray:
@@ -97,7 +90,7 @@ def run_variant(seq: Path, work: Path, variant: str, fast: bool) -> dict:
     if variant == "silhouette":
         overrides["object_shape"] = {"backend": "silhouette"}
     elif variant == "bare":
-        src = _bare_view(seq, work / "input" / seq.name)
+        src = sequence_view(seq, work / "input" / seq.name, lambda name: name in ("rgb", "camera.json", "gt"))
         overrides["input"] = {"object_box": _box_of(_gt_mask(seq, 0))}
     out = work / "runs" / f"{seq.name}_{variant}"
     cfg = load_config(None, fast=fast, overrides=overrides)

@@ -1,5 +1,5 @@
-"""The object's rotation through turns (issue: object rotation), on synth-bench: the texture flow on
-and off, with the true mesh and with the mesh built from frame 0's depth (no template).
+"""The object's rotation through turns (issue: object rotation), on synth-bench: the rotation cues
+(texture flow, hand turn) on and off, with the true mesh or a mesh built from frame 0's depth.
 
 Variants, each a full `cari4d run` (fast preset unless --full):
 
@@ -11,8 +11,8 @@ Variants, each a full `cari4d run` (fast preset unless --full):
   that the object's mesh is built from frame 0's depth (``rgbd`` shape) and has its own frame.
 
 The default variants share the stages before the object track with ``--seed-runs`` (earlier
-runs named SEQ_on, e.g. bench_human_temporal's); each ablation shares its default's. Recorded per sequence and variant: the rotation error since frame 0 per frame in the
-camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
+runs named SEQ_on, e.g. bench_human_temporal's); each ablation shares its default's. Recorded
+per sequence and variant: the rotation error since frame 0 per frame in the camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
 paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), and the
 object track's seconds per frame.
 
@@ -28,23 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from variant_runs import metric_means, run_all, run_variant, stage_seconds, variant_arguments
+from variant_runs import metric_means, run_all, run_variant, sequence_view, stage_seconds, variant_arguments
 
 _OFF = {"texture": {"flow": {"enabled": False}}, "hand": {"hand": {"enabled": False}},
         "cues": {"flow": {"enabled": False}, "hand": {"enabled": False}}}
 VARIANTS = {f"{shape}{'_no' + cue if cue else ''}": {"selection": _OFF[cue]} if cue else {}
             for shape in ("template", "rgbd") for cue in ("", "texture", "hand", "cues")}
-
-
-def without_mesh(seq: Path, work: Path) -> Path:
-    """A view of ``seq`` (symlinks) without its object mesh: the run builds one from the depth."""
-    view = work / "input" / seq.name
-    view.mkdir(parents=True, exist_ok=True)
-    for item in seq.iterdir():
-        link = view / item.name
-        if not item.name.startswith("object_mesh") and not link.exists():
-            link.symlink_to(item.resolve())
-    return view
 
 
 def rotation_errors(result: Path, gt: Path) -> dict:
@@ -62,7 +51,8 @@ def rotation_errors(result: Path, gt: Path) -> dict:
 def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
     out = work / "runs" / f"{seq.name}_{variant}"
     shape, _, ablation = variant.partition("_")
-    src = seq if shape == "template" else without_mesh(seq, work)
+    src = seq if shape == "template" else sequence_view(seq, work / "input" / seq.name,
+                                                        lambda name: not name.startswith("object_mesh"))
     if ablation:
         seed = work / "runs" / f"{seq.name}_{shape}"
     else:

@@ -79,3 +79,13 @@ def metric_means(got: list[dict], keys) -> dict:
     out["object_track_seconds_per_frame"] = float(np.mean([g["object_track_seconds_per_frame"] for g in got]))
     return out
 
+
+def sequence_view(seq: Path, dst: Path, keep: Callable[[str], bool]) -> Path:
+    """``dst``: a view of the sequence folder ``seq`` by symbolic links to the entries whose name
+    ``keep`` accepts (a sequence without its depth, its mesh, ...)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for item in seq.iterdir():
+        if keep(item.name) and not (dst / item.name).exists():
+            (dst / item.name).symlink_to(item.resolve())
+    return dst
+
