@@ -113,6 +113,20 @@ def test_a_turn_turns_the_held_box_90_to_180_degrees_about_the_axis_between_the_
     assert turned[-1] > 89.0 and abs(P[-1, 2, 3] - P[0, 2, 3]) < 0.25
 
 
+def test_a_turn_of_a_given_angle_turns_exactly_that_and_keeps_the_rest_of_the_seed(body):
+    from cari4d.eval.measures import rotation_error_deg
+
+    obj = make_object("box", 2)
+    drawn = animate(obj, body, "turn", 40, seed=2, cfg=MotionConfig(fps=10.0))
+    half = animate(obj, body, "turn", 40, seed=2, cfg=MotionConfig(fps=10.0, turn_deg=180.0))
+    P = half.object_pose
+    turned = rotation_error_deg(P[:, :3, :3], np.repeat(P[:1, :3, :3], len(P), 0))
+    assert abs(turned[-1] - 180.0) < 0.5
+    # the same draws otherwise: up to the grasp the two sequences are identical
+    first = int(np.flatnonzero(drawn.attached)[0])
+    np.testing.assert_allclose(half.object_pose[:first], drawn.object_pose[:first], atol=1e-12)
+
+
 def test_too_few_frames_is_a_clear_error(body):
     from cari4d.core.errors import InputError
 

@@ -34,7 +34,7 @@ def split_sequences(split: str, data_root: Path, limit: int | None = None,
             raise InputError(f"{p} contains no sequence folders (each needs camera.json and frames)"
                              + ("" if only is None else f" named {', '.join(only)}") + ".")
         return seqs[:limit]
-    from cari4d.synth.generate import SPLITS, generate_sequence
+    from cari4d.synth.generate import SPLITS, generate_spec
 
     if split not in SPLITS:
         raise InputError(f"{split!r} is neither a folder of sequences nor a named split ({', '.join(SPLITS)}).")
@@ -46,8 +46,7 @@ def split_sequences(split: str, data_root: Path, limit: int | None = None,
     for spec in specs[:limit]:
         seq = data_root / split / spec["name"]
         if not (seq / "gt" / "gt.npz").is_file():
-            generate_sequence(seq, frames=spec["frames"], seed=spec["seed"], family=spec["family"],
-                              interaction=spec["interaction"])
+            generate_spec(spec, seq)
         out.append(seq)
     return out
 

@@ -9,7 +9,7 @@ object_mesh.ply, camera.json, and gt/gt.npz (result schema, per-frame visibility
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -67,7 +67,6 @@ def _apply(P: np.ndarray, v: np.ndarray) -> np.ndarray:
 def build_scene(frames: int, seed: int, family: str | None, interaction: str | None,
                 cfg: SynthConfig):
     """Everything but the pixels: object, motion, camera, camera-frame GT arrays."""
-    from dataclasses import replace
 
     from cari4d.synth.appearance import Lighting, Sensor
     from cari4d.synth.motion import animate
@@ -133,7 +132,6 @@ def generate_sequence(out_dir, frames: int = 150, seed: int = 0, family: str | N
         raise ValueError(f"depth must be 'estimate' or 'true', got {depth!r}")
     if template not in ("normalized", "metric", "none"):
         raise ValueError(f"template must be 'normalized', 'metric' or 'none', got {template!r}")
-    from dataclasses import replace
 
     cfg = cfg or SynthConfig()
     cfg = replace(cfg, camera=replace(cfg.camera, width=int(width), height=int(height),
@@ -268,7 +266,28 @@ SPLITS: dict[str, list[dict]] = {
         {"name": f"{i}_{fam}_turn", "seed": 1000 + i, "family": fam, "interaction": "turn", "frames": 240}
         for i, fam in ((14, "box"), (15, "crate"), (16, "irregular"))
     ],
+    # Half turns of near-symmetric objects (issue "Object rotation"): after exactly 180 degrees
+    # about the grasp axis a box's silhouette is its unturned one, so only texture and the track
+    # through the turn tell the two apart.
+    "synth-flip": [
+        {"name": f"{i:02d}_{fam}_flip", "seed": 2000 + i, "family": fam, "interaction": "turn", "frames": 240,
+         "turn_deg": 180.0}
+        for i, fam in ((0, "box"), (1, "crate"), (2, "board"))
+    ],
 }
+
+
+def generate_spec(spec: dict, out_dir, progress: Callable[[int, int], None] | None = None, **kwargs) -> Path:
+    """Generate the sequence of one split entry ``spec`` (its seed, family, interaction, frames and,
+    where it has them, view and turn angle) at ``out_dir``."""
+    kw = {"frames": spec["frames"], **kwargs}
+    if "view" in spec:
+        kw["view"] = spec["view"]
+    if "turn_deg" in spec:
+        cfg = kw.get("cfg") or SynthConfig()
+        kw["cfg"] = replace(cfg, motion=replace(cfg.motion, turn_deg=float(spec["turn_deg"])))
+    return generate_sequence(out_dir, seed=spec["seed"], family=spec["family"], interaction=spec["interaction"],
+                             progress=progress, **kw)
 
 
 def generate_split(name: str, out_dir, progress: Callable[[str, int, int], None] | None = None,
@@ -276,12 +295,6 @@ def generate_split(name: str, out_dir, progress: Callable[[str, int, int], None]
     """Generate every sequence of split ``name`` into ``out_dir/<sequence name>``."""
     if name not in SPLITS:
         raise ValueError(f"unknown split {name!r}; available: {', '.join(SPLITS)}")
-    out = []
-    for spec in SPLITS[name]:
-        cb = None if progress is None else (lambda d, n, s=spec["name"]: progress(s, d, n))
-        kw = {"frames": spec["frames"], **kwargs}
-        if "view" in spec:
-            kw["view"] = spec["view"]
-        out.append(generate_sequence(Path(out_dir) / spec["name"], seed=spec["seed"], family=spec["family"],
-                                     interaction=spec["interaction"], progress=cb, **kw))
-    return out
+    return [generate_spec(spec, Path(out_dir) / spec["name"],
+                          None if progress is None else (lambda d, n, s=spec["name"]: progress(s, d, n)), **kwargs)
+            for spec in SPLITS[name]]

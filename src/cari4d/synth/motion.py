@@ -59,6 +59,7 @@ class MotionConfig:
     pedestal_below: float = 0.3  # objects lower than this start on a pedestal (m)
     grasp_curl: float = 0.45  # finger curl (rad) while gripping
     fps: float = 30.0  # the video's frame rate (the recorded gait plays in real time)
+    turn_deg: float | None = None  # the "turn" interaction's angle; None: drawn in 90-180 degrees
 
 
 @dataclass

@@ -250,12 +250,14 @@ def _hold_pose(tr: _Tracks, st: _Setting, rng, hold_z: float, l1: float):
     return pose_matrix(hold_R, hold_pos), hold_R
 
 
-def _turn(tr: _Tracks, st: _Setting, rng, hold: np.ndarray, start: float, fps: float) -> np.ndarray:
-    """The held poses ``hold`` (T, 4, 4) turned by 90-180 degrees (either way) in 1-2 s from
-    ``start`` about the axis through the two grasp points, as hands turn a box over; the turn is
-    kept. Records the angle in ``tr.roll``."""
+def _turn(tr: _Tracks, st: _Setting, rng, hold: np.ndarray, start: float, fps: float,
+          degrees: float | None = None) -> np.ndarray:
+    """The held poses ``hold`` (T, 4, 4) turned by ``degrees`` (default drawn in 90-180, either way)
+    in 1-2 s from ``start`` about the axis through the two grasp points, as hands turn a box over;
+    the turn is kept. Records the angle in ``tr.roll``."""
     T = len(st.t)
-    amp = rng.choice([-1, 1]) * np.radians(rng.uniform(90.0, 180.0))
+    sign, drawn = rng.choice([-1, 1]), rng.uniform(90.0, 180.0)  # both drawn: a seed's stream is kept
+    amp = sign * np.radians(drawn if degrees is None else degrees)
     span = rng.uniform(1.0, 2.0) * fps / max(T - 1, 1)
     tr.roll = amp * ramp(st.t, start, start + span)
     ends = transform(hold, st.grasp[None].repeat(T, 0))  # (T, 2, 3) the grasp points held
@@ -285,7 +287,7 @@ def _hold_and_put_down(tr: _Tracks, st: _Setting, rng, cfg) -> None:
     # Put down: back to the support (a new pedestal if it had one) under the hold position.
     down_at = hold[-1].copy() if carry else rest0.copy()
     if st.interaction == "turn":  # put down as turned, its lowest point where it stood
-        hold = _turn(tr, st, rng, hold, l1 + 0.02, cfg.fps)
+        hold = _turn(tr, st, rng, hold, l1 + 0.02, cfg.fps, cfg.turn_deg)
         hold_R = hold[:, :3, :3]
         p_end = 0.88
         bottom = lambda R: (obj.vertices @ R.T)[:, 2].min()  # noqa: E731
