@@ -4,6 +4,7 @@ silhouette and the depth cannot see (a cylinder spinning about its own axis)."""
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -124,3 +125,27 @@ def test_the_selection_follows_a_spin_that_silhouette_and_depth_cannot_see():
             assert set(res.source[1:]) == {"flow"}, res.source
     assert max(errors[True]) < 6.0 and np.mean(errors[True]) < 2.0, errors[True]
     assert errors[False][-1] > 60.0, errors[False]  # the plain tracker lost the spin
+
+
+def test_the_windowed_correlation_ignores_the_shading_of_each_face_and_sees_a_shift():
+    from cari4d.object.flow import local_ncc
+
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (64, 96)), (0, 0), 1.5)
+    # three "faces" lit differently: gain and offset per face, as a directional light shades a box
+    shade = np.ones_like(texture)
+    offset = np.zeros_like(texture)
+    shade[:, 32:64], offset[:, 32:64] = 0.45, 30.0
+    shade[:, 64:], offset[:, 64:] = 0.8, -10.0
+    image = texture * shade + offset
+    weight = np.ones_like(texture)
+    # 1 inside each face; only the windows across the two edges fall short of it
+    same = local_ncc(texture, image, weight, 11, 2.0)
+    assert same > 0.9
+    glob = np.corrcoef(texture.ravel(), image.ravel())[0, 1]
+    assert glob < 0.8  # one correlation over the whole object is dragged down by the shading
+    shifted = local_ncc(np.roll(texture, 3, axis=1), image, weight, 11, 2.0)
+    assert shifted < same - 0.3
+    # a plain surface, or too little of it weighted, gives no judgement
+    assert local_ncc(np.full_like(texture, 90.0), image, weight, 11, 2.0) == -1.0
+    assert local_ncc(texture, image, np.zeros_like(weight), 11, 2.0) == -1.0

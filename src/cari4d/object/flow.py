@@ -134,13 +134,34 @@ def flow_pose(camera: Camera, mesh, prev_pose: np.ndarray, prev_rgb: np.ndarray,
     return pose if np.all(np.isfinite(pose)) and pose[2, 3] > 0 else None
 
 
+def local_ncc(a: np.ndarray, b: np.ndarray, weight: np.ndarray, win: int, min_std: float) -> float:
+    """Mean over the pixels of the windowed normalised cross-correlation of images ``a`` and ``b``
+    (float64, same shape), counting only pixels where ``weight`` (0/1) is set; a window counts when
+    at least 60 % of it is weighted and both images vary there by more than ``min_std``; -1 when
+    fewer than 10 windows count. Per window, unlike one correlation over the whole object: the
+    light shades each face of an object differently, which a render of its colours does not."""
+    box = lambda x: cv2.boxFilter(x, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    n = box(weight)
+    ok = n >= 0.6 * win * win
+    n = np.maximum(n, 1.0)
+    ma, mb = box(a * weight) / n, box(b * weight) / n
+    va = box(a * a * weight) / n - ma * ma
+    vb = box(b * b * weight) / n - mb * mb
+    ok &= (va > min_std ** 2) & (vb > min_std ** 2)
+    if ok.sum() < 10:
+        return -1.0
+    cov = box(a * b * weight) / n - ma * mb
+    return float((cov[ok] / np.sqrt(va[ok] * vb[ok])).mean())
+
+
 def texture_agreement(camera: Camera, mesh, poses: np.ndarray, rgb: np.ndarray, mask: np.ndarray,
-                      person: np.ndarray | None = None, side: int = 96) -> np.ndarray:
-    """(K,) normalised cross-correlation of the brightness of the mesh rendered at each pose with
-    the image's, over the pixels the render and the observed mask share (and the person does not
-    cover), in a crop of the mask's box at most ``side`` px; -1 where fewer than 20 pixels are
-    shared. Brightness, not colour: it tells apart the rotations of a symmetric object whose
-    silhouette, depth and mean colour are all alike."""
+                      person: np.ndarray | None = None, side: int = 96, win: int = 11,
+                      min_std: float = 2.0) -> np.ndarray:
+    """(K,) how well the brightness of the mesh rendered with its colours at each pose agrees with
+    the image's (`local_ncc` in ``win`` px windows), over the pixels the render and the observed mask
+    share (and the person does not cover), in a crop of the mask's box at most ``side`` px; -1 where
+    too little textured surface is shared. Brightness, not colour: it tells apart the rotations of a
+    symmetric object whose silhouette, depth and mean colour are all alike."""
     from cari4d.geometry.render import render_object_poses
 
     poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
@@ -154,19 +175,15 @@ def texture_agreement(camera: Camera, mesh, poses: np.ndarray, rgb: np.ndarray, 
     out = render_object_poses(crop, mesh.vertices, mesh.faces, poses, vertex_colors=mesh.vertex_colors,
                               maps=("instance", "rgb"))
     resize = lambda a, interp: cv2.resize(a, size[::-1], interpolation=interp)  # noqa: E731
-    observed = resize(_gray(rgb[y0:y1, x0:x1]).astype(np.float32), cv2.INTER_AREA)
+    observed = resize(_gray(rgb[y0:y1, x0:x1]).astype(np.float32), cv2.INTER_AREA).astype(np.float64)
     free = resize(np.asarray(mask[y0:y1, x0:x1], np.uint8), cv2.INTER_NEAREST) > 0
     if person is not None:
         free &= resize(np.asarray(person[y0:y1, x0:x1], np.uint8), cv2.INTER_NEAREST) == 0
     scores = np.full(len(poses), -1.0)
     for i in range(len(poses)):
         both = free & (out.instance[i] >= 0)
-        if both.sum() < 20:
-            continue
-        a = _gray(out.rgb[i]).astype(np.float64)[both]
-        b = observed[both].astype(np.float64)
-        a, b = a - a.mean(), b - b.mean()
-        scores[i] = float((a * b).sum() / max(np.sqrt((a * a).sum() * (b * b).sum()), 1e-9))
+        if both.sum() >= 20:
+            scores[i] = local_ncc(_gray(out.rgb[i]).astype(np.float64), observed, both.astype(np.float64), win, min_std)
     return scores
 
 
