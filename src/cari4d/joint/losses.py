@@ -223,6 +223,12 @@ def translation_prior(t: torch.Tensor, t0: torch.Tensor) -> torch.Tensor:
     return (t - t0).pow(2).sum(-1).mean()
 
 
+def rotation_prior(R: torch.Tensor, R0: torch.Tensor) -> torch.Tensor:
+    """Mean over frames of 2 (1 - cos angle(R, R0)), the squared angle (rad^2) for small angles, of
+    rotations R (B, 3, 3) to R0: the object's rotation held near the tracked one."""
+    return 0.5 * (R - R0).pow(2).sum((-2, -1)).mean()
+
+
 # ----------------------------------------------------------------------------------------------
 # Occlusion-aware mask term as a 2D chamfer against distance transforms
 

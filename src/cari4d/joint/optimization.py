@@ -3,7 +3,9 @@
     L = 200 L_contact + 0.03 L_j2d + 0.002 L_mask + 2.0 L_pen (last 40 % of steps)
         + 1000 L_acc(body joints) + 1000 L_acc(object points) + 100 L_transl_prior
 
-(the paper's weights and its 3 000 steps; the defaults differ on measured evidence: the mask
+(the paper's weights and its 3 000 steps; ours add 100 L_rot_prior and 100 L_body_prior, the
+object's rotation and the body's joints held near their initial values; the defaults differ on
+measured evidence: the mask
 weight converted to this implementation's chamfer units, 2.5e-5, the paper's in-the-wild 2D weight,
 0.006, and 300 steps with both acceleration weights at 3 000; see `JointOptConfig` and
 docs/joint_optimization.md).
@@ -57,6 +59,10 @@ class JointOptConfig:
     w_acc_body: float = 3000.0
     w_acc_object: float = 3000.0
     w_transl_prior: float = 100.0
+    # Object rotations near the tracked ones (rad^2): the 2D terms barely see a compact object's
+    # rotation, which the track has from its texture; without it the optimisation turned synth-bench
+    # 14's box by up to 5 deg (rotation error since frame 0: 5.11 -> 4.23 deg mean at 100; docs).
+    w_rot_prior: float = 100.0
     # Body joints near their initial (depth-aligned) positions, m^2 averaged over joints; not in
     # the paper, whose body starts from a better estimate. Without it 3 000 steps of the 2D term
     # let the body drift (synth-bench chair: MPJPE 17.7 -> 21.1 cm in the camera frame; docs).

@@ -141,6 +141,13 @@ def transl_prior(pb: JointProblem, w: Window):
     return pb.timer("transl_prior", lambda: L.translation_prior(w.tr, pb.t0[w.s:w.e]))
 
 
+def rot_prior(pb: JointProblem, w: Window):
+    """Object rotations near their initial (tracked) ones."""
+    from cari4d.joint import losses as L
+
+    return pb.timer("rot_prior", lambda: L.rotation_prior(w.R, pb.R0[w.s:w.e]))
+
+
 def body_prior(pb: JointProblem, w: Window):
     """Body joints near their initial (depth-aligned) positions."""
     from cari4d.joint import losses as L
@@ -151,5 +158,5 @@ def body_prior(pb: JointProblem, w: Window):
 TERMS: tuple[tuple[str, Callable], ...] = (
     ("contact", contact), ("hand_pen", hand_pen), ("j2d", j2d), ("mask", mask), ("pen", pen),
     ("acc_body", acc_body), ("acc_object", acc_object), ("transl_prior", transl_prior),
-    ("body_prior", body_prior),
+    ("rot_prior", rot_prior), ("body_prior", body_prior),
 )
