@@ -106,3 +106,31 @@ def test_a_segment_arriving_half_turned_at_a_gap_is_turned_back_as_one():
     quarter = moved.copy()
     quarter[:3, :3] = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2])) @ moved[:3, :3]
     assert segment_flip(before, quarter, centre) is None  # not a half turn: no twin gains 90 deg
+
+
+def test_a_run_of_frames_without_a_half_turn_between_them_is_turned_together_or_not_at_all():
+    from cari4d.object.flips import continuous_runs
+
+    cam, mesh, true_pose, rgb, mask = _scene()
+    iou_of, agree_of = _scorers(cam, mesh, rgb, mask)
+    wrong = true_pose @ half_turns(np.zeros(3))[2]
+    # run 1: three frames judged flipped and a fourth too little seen to judge; a half turn to run 2
+    poses = np.stack([wrong] * 4 + [true_pose] * 2)
+    assert continuous_runs(poses).tolist() == [0, 0, 0, 0, 1, 1]
+    vis = np.array([1.0, 1.0, 1.0, 0.1, 1.0, 1.0])
+    flipped, ambiguous = check_flips(poses, iou_of(0, poses), vis, np.ones(6, bool), iou_of, agree_of,
+                                     np.zeros(3), FlipConfig())
+    assert flipped.tolist() == [True] * 4 + [False] * 2 and not ambiguous.any()
+    assert np.degrees(geodesic_angle(poses[:, :3, :3], true_pose[None, :3, :3])).max() < 1e-6
+    # a run of six right poses whose texture prefers the twin on two frames (noise): kept, marked
+    poses = np.stack([true_pose] * 6)
+
+    def noisy(t, candidates):
+        scores = np.full(len(candidates), 0.5)
+        scores[0] = 0.3 if t in (1, 4) else 0.9
+        return scores
+
+    flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(6), np.ones(6, bool), iou_of, noisy,
+                                     np.zeros(3), FlipConfig(min_run=1))
+    assert not flipped.any() and ambiguous.tolist() == [False, True, False, False, True, False]
+    assert np.array_equal(poses, np.stack([true_pose] * 6))

@@ -8,7 +8,6 @@ from cari4d.geometry.rotations import geodesic_angle
 from cari4d.perception.object_pose import PoseHypotheses, rotvec_to_matrix
 from cari4d.object.selection import (
     SelectionConfig,
-    interleave,
     occlusion_aware_iou,
     select_object_track,
     visibility_of,
@@ -340,7 +339,7 @@ def test_occlusion_aware_iou_and_visibility_by_hand():
 def test_interleave_merges_by_rank():
     a = PoseHypotheses(np.tile(np.eye(4), (2, 1, 1)), [0.9, 0.1], ["rgbd", "rgbd"])
     b = PoseHypotheses(np.tile(np.eye(4), (3, 1, 1)), [5.0, 4.0, 3.0], ["rgb"] * 3)
-    m = interleave([a, b])
+    m = PoseHypotheses.interleave([a, b])
     assert m.mode.tolist() == ["rgbd", "rgb", "rgbd", "rgb", "rgb"]
 
 

@@ -5,10 +5,11 @@ nearly the same depth), so the tracked or registered pose can be its twin; the p
 flips as its limitation 2. Per frame (`check_flips`), the three twins of the chosen pose (half
 turns about the mesh's principal axes through its centroid, `principal_axes`) are scored like any candidate: the IoU of their
 silhouette (occlusion-aware, the selection's) and, for those within ``iou_slack`` of the chosen
-pose's, the agreement of their rendered texture with the image (`flow.texture_agreement`). A twin
-whose agreement beats the chosen pose's by ``margin`` on ``min_run`` consecutive frames replaces
-it there (the flip is resolved; a lone winner is marked ambiguous instead); where
-neither side wins by that much the frame is marked ambiguous (``object_pose_ambiguous`` in
+pose's, the agreement of their rendered texture with the image (`flow.texture_agreement`). A run
+of frames without a half turn between neighbours (`continuous_runs`) is decided as one: where
+most of its judged frames prefer one twin, by ``margin``, and at least ``min_run`` do, the twin
+replaces the pose on all of it (the flip is resolved); frames that prefer a twin their run does
+not take, and frames where neither side wins by that much, are marked ambiguous (``object_pose_ambiguous`` in
 result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
 well marks the frame ambiguous and nothing is replaced.
 
@@ -32,9 +33,9 @@ class FlipConfig:
     iou_slack: float = 0.02  # a twin this close to the chosen pose's IoU is a rival
     margin: float = 0.1  # texture agreement (normalised cross-correlation) one side must win by
     min_visibility: float = 0.3  # frames with less of the object seen are not judged
-    # a twin replaces the pose only on runs of this many consecutive frames that prefer the same
-    # twin: a flipped track stays flipped until its next registration, a lone winner is noise (on
-    # synth-bench 15 one frame of a crate was turned upside down by it)
+    # a segment takes a twin only where at least this many of its frames prefer it (and most of
+    # its judged frames do): a lone winner is noise (it turned one frame of synth-bench 15's crate
+    # upside down)
     min_run: int = 3
 
 
@@ -70,6 +71,16 @@ def segment_flip(before: np.ndarray, first: np.ndarray, centre: np.ndarray, axes
     return M[k] if turned[k] < now - min_gain_deg else None
 
 
+def continuous_runs(poses: np.ndarray, max_step_deg: float = 90.0) -> np.ndarray:
+    """(T,) labels of the runs of frames whose rotation changes by at most ``max_step_deg`` from one
+    frame to the next: tracking and gated registrations keep it small, so a twin taken anywhere in
+    a run is taken in all of it; a larger step (a jump's registration) starts a new run."""
+    from cari4d.geometry.rotations import geodesic_angle
+
+    step = np.degrees(geodesic_angle(poses[1:, :3, :3], poses[:-1, :3, :3]))
+    return np.concatenate([[0], np.cumsum(step > max_step_deg)])
+
+
 def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judged: np.ndarray,
                 iou_of: Callable[[int, np.ndarray], np.ndarray],
                 agree_of: Callable[[int, np.ndarray], np.ndarray] | None, centre: np.ndarray,
@@ -77,9 +88,14 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     """(flipped (T,) bool, ambiguous (T,) bool); ``poses`` is updated in place where a twin wins.
 
     ``iou_of(t, poses (K, 4, 4)) -> (K,)`` and ``agree_of(t, poses) -> (K,)`` score frame t's
-    candidates (``agree_of`` None: no texture); ``judged``: the frames to look at."""
+    candidates (``agree_of`` None: no texture); ``judged``: the frames to look at. A run of
+    frames without a half turn between them (`continuous_runs`) is turned as one, to the twin that
+    most of its judged frames prefer on at least ``min_run`` of them, never frame by frame: that
+    turned a crate back and forth by half turns about its symmetry axis (synth-flip 01), which the
+    joint optimisation's smoothness could then not follow."""
     T = len(poses)
-    winner, ambiguous = np.full(T, -1), np.zeros(T, bool)
+    segments = continuous_runs(poses)
+    vote, ambiguous = np.full(T, -1), np.zeros(T, bool)  # vote: -1 none, -2 the pose, k the twin k
     M = half_turns(centre, axes)
     for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
         tw = poses[t][None] @ M
@@ -92,17 +108,21 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
             continue
         k = int(np.argmax(agree[1:]))
         if agree[1 + k] > agree[0] + cfg.margin:
-            winner[t] = rival[k]
+            vote[t] = rival[k]
         elif agree[1 + k] > agree[0] - cfg.margin:
             ambiguous[t] = True
-    flipped = np.zeros(T, bool)
-    starts = np.flatnonzero(np.diff(np.r_[-2, winner]) != 0)
-    for a, b in zip(starts, np.r_[starts[1:], T]):  # runs of one winning twin
-        if winner[a] < 0:
-            continue
-        if b - a >= cfg.min_run:
-            poses[a:b] = poses[a:b] @ M[winner[a]]
-            flipped[a:b] = True
         else:
-            ambiguous[a:b] = True
+            vote[t] = -2
+    flipped = np.zeros(T, bool)
+    for s in np.unique(segments):
+        frames = np.flatnonzero(segments == s)
+        twins, counts = np.unique(vote[frames][vote[frames] >= 0], return_counts=True)
+        if not len(twins):
+            continue
+        k = int(np.argmax(counts))
+        if counts[k] >= cfg.min_run and 2 * counts[k] > np.sum(vote[frames] != -1):
+            poses[frames] = poses[frames] @ M[twins[k]]
+            flipped[frames] = True
+        else:  # some frames prefer a twin, the segment does not: say so where they do
+            ambiguous[frames[vote[frames] >= 0]] = True
     return flipped, ambiguous

@@ -55,19 +55,6 @@ class SelectionResult:
     ambiguous: np.ndarray | None = None
 
 
-def interleave(lists: list[PoseHypotheses]) -> PoseHypotheses:
-    """Merge ranked lists by rank (scores of different modes are not comparable)."""
-    lists = [h for h in lists if len(h)]
-    if not lists:
-        return PoseHypotheses.empty()
-    order = []
-    for r in range(max(len(h) for h in lists)):
-        order += [(li, r) for li, h in enumerate(lists) if r < len(h)]
-    return PoseHypotheses(np.stack([lists[li].poses[r] for li, r in order]),
-                          np.array([lists[li].scores[r] for li, r in order]),
-                          np.array([lists[li].mode[r] for li, r in order], dtype=object))
-
-
 class _Selector:
     def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None, hands=None):
         self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
@@ -158,10 +145,10 @@ class _Selector:
             lists.append(self.gen.register(obs, self.mesh))
         if obs.depth is None or self.cfg.pool_rgb_only:
             lists.append(self.gen.register(obs.rgb_only(), self.mesh))
-        pool = interleave(lists)
+        pool = PoseHypotheses.interleave(lists)
         if self.cfg.include_tracked and t > 0 and self.done[t - 1]:
             tr = self.gen.track(obs, self.mesh, self.poses[t - 1]).top(1)
-            pool = interleave([tr, pool])
+            pool = PoseHypotheses.interleave([tr, pool])
         keep = cluster_poses(pool.poses, None, self.cfg.pool_cluster_deg, self.cfg.pool_cluster_dist)
         return PoseHypotheses(pool.poses[keep], pool.scores[keep], pool.mode[keep])
 

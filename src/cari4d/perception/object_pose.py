@@ -87,6 +87,17 @@ class PoseHypotheses:
         return PoseHypotheses(np.concatenate([h.poses for h in items]), np.concatenate([h.scores for h in items]),
                               np.concatenate([h.mode for h in items]))
 
+    @staticmethod
+    def interleave(items: list["PoseHypotheses"]) -> "PoseHypotheses":
+        """Ranked lists merged by rank (scores of different modes are not comparable)."""
+        items = [h for h in items if len(h)]
+        if not items:
+            return PoseHypotheses.empty()
+        order = [(i, r) for r in range(max(len(h) for h in items)) for i, h in enumerate(items) if r < len(h)]
+        return PoseHypotheses(np.stack([items[i].poses[r] for i, r in order]),
+                              np.array([items[i].scores[r] for i, r in order]),
+                              np.array([items[i].mode[r] for i, r in order], dtype=object))
+
 
 @runtime_checkable
 class PoseHypothesisGenerator(Protocol):
