@@ -15,7 +15,7 @@ The default variants share the stages before the object track with ``--seed-runs
 runs named SEQ_on, e.g. bench_human_temporal's); each ablation shares its default's. Recorded
 per sequence and variant: the rotation error since frame 0 per frame in the camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
 paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), the
-object track's seconds per frame, and the flips (`flip_resolution`): on the frames the truth has
+object track's seconds per frame (wall and CPU), and the flips (`flip_resolution`): on the frames the truth has
 turned past 90 degrees, how often the estimate is nearer the truth than the truth's half-turned
 twins, and how often the result marks the frame ambiguous.
 
@@ -100,6 +100,12 @@ def flip_resolution(result: Path, gt: Path) -> dict:
                        g.object.symmetry, ambiguous)
 
 
+def object_track_cpu(info: dict) -> float:
+    """The object track's CPU seconds in run.json (the computing run's, for a cached stage)."""
+    st = info["stages"]["object_track"]
+    return float(st.get("computed_cpu_seconds", st.get("cpu_seconds", float("nan"))))
+
+
 def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
     out = work / "runs" / f"{seq.name}_{variant}"
     shape, _, ablation = variant.partition("_")
@@ -114,7 +120,8 @@ def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) 
     return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
             "frames": frames, "rotation": rotation_errors(out / "result.npz", seq / "gt" / "gt.npz"),
             "flips": flip_resolution(out / "result.npz", seq / "gt" / "gt.npz"),
-            "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames}
+            "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames,
+            "object_track_cpu_seconds_per_frame": object_track_cpu(info) / frames}
 
 
 def summarise(rows: dict) -> dict:
