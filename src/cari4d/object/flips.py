@@ -94,7 +94,7 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     turned a crate back and forth by half turns about its symmetry axis (synth-flip 01), which the
     joint optimisation's smoothness could then not follow."""
     T = len(poses)
-    segments = continuous_runs(poses)
+    runs = continuous_runs(poses)
     vote, ambiguous = np.full(T, -1), np.zeros(T, bool)  # vote: -1 none, -2 the pose, k the twin k
     M = half_turns(centre, axes)
     for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
@@ -114,8 +114,8 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
         else:
             vote[t] = -2
     flipped = np.zeros(T, bool)
-    for s in np.unique(segments):
-        frames = np.flatnonzero(segments == s)
+    for s in np.unique(runs):
+        frames = np.flatnonzero(runs == s)
         twins, counts = np.unique(vote[frames][vote[frames] >= 0], return_counts=True)
         if not len(twins):
             continue
@@ -123,6 +123,6 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
         if counts[k] >= cfg.min_run and 2 * counts[k] > np.sum(vote[frames] != -1):
             poses[frames] = poses[frames] @ M[twins[k]]
             flipped[frames] = True
-        else:  # some frames prefer a twin, the segment does not: say so where they do
+        else:  # some frames prefer a twin, their run does not: say so where they do
             ambiguous[frames[vote[frames] >= 0]] = True
     return flipped, ambiguous
