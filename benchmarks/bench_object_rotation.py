@@ -15,7 +15,7 @@ The default variants share the stages before the object track with ``--seed-runs
 runs named SEQ_on, e.g. bench_human_temporal's); each ablation shares its default's. Recorded
 per sequence and variant: the rotation error since frame 0 per frame in the camera frame (mean, max, 95th percentile, symmetry-aware: `relative_rotation_error_deg`), the
 paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), the
-object track's seconds per frame (wall and CPU), and the flips (`flip_resolution`): on the frames the truth has
+object track's seconds per frame (wall and CPU), and the flips (`flip_shares`): on the frames the truth has
 turned past 90 degrees, how often the estimate is nearer the truth than the truth's half-turned
 twins, and how often the result marks the frame ambiguous.
 
@@ -43,14 +43,22 @@ VARIANTS["rgb"] = {"depth": {"backend": "body"}}
 TURNED_DEG = 90.0  # frames turned farther than this from frame 0 count for the flips
 
 
-def rotation_errors(result: Path, gt: Path) -> dict:
+def read_rotations(result: Path, gt: Path) -> dict:
+    """The object's rotations (T, 3, 3) of a run's result.npz and of its gt.npz, read once, with what
+    the measures need besides: the truth's mesh vertices and symmetry, the result's ambiguous frames."""
+    r, g = np.load(result), np.load(gt)
+    R_est = np.asarray(r["object_pose"], np.float64)[:, :3, :3]
+    return {"R_est": R_est, "R_gt": np.asarray(g["object_pose"], np.float64)[:, :3, :3],
+            "vertices": np.asarray(g["object_vertices"], np.float64),
+            "sym": str(g["object_symmetry"]) if "object_symmetry" in g.files else "none",
+            "ambiguous": r["object_pose_ambiguous"] if "object_pose_ambiguous" in r.files else np.zeros(len(R_est), bool)}
+
+
+def rotation_errors(R_est: np.ndarray, R_gt: np.ndarray, sym: str) -> dict:
     """Camera-frame rotation error since frame 0 per frame: mean, 95th percentile, max."""
     from cari4d.eval.measures import relative_rotation_error_deg
 
-    r, g = np.load(result), np.load(gt)
-    sym = str(g["object_symmetry"]) if "object_symmetry" in g.files else "none"
-    err = relative_rotation_error_deg(np.asarray(r["object_pose"], np.float64)[:, :3, :3],
-                                      np.asarray(g["object_pose"], np.float64)[:, :3, :3], sym)
+    err = relative_rotation_error_deg(R_est, R_gt, sym)
     return {"rot_rel_mean_deg": float(err.mean()), "rot_rel_p95_deg": float(np.percentile(err, 95)),
             "rot_rel_max_deg": float(err.max()), "symmetry": sym}
 
@@ -60,11 +68,11 @@ def _half_turn_twins(vertices: np.ndarray, R_gt: np.ndarray, sym: str) -> list[n
     the object's principal axes, frame 0 kept, so that their rotation since frame 0 is the twin's.
     Twins that the declared symmetry makes equal to the truth are left out."""
     from cari4d.eval.measures import relative_rotation_error_deg
-    from cari4d.object.flips import principal_axes
+    from cari4d.object.flips import half_turns, principal_axes
 
     twins = []
-    for a in principal_axes(vertices)[1].T:
-        tw = R_gt @ (2.0 * np.outer(a, a) - np.eye(3))
+    for M in half_turns(np.zeros(3), principal_axes(vertices)[1]):
+        tw = R_gt @ M[:3, :3]
         tw[0] = R_gt[0]
         if relative_rotation_error_deg(tw, R_gt, sym)[1:].min() > 1.0:
             twins.append(tw)
@@ -89,23 +97,6 @@ def flip_shares(R_est: np.ndarray, R_gt: np.ndarray, vertices: np.ndarray, sym: 
             "rot_rel_mean_deg_turned": float(err[turned].mean())}
 
 
-def flip_resolution(result: Path, gt: Path) -> dict:
-    """`flip_shares` of a run's result.npz against its gt.npz."""
-    from cari4d.io.results import load_result
-
-    r, g = np.load(result), load_result(gt)
-    R_est = np.asarray(r["object_pose"], np.float64)[:, :3, :3]
-    ambiguous = r["object_pose_ambiguous"] if "object_pose_ambiguous" in r.files else np.zeros(len(R_est), bool)
-    return flip_shares(R_est, np.asarray(g.object.pose, np.float64)[:, :3, :3], np.asarray(g.object.vertices),
-                       g.object.symmetry, ambiguous)
-
-
-def object_track_cpu(info: dict) -> float:
-    """The object track's CPU seconds in run.json (the computing run's, for a cached stage)."""
-    st = info["stages"]["object_track"]
-    return float(st.get("computed_cpu_seconds", st.get("cpu_seconds", float("nan"))))
-
-
 def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
     out = work / "runs" / f"{seq.name}_{variant}"
     shape, _, ablation = variant.partition("_")
@@ -117,11 +108,12 @@ def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) 
         seed = seeds / f"{seq.name}_on" if seeds is not None and shape == "template" else None
     info = run_variant(src, out, VARIANTS[variant], seed, fast)
     frames = int(info["frames"])
+    rot = read_rotations(out / "result.npz", seq / "gt" / "gt.npz")
     return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
-            "frames": frames, "rotation": rotation_errors(out / "result.npz", seq / "gt" / "gt.npz"),
-            "flips": flip_resolution(out / "result.npz", seq / "gt" / "gt.npz"),
+            "frames": frames, "rotation": rotation_errors(rot["R_est"], rot["R_gt"], rot["sym"]),
+            "flips": flip_shares(rot["R_est"], rot["R_gt"], rot["vertices"], rot["sym"], rot["ambiguous"]),
             "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames,
-            "object_track_cpu_seconds_per_frame": object_track_cpu(info) / frames}
+            "object_track_cpu_seconds_per_frame": float(stage_seconds(info, cpu=True)["object_track"]) / frames}
 
 
 def summarise(rows: dict) -> dict:

@@ -28,9 +28,11 @@ def run_variant(seq: Path, out: Path, overrides: dict, seed_from: Path | None, f
     return json.loads((out / "run.json").read_text())
 
 
-def stage_seconds(info: dict) -> dict:
-    """Seconds per stage as run.json records them (the computing run's, for a cached stage)."""
-    return {k: v.get("computed_seconds", v.get("seconds")) for k, v in info["stages"].items()}
+def stage_seconds(info: dict, cpu: bool = False) -> dict:
+    """Seconds per stage as run.json records them (the computing run's, for a cached stage): wall,
+    or CPU with ``cpu``."""
+    key = "cpu_seconds" if cpu else "seconds"
+    return {k: v.get("computed_" + key, v.get(key)) for k, v in info["stages"].items()}
 
 
 def run_all(name: str, seqs: list[Path], variants: list[str], res_file: Path, redo: set[str],

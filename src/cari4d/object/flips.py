@@ -33,8 +33,8 @@ class FlipConfig:
     iou_slack: float = 0.02  # a twin this close to the chosen pose's IoU is a rival
     margin: float = 0.1  # texture agreement (normalised cross-correlation) one side must win by
     min_visibility: float = 0.3  # frames with less of the object seen are not judged
-    # a segment takes a twin only where at least this many of its frames prefer it (and most of
-    # its judged frames do): a lone winner is noise (it turned one frame of synth-bench 15's crate
+    # a run of frames takes a twin only where at least this many of its frames prefer it (and
+    # most of its judged frames do): a lone winner is noise (it turned one frame of synth-bench 15's crate
     # upside down)
     min_run: int = 3
 

@@ -67,7 +67,6 @@ def _apply(P: np.ndarray, v: np.ndarray) -> np.ndarray:
 def build_scene(frames: int, seed: int, family: str | None, interaction: str | None,
                 cfg: SynthConfig):
     """Everything but the pixels: object, motion, camera, camera-frame GT arrays."""
-
     from cari4d.synth.appearance import Lighting, Sensor
     from cari4d.synth.motion import animate
     from cari4d.synth.objects import make_object
