@@ -8,8 +8,8 @@ object track (``--seed-runs``: a folder of earlier runs named SEQ_on, e.g. bench
 - ``rest_off``: ``selection.rest_mask_iou = 0`` (every frame tracked).
 
 Per sequence and variant, over the frames where the true object has not moved yet (from frame 0
-until its true pose first changes by 0.05 deg or 0.5 mm): the largest change of the estimated
-pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
+until its true pose in the world first changes by 0.05 deg or 0.5 mm; the estimate is taken to
+the world by the true camera motion): the largest change of the estimated pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
 and translation in mm); over the whole sequence the paper-protocol metrics (CD-o, rotation error
 relative to frame 0, Acc-o) and the object track's seconds per frame.
 
@@ -40,21 +40,39 @@ def first_move(P: np.ndarray, tol_deg: float = 0.05, tol_m: float = 0.0005) -> i
 
 
 def rest_drift(result: Path, gt: Path) -> dict:
-    """The estimate's largest pose change over the true rest frames."""
+    """The estimate's largest pose change over the true rest frames, in the world frame when the
+    ground truth has the camera's motion (``camera_extrinsics_world``: under a moving camera a
+    resting object moves in the camera frame; the estimate is taken to the world by the true
+    camera, since the pipeline does not estimate the camera's motion), else in the camera frame."""
     from cari4d.eval.measures import rotation_error_deg
 
     r, g = np.load(result), np.load(gt)
-    n = first_move(np.asarray(g["object_pose"], np.float64))
+    G, E = np.asarray(g["object_pose"], np.float64), np.asarray(r["object_pose"], np.float64)
+    frame = "camera"
+    if "camera_extrinsics_world" in g.files:
+        to_world = np.linalg.inv(np.asarray(g["camera_extrinsics_world"], np.float64))
+        G, E, frame = to_world @ G, to_world[:len(E)] @ E, "world"
+    n = first_move(G)
     if n < 2:
-        return {"rest_frames": n}
-    E = np.asarray(r["object_pose"], np.float64)[:n]
+        return {"rest_frames": n, "frame": frame}
+    E = E[:n]
     sym = str(g["object_symmetry"]) if "object_symmetry" in g.files else "none"
     # the estimate's own frame is the template's here (the sequence's mesh), so its symmetry holds
     ang = rotation_error_deg(E[:, :3, :3], np.repeat(E[:1, :3, :3], n, 0), sym)
     d = np.linalg.norm(E[:, :3, 3] - E[0, :3, 3], axis=-1) * 1000
     return {"rest_frames": n, "rotation_change_max_deg": float(ang.max()), "rotation_change_mean_deg": float(ang.mean()),
             "translation_change_max_mm": float(d.max()), "translation_change_mean_mm": float(d.mean()),
-            "symmetry": sym}
+            "symmetry": sym, "frame": frame}
+
+
+def rest_summary(rests: list[dict]) -> dict:
+    """The worst and the mean over sequences of the `rest_drift` maxima (those with >= 2 rest frames)."""
+    rest = [r for r in rests if r.get("rest_frames", 0) >= 2]
+    s = {"sequences_with_rest": len(rest)}
+    for key in ("rotation_change_max_deg", "translation_change_max_mm"):
+        s[f"{key}_worst"] = float(max(r[key] for r in rest)) if rest else None
+        s[f"{key}_mean"] = float(np.mean([r[key] for r in rest])) if rest else None
+    return s
 
 
 def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) -> dict:
@@ -72,13 +90,9 @@ def summarise(rows: dict) -> dict:
     out = {}
     for v in VARIANTS:
         got = [r[v] for r in rows.values() if v in r]
-        rest = [g["rest"] for g in got if g["rest"].get("rest_frames", 0) >= 2]
         if not got:
             continue
-        s = {"sequences": len(got), "sequences_with_rest": len(rest)}
-        for key in ("rotation_change_max_deg", "translation_change_max_mm"):
-            s[f"{key}_worst"] = float(max(r[key] for r in rest)) if rest else None
-            s[f"{key}_mean"] = float(np.mean([r[key] for r in rest])) if rest else None
+        s = {"sequences": len(got), **rest_summary([g["rest"] for g in got])}
         s.update(metric_means(got, ("cd_o", "rot_err_rel", "acc_o")))
         out[v] = s
     return out
@@ -87,10 +101,11 @@ def summarise(rows: dict) -> dict:
 def main() -> None:
     ap = variant_arguments(__doc__.split("\n")[0], "out/bench_rest", "rest_on,rest_off")
     ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
+    ap.add_argument("--split", default="synth-bench", help="the named split DATA holds (synth-bench, synth-flip)")
     args = ap.parse_args()
     from cari4d.apps.benchmark import split_sequences
 
-    seqs = split_sequences("synth-bench", args.data.parent, only=args.only.split(","))
+    seqs = split_sequences(args.split, args.data.parent, only=args.only.split(","))
 
     def show(name, variant, row):
         print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rest"].items()},

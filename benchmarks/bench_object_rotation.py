@@ -17,7 +17,8 @@ per sequence and variant: the rotation error since frame 0 per frame in the came
 paper-protocol metrics (CD-o, rot_err_rel first-frame aligned and in the camera frame), the
 object track's seconds per frame (wall and CPU), and the flips (`flip_shares`): on the frames the truth has
 turned past 90 degrees, how often the estimate is nearer the truth than the truth's half-turned
-twins, and how often the result marks the frame ambiguous.
+twins, and how often the result marks the frame ambiguous; and the rest (`bench_object_rest.rest_drift`):
+the estimate's largest change over the frames before the true object first moves in the world.
 
     python benchmarks/bench_object_rotation.py --data DATA/synth-bench --out out/bench_rotation \\
         --seed-runs out/bench_temporal/runs --only 14,15,16
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_object_rest import rest_drift, rest_summary
 from variant_runs import metric_means, run_all, run_variant, sequence_view, stage_seconds, variant_arguments
 
 _OFF = {"texture": {"flow": {"enabled": False}}, "hand": {"hand": {"enabled": False}},
@@ -112,6 +114,7 @@ def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) 
     return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
             "frames": frames, "rotation": rotation_errors(rot["R_est"], rot["R_gt"], rot["sym"]),
             "flips": flip_shares(rot["R_est"], rot["R_gt"], rot["vertices"], rot["sym"], rot["ambiguous"]),
+            "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz"),
             "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames,
             "object_track_cpu_seconds_per_frame": float(stage_seconds(info, cpu=True)["object_track"]) / frames}
 
@@ -129,6 +132,7 @@ def summarise(rows: dict) -> dict:
         if flips:  # pooled over the turned frames of every sequence
             n = np.array([f["turned_frames"] for f in flips], float)
             s["flips"] = {k: float(np.average([f[k] for f in flips], weights=n)) for k in ("resolved", "ambiguous")}
+        s["rest"] = rest_summary([g["rest"] for g in got if "rest" in g])
         s.update(metric_means(got, ("cd_o", "rot_err_rel")))
         out[v] = s
     return out
@@ -147,6 +151,7 @@ def main() -> None:
         print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rotation"].items()},
               {k: round(float(row["means"][k]), 2) for k in ("cd_o", "rot_err_rel") if k in row["means"]},
               {k: round(v, 2) for k, v in row["flips"].items()},
+              {k: round(v, 2) for k, v in row["rest"].items() if isinstance(v, float)},
               f"{row['object_track_seconds_per_frame']:.2f} s/frame", flush=True)
 
     run_all("object_rotation", seqs, args.variants.split(","), args.out / "object_rotation.json",

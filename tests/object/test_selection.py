@@ -13,7 +13,7 @@ from cari4d.object.selection import (
     visibility_of,
 )
 from cari4d.core.types import Camera, Frame
-from cari4d.object.rest import rest_ties
+from cari4d.object.rest import mark_flipped, rest_ties
 from cari4d.object.baselines import plain_tracking, top1_per_frame
 
 T = 100
@@ -262,6 +262,9 @@ def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
     assert np.abs(res.poses[1:rest] - res.poses[0]).max() == 0.0  # held exactly, past the 30-frame safety net
     moving = np.arange(rest, n)
     assert "rest" not in set(res.source[moving])
+    # the held frames restart the safety net's count (40 frames since the registration at 0): the
+    # first move is tracked from the held pose
+    assert res.source[rest] == "track"
     assert rot_err(res.poses[moving], gt[moving]).max() < 12.0  # the tracker's own noise, not a frozen pose
     assert np.linalg.norm(res.poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.05
     off = select_object_track(frames, cam, mesh, WanderingTracker(gt, frame_of), SelectionConfig(rest_mask_iou=0))
@@ -271,6 +274,15 @@ def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
 def test_rest_ties_point_each_rest_run_at_its_anchor():
     src = ["register", "track", "rest", "rest", "track", "rest", "backward", "rest"]
     assert rest_ties(src).tolist() == [0, 1, 1, 1, 4, 4, 6, 6]
+
+
+def test_a_flipped_rest_run_stays_tied_to_its_anchor():
+    """A half turn of frames 1-5 relabels the anchor and the tracked frame, not the held ones: the
+    joint optimisation still gives the rest run one pose (synth-flip's crate wandered 1.9 deg)."""
+    src = np.array(["register", "track", "rest", "rest", "track", "rest", "track"], dtype=object)
+    mark_flipped(src, np.array([0, 1, 1, 1, 1, 1, 0], bool))
+    assert src.tolist() == ["register", "flip", "rest", "rest", "flip", "rest", "track"]
+    assert rest_ties(src).tolist() == [0, 1, 1, 1, 4, 4, 6]
 
 
 def test_relaxed_iou_reregistration():

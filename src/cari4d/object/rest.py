@@ -35,3 +35,10 @@ def rest_ties(source) -> np.ndarray:
         if src[t] == "rest":
             tie[t] = tie[t - 1]
     return tie
+
+
+def mark_flipped(source: np.ndarray, flipped: np.ndarray) -> None:
+    """Label the ``flipped`` frames ``"flip"`` in ``source`` (in place), except those of a rest run:
+    a half turn moves a rest run with its anchor (one run of frames is turned as one), so they
+    still keep the anchor's pose and `rest_ties` must still tie them to it."""
+    source[np.asarray(flipped, bool) & (np.asarray(source, dtype=object) != "rest")] = "flip"

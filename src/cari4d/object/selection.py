@@ -33,7 +33,7 @@ import numpy as np
 
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
-from cari4d.object.rest import object_unmoved
+from cari4d.object.rest import mark_flipped, object_unmoved
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -73,7 +73,8 @@ class _Selector:
         self.done = np.zeros(T, bool)
         self.jumps: list[dict] = []
         self.last_visible: int | None = None
-        self.last_registered = -(10**9)
+        # the last frame registered or held at rest: the safety net counts the frames tracked since
+        self.last_checked = -(10**9)
         f = max(1, int(np.ceil(max(camera.width, camera.height) / cfg.iou_max_side)))
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
@@ -247,8 +248,10 @@ class _Selector:
             anchor = None
         else:
             anchor = self.at_rest(t, prev)
-        # the safety-net registration catches tracking drift, which a held pose does not have
-        if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
+        # the safety-net registration catches tracking drift, which a held pose does not have: a rest
+        # run restarts its count, so the hands reaching a resting object are tracked from the held
+        # pose, not met by a registration (synth-bench 16: one 2.7 deg off, then held)
+        if anchor is None and cfg.register_interval > 0 and t - self.last_checked >= cfg.register_interval:
             return False
         gate = self.temporal_gate(t, prev)
         obs, _, _ = self._frame(t)
@@ -265,11 +268,13 @@ class _Selector:
             as_good = hi[0] >= self.iou[anchor] - cfg.rest_iou_margin
             if as_good and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
+                self.last_checked = t
                 return True
             if j is not None and as_good:
                 # unchanged image, better pose: the whole rest run so far takes it (it did not move)
                 self.poses[anchor:t] = h.poses[j]
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
+                self.last_checked = t
                 return True
             self._rest_anchor = (t, obs)  # the masks say it moved after all
         if j is None:
@@ -306,7 +311,7 @@ class _Selector:
         h, iou, vis, j = self._track_from(0, self.start_pose, True)
         if j is None:
             return False
-        self.last_registered = 0
+        self.last_checked = 0
         self.record(0, h.poses[j], iou[j], vis[j], True, -1, "carried")
         return True
 
@@ -316,7 +321,7 @@ class _Selector:
         carried = t == 0 and self.start_pose is not None
         if self.try_track(t, prev) or (carried and self.try_start()):
             return True
-        self.last_registered = t
+        self.last_checked = t
         gate = self.temporal_gate(t, prev)
         prev_R = self.poses[prev, :3, :3] if gate else None
         elapsed = t - prev if prev is not None else 0
@@ -363,7 +368,7 @@ class _Selector:
             j = self.pick(hyps, iou, vis, cfg.jump_iou_threshold, prev_R, elapsed, vis_thr=cfg.jump_visibility)
             if j is not None:
                 self.record(k, hyps.poses[j], iou[j], vis[j], True, j, "jump")
-                self.last_registered = k
+                self.last_checked = k
                 self.jumps.append({"gap_start": int(gap), "target": int(k), "chain": int(chain),
                                    "backward_frames": int(k - gap), "iou": float(iou[j]), "visibility": float(vis[j])})
                 return k
@@ -405,7 +410,7 @@ class _Selector:
             return
         if self.iou_of(start, (self.poses[start] @ M)[None])[0] >= self.iou[start] - self.cfg.flips.iou_slack:
             self.poses[stop:start + 1] = self.poses[stop:start + 1] @ M
-            self.source[stop:start + 1] = "flip"
+            mark_flipped(self.source, (np.arange(self.T) >= stop) & (np.arange(self.T) <= start))
 
     def track_forward_to_end(self, start: int):
         """No usable future frame: track forwards from the last pose (or hold top-1) to the end."""
@@ -466,7 +471,7 @@ class _Selector:
         flipped, ambiguous = check_flips(self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
                                          self.iou_of, agree_of if textured else None, self._principal[0],
                                          self.cfg.flips, self._principal[1])
-        self.source[flipped] = "flip"
+        mark_flipped(self.source, flipped)
         return ambiguous
 
 
