@@ -7,9 +7,9 @@ object track (``--seed-runs``: a folder of earlier runs named SEQ_on, e.g. bench
   object's image is unchanged);
 - ``rest_off``: ``selection.rest_mask_iou = 0`` (every frame tracked).
 
-Per sequence and variant, over the frames where the true object has not moved yet (from frame 0
-until its true pose in the world first changes by 0.05 deg or 0.5 mm; the estimate is taken to
-the world by the true camera motion): the largest change of the estimated pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
+Per sequence and variant, over the frames where the true object rests untouched (from frame 0
+until its true pose in the world first changes by 0.05 deg or 0.5 mm, or a hand first touches it;
+the estimate is taken to the world by the true camera motion): the largest change of the estimated pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
 and translation in mm); over the whole sequence the paper-protocol metrics (CD-o, rotation error
 relative to frame 0, Acc-o) and the object track's seconds per frame.
 
@@ -40,7 +40,8 @@ def first_move(P: np.ndarray, tol_deg: float = 0.05, tol_m: float = 0.0005) -> i
 
 
 def rest_drift(result: Path, gt: Path) -> dict:
-    """The estimate's largest pose change over the true rest frames, in the world frame when the
+    """The estimate's largest pose change over the frames where the true object rests untouched
+    (before it first moves and before the first contact), in the world frame when the
     ground truth has the camera's motion (``camera_extrinsics_world``: under a moving camera a
     resting object moves in the camera frame; the estimate is taken to the world by the true
     camera, since the pipeline does not estimate the camera's motion), else in the camera frame."""
@@ -53,6 +54,8 @@ def rest_drift(result: Path, gt: Path) -> dict:
         to_world = np.linalg.inv(np.asarray(g["camera_extrinsics_world"], np.float64))
         G, E, frame = to_world @ G, to_world[:len(E)] @ E, "world"
     n = first_move(G)
+    if "contacts" in g.files and np.asarray(g["contacts"]).any():  # untouched: before the first contact
+        n = min(n, int(np.argmax(np.asarray(g["contacts"]).any(-1))))
     if n < 2:
         return {"rest_frames": n, "frame": frame}
     E = E[:n]

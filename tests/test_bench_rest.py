@@ -44,6 +44,12 @@ def test_rest_is_measured_in_the_world_under_a_moving_camera(tmp_path):
     # the wobble turns the object's position about the world origin too: |R p + d - p|
     p = world[4, :3, 3]
     assert abs(got["translation_change_max_mm"] - 1000 * np.linalg.norm(_about_z(2.0) @ p + [0.003, 0, 0] - p)) < 1e-6
+    # a hand touching it from frame 8 on ends the untouched rest there
+    contacts = np.zeros((T, 2), bool)
+    contacts[8:, 1] = True
+    np.savez(tmp_path / "gt_touched.npz", object_pose=truth, camera_extrinsics_world=ext, object_symmetry="none",
+             contacts=contacts)
+    assert bench.rest_drift(tmp_path / "result.npz", tmp_path / "gt_touched.npz")["rest_frames"] == 8
     # without the camera's motion the same poses would count as moving from frame 1
     np.savez(tmp_path / "gt_camera.npz", object_pose=truth, object_symmetry="none")
     assert bench.rest_drift(tmp_path / "result.npz", tmp_path / "gt_camera.npz")["rest_frames"] == 1
