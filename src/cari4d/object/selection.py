@@ -73,8 +73,9 @@ class _Selector:
         self.done = np.zeros(T, bool)
         self.jumps: list[dict] = []
         self.last_visible: int | None = None
-        # the last frame registered or held at rest: the safety net counts the frames tracked since
-        self.last_checked = -(10**9)
+        # frames since the last registration, itself included, that were not held at rest (a held
+        # frame adds no drift): the safety net's count
+        self.unheld = 10**9
         f = max(1, int(np.ceil(max(camera.width, camera.height) / cfg.iou_max_side)))
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
@@ -248,10 +249,10 @@ class _Selector:
             anchor = None
         else:
             anchor = self.at_rest(t, prev)
-        # the safety-net registration catches tracking drift, which a held pose does not have: a rest
-        # run restarts its count, so the hands reaching a resting object are tracked from the held
-        # pose, not met by a registration (synth-bench 16: one 2.7 deg off, then held)
-        if anchor is None and cfg.register_interval > 0 and t - self.last_checked >= cfg.register_interval:
+        # the safety-net registration catches tracking drift, which a held pose does not add: it
+        # counts tracked frames only, so the hands reaching a resting object are tracked from the
+        # held pose rather than met by a registration (synth-bench 16: one 2.7 deg off, then held)
+        if anchor is None and cfg.register_interval > 0 and self.unheld >= cfg.register_interval:
             return False
         gate = self.temporal_gate(t, prev)
         obs, _, _ = self._frame(t)
@@ -268,18 +269,17 @@ class _Selector:
             as_good = hi[0] >= self.iou[anchor] - cfg.rest_iou_margin
             if as_good and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
-                self.last_checked = t
                 return True
             if j is not None and as_good:
                 # unchanged image, better pose: the whole rest run so far takes it (it did not move)
                 self.poses[anchor:t] = h.poses[j]
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
-                self.last_checked = t
                 return True
             self._rest_anchor = (t, obs)  # the masks say it moved after all
         if j is None:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
+        self.unheld += 1
         return True
 
     def _predicted_start(self, t: int, prev: int) -> tuple[np.ndarray | None, str]:
@@ -311,7 +311,7 @@ class _Selector:
         h, iou, vis, j = self._track_from(0, self.start_pose, True)
         if j is None:
             return False
-        self.last_checked = 0
+        self.unheld = 1
         self.record(0, h.poses[j], iou[j], vis[j], True, -1, "carried")
         return True
 
@@ -321,7 +321,7 @@ class _Selector:
         carried = t == 0 and self.start_pose is not None
         if self.try_track(t, prev) or (carried and self.try_start()):
             return True
-        self.last_checked = t
+        self.unheld = 1
         gate = self.temporal_gate(t, prev)
         prev_R = self.poses[prev, :3, :3] if gate else None
         elapsed = t - prev if prev is not None else 0
@@ -368,7 +368,7 @@ class _Selector:
             j = self.pick(hyps, iou, vis, cfg.jump_iou_threshold, prev_R, elapsed, vis_thr=cfg.jump_visibility)
             if j is not None:
                 self.record(k, hyps.poses[j], iou[j], vis[j], True, j, "jump")
-                self.last_checked = k
+                self.unheld = 1
                 self.jumps.append({"gap_start": int(gap), "target": int(k), "chain": int(chain),
                                    "backward_frames": int(k - gap), "iou": float(iou[j]), "visibility": float(vis[j])})
                 return k
