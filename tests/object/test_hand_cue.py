@@ -92,3 +92,25 @@ def test_the_selection_follows_a_plain_spin_with_the_hand(cue):
     else:
         assert errors[-1] > 50.0, errors  # without the hand the spin is invisible (60 deg)
     assert np.degrees(geodesic_angle(res.poses[0, :3, :3], gt[0, :3, :3])) < 4.0  # frame 0 from the start pose
+
+
+def test_a_hand_turning_beside_a_resting_object_does_not_turn_it():
+    """A plain box rests while a hand on its edge turns 5 degrees a frame (reaching for it): its
+    silhouette contradicts the hand's turn, so the selection keeps it still (before the check the
+    hand turned synth-bench 16's resting object by 27 degrees in two frames)."""
+    import trimesh
+
+    cam = Camera.from_fov(160, 120, 60)
+    m = trimesh.creation.box((0.2, 0.1, 0.06))
+    mesh = ObjectMesh(np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.vertices), 3), 150, np.uint8))
+    T = 9
+    gt = np.stack([_pose([0.5, -0.3, 0.2], [0.0, 0.0, 0.6]) for _ in range(T)])
+    frames = [Frame(t, *(lambda im: (im[0], im[2], im[1], None))(_image(cam, mesh, gt[t]))) for t in range(T)]
+    a = _hand(np.random.default_rng(3))
+    spin = [rotvec_to_matrix(np.array([0.0, np.radians(5.0 * t), 0.0])) for t in range(T)]
+    hands = _landmarks(np.stack([a @ R.T for R in spin]), np.full((21, 2), cam.project(gt[0, :3, 3][None])[0]))
+    assert hand_turn(hands, 0, 1, frames[0].object_mask) is not None  # the hand is on it and turns
+    res = select_object_track(frames, cam, mesh, make_pose_generator("builtin"), SelectionConfig(register_interval=0),
+                              start_pose=gt[0], hands=hands)
+    assert "hand" not in set(res.source)
+    assert max(_angle(res.poses[t], gt[t]) for t in range(T)) < 3.0

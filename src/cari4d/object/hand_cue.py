@@ -7,7 +7,8 @@ noise and over ``max_turn_deg`` for a failure. `hand_turn` returns it for the ha
 in the previous frame: the one with the most palm and finger landmarks (confidence >= ``min_conf``)
 inside the object's mask grown by ``near_px``, at least ``min_points`` of them. The selection turns
 the previous pose by it, about the object's centre, where the texture flow has no prediction (a
-plain-coloured object), and a frame the hand turns is not held at rest: `cari4d.object.selection`.
+plain-coloured object) and the turned pose explains the mask as well as the unturned one, and a
+frame the hand turns is not held at rest: `cari4d.object.selection`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ class HandCueConfig:
     min_points: int = 4
     max_turn_deg: float = 30.0  # a larger turn in one frame is a landmark failure, not a motion
     min_turn_deg: float = 1.0  # a smaller one is the landmarks' noise: no cue (the rest hold may hold)
+    # the hand's turn is taken only where the object turned by it explains the mask within this IoU
+    # of the unturned pose: a hand reaching for a resting object turns as well (synth-bench 16: 27
+    # deg in two frames); a plain box turned 5 deg loses 0.013-0.02, a spinning cylinder nothing
+    iou_slack: float = 0.005
 
 
 @dataclass

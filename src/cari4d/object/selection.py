@@ -244,6 +244,8 @@ class _Selector:
             self._rest_anchor = None
             return False
         start, source = self._predicted_start(t, prev)
+        if source == "hand" and not self._explains_as_well(t, start, self.poses[prev]):
+            start, source = None, ""  # a hand reaching for a resting object turns too; the object did not
         if source == "hand":  # the hand turns it: not at rest, however alike its images (a plain spin)
             self._rest_anchor = (t, self._frame(t)[0])
             anchor = None
@@ -281,6 +283,12 @@ class _Selector:
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
         self.unheld += 1
         return True
+
+    def _explains_as_well(self, t: int, turned: np.ndarray, unturned: np.ndarray) -> bool:
+        """Whether the pose ``turned`` explains frame t's mask about as well as ``unturned``
+        (`HandCueConfig.iou_slack`): a turn the silhouette contradicts is not taken from the hand."""
+        iou = self.iou_of(t, np.stack([turned, unturned]))
+        return bool(iou[0] >= iou[1] - self.cfg.hand.iou_slack)
 
     def _predicted_start(self, t: int, prev: int) -> tuple[np.ndarray | None, str]:
         """(frame t's tracking start predicted from frame ``prev``, by what: "flow", the texture's
