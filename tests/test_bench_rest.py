@@ -1,16 +1,10 @@
 """benchmarks/bench_object_rest.py's rest measure: in the world frame under a moving camera."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
-_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(_DIR))
-_spec = importlib.util.spec_from_file_location("bench_object_rest", _DIR / "bench_object_rest.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+from benchmark_module import load_benchmark
+
+bench = load_benchmark("bench_object_rest")
 
 
 def _about_z(deg):

@@ -1,15 +1,12 @@
 """benchmarks/bench_same_result.py: equal means same keys, dtypes, shapes and values, to the bit."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_same_result.py"
-_spec = importlib.util.spec_from_file_location("bench_same_result", _PATH)
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+from benchmark_module import load_benchmark
+
+bench = load_benchmark("bench_same_result")
 
 
 def test_one_ulp_a_dtype_a_shape_or_a_missing_key_is_a_difference():
