@@ -262,9 +262,6 @@ def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
     assert np.abs(res.poses[1:rest] - res.poses[0]).max() == 0.0  # held exactly, past the 30-frame safety net
     moving = np.arange(rest, n)
     assert "rest" not in set(res.source[moving])
-    # the held frames restart the safety net's count (40 frames since the registration at 0): the
-    # first move is tracked from the held pose
-    assert res.source[rest] == "track"
     assert rot_err(res.poses[moving], gt[moving]).max() < 12.0  # the tracker's own noise, not a frozen pose
     assert np.linalg.norm(res.poses[-1, :3, 3] - gt[-1, :3, 3]) < 0.05
     off = select_object_track(frames, cam, mesh, WanderingTracker(gt, frame_of), SelectionConfig(rest_mask_iou=0))

@@ -73,9 +73,7 @@ class _Selector:
         self.done = np.zeros(T, bool)
         self.jumps: list[dict] = []
         self.last_visible: int | None = None
-        # frames since the last registration, itself included, that were not held at rest (a held
-        # frame adds no drift): the safety net's count
-        self.unheld = 10**9
+        self.last_registered = -(10**9)
         f = max(1, int(np.ceil(max(camera.width, camera.height) / cfg.iou_max_side)))
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
@@ -251,10 +249,8 @@ class _Selector:
             anchor = None
         else:
             anchor = self.at_rest(t, prev)
-        # the safety-net registration catches tracking drift, which a held pose does not add: it
-        # counts tracked frames only, so the hands reaching a resting object are tracked from the
-        # held pose rather than met by a registration (synth-bench 16: one 2.7 deg off, then held)
-        if anchor is None and cfg.register_interval > 0 and self.unheld >= cfg.register_interval:
+        # the safety-net registration catches tracking drift, which a held pose does not have
+        if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
         gate = self.temporal_gate(t, prev)
         obs, _, _ = self._frame(t)
@@ -281,7 +277,6 @@ class _Selector:
         if j is None:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
-        self.unheld += 1
         return True
 
     def _explains_as_well(self, t: int, turned: np.ndarray, unturned: np.ndarray) -> bool:
@@ -319,7 +314,7 @@ class _Selector:
         h, iou, vis, j = self._track_from(0, self.start_pose, True)
         if j is None:
             return False
-        self.unheld = 1
+        self.last_registered = 0
         self.record(0, h.poses[j], iou[j], vis[j], True, -1, "carried")
         return True
 
@@ -329,7 +324,7 @@ class _Selector:
         carried = t == 0 and self.start_pose is not None
         if self.try_track(t, prev) or (carried and self.try_start()):
             return True
-        self.unheld = 1
+        self.last_registered = t
         gate = self.temporal_gate(t, prev)
         prev_R = self.poses[prev, :3, :3] if gate else None
         elapsed = t - prev if prev is not None else 0
@@ -376,7 +371,7 @@ class _Selector:
             j = self.pick(hyps, iou, vis, cfg.jump_iou_threshold, prev_R, elapsed, vis_thr=cfg.jump_visibility)
             if j is not None:
                 self.record(k, hyps.poses[j], iou[j], vis[j], True, j, "jump")
-                self.unheld = 1
+                self.last_registered = k
                 self.jumps.append({"gap_start": int(gap), "target": int(k), "chain": int(chain),
                                    "backward_frames": int(k - gap), "iou": float(iou[j]), "visibility": float(vis[j])})
                 return k

@@ -36,9 +36,8 @@ class SelectionConfig:
     # frame whose previous frame is reliable is first tracked from that pose (the generator's cheap
     # ``track``: previous pose + perturbations); its candidates go through the same IoU + temporal
     # filters, with IoU >= ``track_iou_threshold`` (stricter than delta_m, so a drifting track falls
-    # back early). Only when none passes does the frame get the paper's full registration. After
-    # ``register_interval`` frames (0: never) since the last registration, those held at rest not
-    # counted, registration runs anyway as a safety net.
+    # back early). Only when none passes does the frame get the paper's full registration. Every
+    # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
     register_every_frame: bool = False
     track_iou_threshold: float = 0.6
     # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
