@@ -268,6 +268,37 @@ def test_resting_object_keeps_its_pose_and_motion_is_tracked_after():
     assert rot_err(off.poses[1:rest], gt[1:rest]).mean() > 2.0  # without the hold the pose wanders
 
 
+class TiltedRegistrar(WanderingTracker):
+    """Registration 2 degrees off the truth (its silhouette nearly the same)."""
+
+    def register(self, obs, mesh, seed=0):
+        out = self.gt[self.frame_of[id(obs.rgb)]].copy()
+        out[:3, :3] = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(2.0)])) @ out[:3, :3]
+        return PoseHypotheses(out[None], np.ones(1))
+
+
+def test_the_end_of_a_long_rest_keeps_the_held_pose_against_a_registration_no_better():
+    """The box never moves; from frame 40 the light changes, so the image test ends the rest and
+    the 30-frame safety net registers: the registration, 2 deg off and no better on the mask, does
+    not replace the held pose (synth-bench 16: the hands reaching the object)."""
+    n = 50
+    cam = Camera.from_fov(320, 240, 60)
+    mesh = box_mesh()
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    gt[:, :3, :3] = rotvec_to_matrix(np.array([0.4, -0.3, 0.2]))
+    gt[:, :3, 3] = [-0.1, 0.0, 1.5]
+    masks = render_object_poses(cam, mesh.vertices, mesh.faces, gt).instance >= 0
+    frames, frame_of = [], {}
+    for t in range(n):
+        rgb = np.where(masks[t][..., None], 180 if t < 40 else 210, 40).astype(np.uint8)
+        frame_of[id(rgb)] = t
+        frames.append(Frame(t, rgb, None, masks[t], np.zeros((240, 320), bool)))
+    res = select_object_track(frames, cam, mesh, TiltedRegistrar(gt, frame_of), SelectionConfig(register_interval=30))
+    assert "register" not in set(res.source[1:])
+    assert rot_err(res.poses, gt).max() < 2.0  # frame 0's registration is 2 deg off; nothing moves it
+    assert np.abs(res.poses - res.poses[0]).max() == 0.0
+
+
 def test_rest_ties_point_each_rest_run_at_its_anchor():
     src = ["register", "track", "rest", "rest", "track", "rest", "backward", "rest"]
     assert rest_ties(src).tolist() == [0, 1, 1, 1, 4, 4, 6, 6]

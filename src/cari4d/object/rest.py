@@ -42,3 +42,11 @@ def mark_flipped(source: np.ndarray, flipped: np.ndarray) -> None:
     a half turn moves a rest run with its anchor (one run of frames is turned as one), so they
     still keep the anchor's pose and `rest_ties` must still tie them to it."""
     source[np.asarray(flipped, bool) & (np.asarray(source, dtype=object) != "rest")] = "flip"
+
+
+def rest_run_length(source, t: int) -> int:
+    """The number of consecutive frames up to ``t`` that hold their anchor's pose (``"rest"``)."""
+    n = 0
+    while t - n >= 0 and source[t - n] == "rest":
+        n += 1
+    return n

@@ -33,7 +33,7 @@ import numpy as np
 
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
-from cari4d.object.rest import mark_flipped, object_unmoved
+from cari4d.object.rest import mark_flipped, object_unmoved, rest_run_length
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -242,8 +242,9 @@ class _Selector:
             self._rest_anchor = None
             return False
         start, source = self._predicted_start(t, prev)
-        if source == "hand" and not self._explains_as_well(t, start, self.poses[prev]):
-            start, source = None, ""  # a hand reaching for a resting object turns too; the object did not
+        if source == "hand":  # a hand reaching for a resting object turns too: not where the mask says no
+            both = self.iou_of(t, np.stack([start, self.poses[prev]]))
+            start, source = (start, source) if both[0] >= both[1] - cfg.hand.iou_slack else (None, "")
         if source == "hand":  # the hand turns it: not at rest, however alike its images (a plain spin)
             self._rest_anchor = (t, self._frame(t)[0])
             anchor = None
@@ -278,12 +279,6 @@ class _Selector:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
         return True
-
-    def _explains_as_well(self, t: int, turned: np.ndarray, unturned: np.ndarray) -> bool:
-        """Whether the pose ``turned`` explains frame t's mask about as well as ``unturned``
-        (`HandCueConfig.iou_slack`): a turn the silhouette contradicts is not taken from the hand."""
-        iou = self.iou_of(t, np.stack([turned, unturned]))
-        return bool(iou[0] >= iou[1] - self.cfg.hand.iou_slack)
 
     def _predicted_start(self, t: int, prev: int) -> tuple[np.ndarray | None, str]:
         """(frame t's tracking start predicted from frame ``prev``, by what: "flow", the texture's
@@ -333,6 +328,13 @@ class _Selector:
         hyps = self.candidates(t)
         iou, vis = self.evaluate(t, hyps)
         j = self.pick(hyps, iou, vis, cfg.iou_threshold, prev_R, elapsed)
+        if j is not None and prev == t - 1 and rest_run_length(self.source, prev) >= cfg.register_interval > 0:
+            # the end of a long rest (the hands reach it): the held pose unless the registration
+            # explains the frame better (synth-bench 16: a registration 1.7-2.7 deg off, then held)
+            hi, hv = self.evaluate(t, PoseHypotheses(self.poses[prev][None], np.zeros(1)))
+            if hi[0] >= iou[j] - cfg.rest_iou_margin:
+                self.record(t, self.poses[prev], hi[0], hv[0], True, -1, "rest")
+                return True
         if j is not None:
             self.record(t, hyps.poses[j], iou[j], vis[j], True, j, "register")
             return True
