@@ -244,7 +244,8 @@ class _Selector:
         start, source = self._predicted_start(t, prev)
         if source == "hand":  # a hand reaching for a resting object turns too: not where the mask says no
             both = self.iou_of(t, np.stack([start, self.poses[prev]]))
-            start, source = (start, source) if both[0] >= both[1] - cfg.hand.iou_slack else (None, "")
+            if both[0] < both[1] - cfg.hand.iou_slack:
+                start, source = None, ""
         if source == "hand":  # the hand turns it: not at rest, however alike its images (a plain spin)
             self._rest_anchor = (t, self._frame(t)[0])
             anchor = None
