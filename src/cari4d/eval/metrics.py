@@ -170,11 +170,9 @@ def _geometric_contacts(track: HOITrack, object_points: np.ndarray, positions: n
 
 
 def _view_metrics(pred: HOITrack, gt: HOITrack, frames: np.ndarray, sims: list[Similarity],
-                  pred_object: np.ndarray, gt_contacts: np.ndarray | None, pos: np.ndarray,
-                  cfg: EvalConfig) -> dict[str, np.ndarray]:
+                  pred_object: np.ndarray, gs: TrackSamples, pos: np.ndarray, cfg: EvalConfig) -> dict[str, np.ndarray]:
     """The alignment-dependent per-frame metrics besides the chamfers, of `pred` moved by ``sims``
-    (``pred_object``: the prediction's object samples at ``pos`` moved likewise; ``gt_contacts``:
-    the truth's geometric contacts at ``pos``, which no view moves)."""
+    (``pred_object``: the prediction's object samples at ``pos`` moved likewise)."""
     T = len(frames)
     out = {}
     jp, jg = evaluated_joints(pred.human.joint_names, gt.human.joint_names, cfg.joint_map)
@@ -196,9 +194,10 @@ def _view_metrics(pred: HOITrack, gt: HOITrack, frames: np.ndarray, sims: list[S
         out["rot_err"] = rotation_error_deg(R_pred, R_gt, gt.object.symmetry)
     out["rot_err_rel"] = relative_rotation_error_deg(R_pred, R_gt, gt.object.symmetry)
     cp = _geometric_contacts(pred, pred_object, pos, sims, cfg.contact_distance)
-    if cp is not None and gt_contacts is not None:
+    cg = _geometric_contacts(gt, gs.object, pos, [IDENTITY] * T, cfg.contact_distance)
+    if cp is not None and cg is not None:
         out["contact_acc_geom"] = np.full(T, np.nan)
-        out["contact_acc_geom"][pos] = (cp == gt_contacts).mean(1)
+        out["contact_acc_geom"][pos] = (cp == cg).mean(1)
     return out
 
 
@@ -225,21 +224,16 @@ def evaluate(pred: HOITrack, gt: HOITrack, cfg: EvalConfig | None = None) -> Eva
     views = {"aligned": sims}
     if cfg.camera_frame and cfg.alignment != "none":
         views["camera"] = [IDENTITY] * T
-    gt_contacts = _geometric_contacts(gt, gs.object, pos, [IDENTITY] * T, cfg.contact_distance)
-
-    def others_of(view: str) -> dict[str, np.ndarray]:
-        moved = apply_per_frame(ps_camera.object, [views[view][i] for i in pos]) if view == "aligned" \
-            else ps_camera.object
-        return _view_metrics(pred, gt, frames, views[view], moved, gt_contacts, pos, cfg)
-
-    # Beside the chamfers' KD-tree queries: the penetration's BVH queries and each view's other
-    # metrics (numpy releases the GIL in their batched products).
-    with ThreadPoolExecutor(2) as side:
+    with ThreadPoolExecutor(1) as side:  # the penetration's BVH queries overlap the chamfers' KD-tree queries
         penetration = side.submit(_penetration, pred, ps_camera, pos, T, cfg) if cfg.penetration else None
-        others = {v: side.submit(others_of, v) for v in views}
         chamfers = chamfer_views(pred, gt, ps_camera, gs, pos, views)
-        per_frame = {**chamfers["aligned"], **others["aligned"].result()}
-        camera = {**chamfers["camera"], **others["camera"].result()} if "camera" in views else {}
+        per_frame = {**chamfers["aligned"],
+                     **_view_metrics(pred, gt, frames, sims, apply_per_frame(ps_camera.object, [sims[i] for i in pos]),
+                                     gs, pos, cfg)}
+        camera = {}
+        if "camera" in views:
+            camera = {**chamfers["camera"],
+                      **_view_metrics(pred, gt, frames, views["camera"], ps_camera.object, gs, pos, cfg)}
         if penetration is not None:
             per_frame["pen_max"], per_frame["pen_mean"], per_frame["pen_inside"] = penetration.result()
 

@@ -32,19 +32,12 @@ def evaluate_files(pred_path: str | Path, gt_path: str | Path, per_frame: bool =
     shared joints, ...), ``num_frames``, ``pred``, ``gt``, ``config``; with ``per_frame`` also
     ``frames`` and ``per_frame`` (metric -> list, None where undefined).
     """
-    from concurrent.futures import ThreadPoolExecutor
     from dataclasses import asdict
 
-    from cari4d.geometry.mesh_query import warm_up as warm_up_mesh_queries
     from cari4d.io.results import load_result
 
+    pred, gt = load_result(pred_path), load_result(gt_path)
     cfg = cfg or EvalConfig()
-    # The two files decompress on two threads (zlib releases the GIL) while warp, which only the
-    # penetration needs, imports beside them rather than beside the chamfers.
-    with ThreadPoolExecutor(3) as pool:
-        if cfg.penetration:
-            pool.submit(warm_up_mesh_queries)
-        pred, gt = pool.map(load_result, (pred_path, gt_path))
     try:
         result = evaluate(pred, gt, cfg)
     except ValueError as exc:

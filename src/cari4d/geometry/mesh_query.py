@@ -65,12 +65,6 @@ def _kernels():
     return {"normal": closest_normal, "winding": closest_winding}
 
 
-def warm_up() -> None:
-    """Import and initialise warp and define the query kernels now (about 0.4 s), e.g. on a thread
-    while files load, so that the first `MeshIndex` does not pay for it."""
-    _kernels()
-
-
 class MeshIndex:
     """A warp BVH over one triangle topology whose vertex positions can be updated (refit).
 
