@@ -389,10 +389,26 @@ def joint_opt(ctx) -> JointOutput:
     obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
-                         object_masks=obj_masks, human_masks=object_occluders(ctx, obj_masks), cfg=ctx.cfg.joint_opt,
+                         object_masks=obj_masks, human_masks=object_occluders(ctx, obj_masks),
+                         cfg=textured_rotation_prior(ctx.cfg.joint_opt, getattr(ctx.outputs["object_track"], "source", None)),
                          progress=ctx.progress, tied=resting_ties(ctx))
     return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
                        res.timings, res.steps_run)
+
+
+def textured_rotation_prior(cfg, source):
+    """The joint optimisation's settings ``cfg`` with the rotation prior's weight scaled by the share
+    of the object track's tracked frames that followed the object's texture (``source`` "flow"):
+    the prior keeps the rotation that the texture tracked; where the track had only the silhouette
+    and the depth (a plain object) the mask term may correct it (synth-bench 16: 5.59 deg mean with
+    the prior, 4.36 without). Unchanged without a source record or tracked frames."""
+    from dataclasses import replace
+
+    src = None if source is None else np.asarray(source, dtype=object)
+    tracked = 0 if src is None else int(np.isin(src, ("flow", "track", "hand")).sum())
+    if tracked == 0:
+        return cfg
+    return replace(cfg, w_rot_prior=cfg.w_rot_prior * float((src == "flow").sum()) / tracked)
 
 
 def resting_ties(ctx) -> np.ndarray | None:
