@@ -1,5 +1,7 @@
 """Hypothesis selection on synthetic candidate lists: flips, a 40-frame full occlusion, relaxed IoU."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -417,3 +419,53 @@ def test_a_window_starts_from_the_carried_pose_not_a_symmetric_twin(sequence):
                                   human_masks=masks, start_pose=start)
     assert carried.source[0] == "carried"
     assert rot_err(carried.poses, gt[10:20]).max() < 1e-6
+
+
+class LostBeforeTheGap(WanderingTracker):
+    """Tracking slides off the box from frame 20 on, 6 deg a frame, until it fails at 30;
+    registration fails on frames 30-54 and works from 55; tracking from a right pose is exact."""
+
+    def register(self, obs, mesh, seed=0):
+        t = self.frame_of[id(obs.rgb)]
+        if 30 <= t < 55:
+            return PoseHypotheses(np.zeros((0, 4, 4)), np.zeros(0))
+        return PoseHypotheses(self.gt[t][None], np.ones(1))
+
+    def track(self, obs, mesh, previous):
+        t = self.frame_of[id(obs.rgb)]
+        kicked = t == 20 and np.degrees(geodesic_angle(previous[None, :3, :3], self.gt[19:20, :3, :3]))[0] < 0.1
+        off = np.degrees(geodesic_angle(previous[None, :3, :3], self.gt[t:t + 1, :3, :3]))[0] > 2.0
+        if kicked or (off and t < 30):
+            out = previous.copy()
+            out[:3, :3] = rotvec_to_matrix(np.array([np.radians(6.0), 0.0, 0.0])) @ previous[:3, :3]
+            return PoseHypotheses(out[None], np.ones(1))
+        if off:  # lost: nothing passes
+            return PoseHypotheses(np.zeros((0, 4, 4)), np.zeros(0))
+        return PoseHypotheses(self.gt[t][None], np.ones(1))
+
+
+def test_the_frames_lost_before_a_jump_are_mended_from_its_target():
+    """The run before the gap slid 6-60 deg off; after the jump to frame 55 the backward tracking
+    goes on past the gap and puts back every frame more than 20 deg off (29 down to 23)."""
+    n = 70
+    cam = Camera.from_fov(160, 120, 60)
+    mesh = box_mesh()
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    R0 = rotvec_to_matrix(np.array([0.4, -0.3, 0.2]))
+    for t in range(n):
+        gt[t, :3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(1.0 * t), 0.0])) @ R0
+        gt[t, :3, 3] = [0.0, 0.0, 1.2]
+    masks = render_object_poses(cam, mesh.vertices, mesh.faces, gt).instance >= 0
+    frames, frame_of = [], {}
+    for t in range(n):
+        rgb = np.zeros((120, 160, 3), np.uint8)
+        frame_of[id(rgb)] = t
+        frames.append(Frame(t, rgb, None, masks[t], np.zeros((120, 160), bool)))
+    cfg = SelectionConfig(rest_mask_iou=0, register_interval=0, track_iou_threshold=0.3, iou_threshold=0.3,
+                          jump_frames=25)
+    res = select_object_track(frames, cam, mesh, LostBeforeTheGap(gt, frame_of), cfg)
+    assert res.jumps[0]["target"] == 55 and res.jumps[0]["mended_before"] == 7
+    err = rot_err(res.poses, gt)
+    assert err[23:].max() < 1e-6 and 5.0 < err[20:23].max() < 20.0  # within 20 deg of the mend: left
+    off = select_object_track(frames, cam, mesh, LostBeforeTheGap(gt, frame_of), replace(cfg, mend_min_deg=0.0))
+    assert rot_err(off.poses[23:30], gt[23:30]).min() > 20.0

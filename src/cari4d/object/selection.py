@@ -32,6 +32,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cari4d.object.hidden import interpolate_runs
+from cari4d.object.mend import mend_before_gap, mend_flip
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
 from cari4d.object.rest import mark_flipped, object_unmoved, rest_run_length
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
@@ -402,22 +403,6 @@ class _Selector:
         if self.jumps:
             self.jumps[-1]["backward_passed"] = int(passed)
 
-    def mend_flip(self, stop: int, start: int) -> None:
-        """Frames ``stop..start`` (a jump's target and the frames tracked back from it) turned half
-        round as one when they arrive at the gap turned half round from the pose before it, and the
-        target's twin explains its mask as well (`cari4d.object.flips.segment_flip`)."""
-        from cari4d.object.flips import segment_flip
-
-        prev = self.last_done(stop)
-        if prev is None or not self.cfg.flips.enabled:
-            return
-        M = segment_flip(self.poses[prev], self.poses[stop], *self._principal)
-        if M is None:
-            return
-        if self.iou_of(start, (self.poses[start] @ M)[None])[0] >= self.iou[start] - self.cfg.flips.iou_slack:
-            self.poses[stop:start + 1] = self.poses[stop:start + 1] @ M
-            mark_flipped(self.source, (np.arange(self.T) >= stop) & (np.arange(self.T) <= start))
-
     def track_forward_to_end(self, start: int):
         """No usable future frame: track forwards from the last pose (or hold top-1) to the end."""
         prev = self.last_done(start)
@@ -452,7 +437,9 @@ class _Selector:
                 self.track_forward_to_end(t)
                 break
             self.track_backward(k, t)
-            self.mend_flip(t, k)
+            mend_flip(self, t, k)
+            if self.jumps and self.cfg.mend_min_deg > 0:
+                self.jumps[-1]["mended_before"] = mend_before_gap(self, t)
             t = k + 1
         if not self.done.all():  # nothing could ever be registered (e.g. the object is never seen)
             missing = ~self.done

@@ -21,6 +21,9 @@ class SelectionConfig:
     reregister_attempts: int = 5
     relaxed_iou_min: float = 0.08
     jump_frames: int = 30  # S
+    # Ours: after a jump, the backward tracking goes on into the frames before the gap while it
+    # disagrees with them by more than this and explains them as well (`object.mend`); 0: off.
+    mend_min_deg: float = 20.0
     pool_rgb_only: bool = True  # pool RGB-only registrations with the RGB-D ones
     pool_cluster_deg: float = 10.0
     pool_cluster_dist: float = 0.1
