@@ -49,8 +49,8 @@ def mend_before_gap(sel, stop: int) -> int:
     textured = getattr(sel.mesh, "vertex_colors", None) is not None
     replaced = 0
     for i in range(stop - 1, max(-1, stop - 1 - cfg.jump_frames), -1):
-        if not sel.done[i] or sel.source[i] in ("register", "jump", "carried"):
-            break
+        if not sel.done[i] or str(sel.source[i]).startswith(("register", "reregister", "jump", "carried")):
+            break  # a registered frame is as trusted as the jump's target
         obs = sel._frame(i)[0]
         h = sel.gen.track(obs, sel.mesh, sel.poses[i + 1])
         iou, vis = sel.evaluate(i, h)
