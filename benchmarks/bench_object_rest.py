@@ -9,8 +9,9 @@ object track (``--seed-runs``: a folder of earlier runs named SEQ_on, e.g. bench
 
 Per sequence and variant, over the frames where the true object rests untouched (from frame 0
 until its true pose in the world first changes by 0.05 deg or 0.5 mm, or a hand first touches it;
-the estimate is taken to the world by the true camera motion): the largest change of the estimated pose from its first frame (rotation in degrees, symmetry-aware about the object's symmetry axis,
-and translation in mm); over the whole sequence the paper-protocol metrics (CD-o, rotation error
+the estimate is taken to the world by the true camera motion): the largest change of the
+estimated pose from its first frame (rotation in degrees, symmetry-aware about the object's
+symmetry axis, and translation in mm); over the whole sequence the paper-protocol metrics (CD-o, rotation error
 relative to frame 0, Acc-o) and the object track's seconds per frame.
 
     python benchmarks/bench_object_rest.py --data DATA/synth-bench --out out/bench_rest \\

@@ -32,8 +32,10 @@ def mend_flip(sel, stop: int, start: int) -> None:
     if M is None:
         return
     if sel.iou_of(start, (sel.poses[start] @ M)[None])[0] >= sel.iou[start] - sel.cfg.flips.iou_slack:
-        sel.poses[stop:start + 1] = sel.poses[stop:start + 1] @ M
-        mark_flipped(sel.source, (np.arange(sel.T) >= stop) & (np.arange(sel.T) <= start))
+        segment = np.zeros(sel.T, bool)
+        segment[stop:start + 1] = True
+        sel.poses[segment] = sel.poses[segment] @ M
+        mark_flipped(sel.source, segment)
 
 
 def mend_before_gap(sel, stop: int) -> int:
@@ -51,16 +53,14 @@ def mend_before_gap(sel, stop: int) -> int:
     for i in range(stop - 1, max(-1, stop - 1 - cfg.jump_frames), -1):
         if not sel.done[i] or str(sel.source[i]).startswith(("register", "reregister", "jump", "carried")):
             break  # a registered frame is as trusted as the jump's target
-        obs = sel._frame(i)[0]
-        h = sel.gen.track(obs, sel.mesh, sel.poses[i + 1])
-        iou, vis = sel.evaluate(i, h)
-        j = sel.pick(h, iou, vis, cfg.iou_threshold, sel.poses[i + 1, :3, :3], 1)
+        h, iou, vis, j = sel.track_back(i)
         if j is None:
             break
         angle = float(np.degrees(geodesic_angle(h.poses[j:j + 1, :3, :3], sel.poses[i:i + 1, :3, :3]))[0])
         if angle <= cfg.mend_min_deg or iou[j] < sel.iou[i] - cfg.flips.iou_slack:
             break
         if textured:
+            obs = sel._frame(i)[0]
             agree = texture_agreement(sel.camera, sel.mesh, np.stack([h.poses[j], sel.poses[i]]), obs.rgb, obs.mask,
                                       obs.human_mask)
             if agree[0] < agree[1]:

@@ -382,17 +382,19 @@ class _Selector:
             if tried_last:
                 return None
 
+    def track_back(self, i: int, filtered: bool = True):
+        """Frame i tracked from frame i + 1's pose: (candidates, iou, visibility, index of the first
+        that passes the IoU and temporal filters, or None; None too when not ``filtered``)."""
+        h = self.gen.track(self._frame(i)[0], self.mesh, self.poses[i + 1])
+        iou, vis = self.evaluate(i, h)
+        j = self.pick(h, iou, vis, self.cfg.iou_threshold, self.poses[i + 1, :3, :3], 1) if filtered else None
+        return h, iou, vis, j
+
     def track_backward(self, start: int, stop: int):
         """Track from frame ``start`` (done) back to ``stop`` (inclusive)."""
-        cfg = self.cfg
         passed = 0
         for i in range(start - 1, stop - 1, -1):
-            obs, _, _ = self._frame(i)
-            h = self.gen.track(obs, self.mesh, self.poses[i + 1])
-            iou, vis = self.evaluate(i, h)
-            j = None
-            if cfg.backward_filter:
-                j = self.pick(h, iou, vis, cfg.iou_threshold, self.poses[i + 1, :3, :3], 1)
+            h, iou, vis, j = self.track_back(i, self.cfg.backward_filter)
             ok = j is not None
             if not ok:  # nothing passes (few pixels seen): the candidate nearest the pose tracked from
                 from cari4d.geometry.rotations import geodesic_angle

@@ -402,8 +402,6 @@ def textured_rotation_prior(cfg, source):
     the prior keeps the rotation that the texture tracked; where the track had only the silhouette
     and the depth (a plain object) the mask term may correct it (synth-bench 16: 5.59 deg mean with
     the prior, 4.36 without). Unchanged without a source record or tracked frames."""
-    from dataclasses import replace
-
     src = None if source is None else np.asarray(source, dtype=object)
     tracked = 0 if src is None else int(np.isin(src, ("flow", "track", "hand")).sum())
     if tracked == 0:
