@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from cari4d.core.errors import InputError
+from cari4d.perception.camera_motion import CameraMotion
 from cari4d.perception.human_pose import HumanObservations
 from cari4d.perception.object_mesh import ObjectMesh
 from cari4d.run import cache as cache_mod
@@ -71,6 +72,9 @@ def stage_outputs(T=7, H=12, W=16):
         "object_shape": _mesh(rng),
         "scale": ScaleOutput(_mesh(rng), 0.43, [(np.float64(0.4), 0.81), (0.5, float("nan"))], True),
         "scale_provisional": ScaleOutput(_mesh(rng), 0.43, [], False, True, {"anchor": "person", "guess": 0.4}),
+        "camera_motion": CameraMotion(rng.normal(size=(T, 4, 4)), rng.random(T) > 0.1, "background",
+                                      {"keyframes": 2, "max_shift_px": 3.5}),
+        "camera_motion_still": CameraMotion.still(T, "none", {"reason": "no background depth"}),
         "object_track": sel,
         "object_metric": MetricObject(_mesh(rng), 0.5, np.tile(np.eye(4), (T, 1, 1)), 1.1, {"hand_frames": 12}),
         "human_fit": HumanOutput(params, rng.random(T) > 0.2, {}),

@@ -172,14 +172,15 @@ class JointOptResult:
 
 def optimize_joint(params, body_model, obj: ObjectTrack, contacts, camera: Camera, obs2d=None,
                    object_masks=None, human_masks=None, cfg: JointOptConfig | None = None,
-                   detected=None, progress=None, tied=None) -> JointOptResult:
+                   detected=None, progress=None, tied=None, tie_motion=None) -> JointOptResult:
     """Jointly refine body pose and object poses over the whole sequence.
 
     params: BodyParams (T frames); obj: ObjectTrack (pose (T, 4, 4)); contacts (T, 2) probability
     of left / right hand contact; camera: the sequence camera; obs2d: HumanObservations or
     Keypoints2D or None; object_masks / human_masks: (T, H, W) bool or length-T sequences of
     (H, W) bool | None, or None. ``detected`` (T,) is copied into the HumanTrack. ``tied`` (T,)
-    int: the frame whose object pose each frame shares (a resting object's run keeps one pose).
+    int: the frame whose object pose each frame shares (a resting object's run keeps one pose);
+    ``tie_motion`` (T, 4, 4): the camera's motion from that frame to each (still in the world).
     Returns the refined parameters, tracks, the per-step loss log and timings.
     """
     import torch
@@ -190,12 +191,13 @@ def optimize_joint(params, body_model, obj: ObjectTrack, contacts, camera: Camer
     dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
     with torch_threads(cfg.cpu_threads if dev.type == "cpu" else None):
         return _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
-                         detected, progress, tied)
+                         detected, progress, tied, tie_motion)
 
 
 def _optimize(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
-              detected, progress, tied) -> JointOptResult:
-    pb = build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg, tied)
+              detected, progress, tied, tie_motion) -> JointOptResult:
+    pb = build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg, tied,
+                       tie_motion)
     t_loop = time.perf_counter()
     log = _run_loop(pb, progress)
     pb.timer.timings["loop"] = time.perf_counter() - t_loop

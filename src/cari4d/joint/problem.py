@@ -77,6 +77,9 @@ class JointProblem:
     # (T,) frame whose pose variables each frame uses: frames of one rest run (the object still,
     # untouched) share one pose, so nothing can move it inside the run; None: every frame its own
     tie: Any = None
+    # (T, 4, 4) the tie frame's camera -> this frame's (a moving camera: a resting object is still in
+    # the world, not in the camera), or None
+    tie_motion: Any = None
     symmetric: bool = False
     P_contact: Any = None
     P_pen: Any = None
@@ -113,7 +116,11 @@ class JointProblem:
             R = roma.rotvec_to_rotmat(self.rot[idx]) @ self.R0[idx]
         else:
             R = roma.special_gramschmidt(self.rot[idx])
-        return R, self.trans[idx]
+        tr = self.trans[idx]
+        if self.tie_motion is not None:
+            M = self.tie_motion[s:e]
+            R, tr = M[:, :3, :3] @ R, (M[:, :3, :3] @ tr[..., None])[..., 0] + M[:, :3, 3]
+        return R, tr
 
     def window_joints(self, s: int, e: int):
         return self.joints_fn(self.bp.frames(slice(s, e)))
@@ -178,9 +185,10 @@ def _as_mask_list(masks, T):
 
 
 def build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks, human_masks, cfg,
-                  tied=None) -> JointProblem:
+                  tied=None, tie_motion=None) -> JointProblem:
     """Every fixed input of the loop, in the order that the attached points depend on. ``tied``
-    (T,) int: the frame whose object pose each frame shares (`JointProblem.tie`), or None."""
+    (T,) int: the frame whose object pose each frame shares (`JointProblem.tie`), or None;
+    ``tie_motion`` (T, 4, 4): the camera's motion from that frame to each (`JointProblem.tie_motion`)."""
     import torch
 
     dev = torch.device(cfg.device) if cfg.device else params.global_orient.device
@@ -192,6 +200,8 @@ def build_problem(params, body_model, obj, contacts, camera, obs2d, object_masks
     _setup_object(pb, obj)
     if tied is not None and np.any(np.asarray(tied) != np.arange(T)):
         pb.tie = torch.as_tensor(np.asarray(tied, np.int64), device=dev)
+        if tie_motion is not None:
+            pb.tie_motion = torch.as_tensor(np.asarray(tie_motion), dtype=pb.dtype, device=dev)
     _setup_body(pb, params, body_model)
     _setup_hands(pb, body_model, obj, contacts)
     _setup_observations(pb, body_model, obs2d, object_masks, human_masks)

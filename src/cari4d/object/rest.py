@@ -8,10 +8,11 @@ import numpy as np
 from cari4d.perception.object_pose import PoseObservation
 
 
-def object_unmoved(before: PoseObservation, now: PoseObservation, cfg) -> bool:
+def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=None) -> bool:
     """True when the object's image in ``now`` is that of ``before``: where no person covers it
     in either frame, its masks overlap with IoU >= ``rest_mask_iou`` and its colour inside both
-    differs by at most ``rest_rgb_diff`` levels on average (``cfg``: a `SelectionConfig`)."""
+    (and inside ``coloured``, (H, W) bool, when given) differs by at most ``rest_rgb_diff`` levels
+    on average (``cfg``: a `SelectionConfig`)."""
     free = np.ones(now.mask.shape, bool)
     for o in (before, now):
         if o.human_mask is not None:
@@ -22,8 +23,47 @@ def object_unmoved(before: PoseObservation, now: PoseObservation, cfg) -> bool:
         return False
     if both.sum() / max((a | b).sum(), 1) < cfg.rest_mask_iou:
         return False
+    if coloured is not None:
+        both = both & coloured
+        if not both.any():
+            return False
     diff = np.abs(now.rgb[both].astype(np.float32) - before.rgb[both].astype(np.float32)).mean()
     return bool(diff <= cfg.rest_rgb_diff)
+
+
+def seen_from(obs: PoseObservation, motion: np.ndarray) -> tuple[PoseObservation, np.ndarray]:
+    """``obs`` as a camera moved by ``motion`` (4, 4: this frame's camera frame -> the other's)
+    would see it, were the scene still: each object pixel carried to where it lands
+    (the mask closed over the gaps that the splat leaves), and (H, W) bool where a pixel landed
+    (the only places with colour; None and ``obs`` itself without object depth). The rest test
+    under a moving camera compares this with the later frame."""
+    import cv2
+
+    cam = obs.camera
+    H, W = obs.mask.shape
+    v, u = np.nonzero(obs.mask)
+    z = obs.depth[v, u].astype(np.float64)
+    known = z > 0
+    if not known.any():
+        return obs, None
+    z[~known] = np.median(z[known])  # a depth hole inside the object: its median depth, not a gap
+    X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1) @ motion[:3, :3].T + motion[:3, 3]
+    front = X[:, 2] > 1e-6
+    u2 = np.round(X[front, 0] / X[front, 2] * cam.fx + cam.cx).astype(int)
+    v2 = np.round(X[front, 1] / X[front, 2] * cam.fy + cam.cy).astype(int)
+    inside = (u2 >= 0) & (u2 < W) & (v2 >= 0) & (v2 < H)
+    landed = np.zeros((H, W), np.uint8)
+    landed[v2[inside], u2[inside]] = 1
+    rgb = np.zeros_like(obs.rgb)
+    rgb[v2[inside], u2[inside]] = obs.rgb[v[front][inside], u[front][inside]]
+    mask = cv2.morphologyEx(landed, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+    human = None
+    if obs.human_mask is not None and inside.any():  # moved as the object's image moved
+        du = float(np.mean(u2[inside] - u[front][inside]))
+        dv = float(np.mean(v2[inside] - v[front][inside]))
+        shift = np.float32([[1, 0, du], [0, 1, dv]])
+        human = cv2.warpAffine(obs.human_mask.astype(np.uint8), shift, (W, H), flags=cv2.INTER_NEAREST) > 0
+    return PoseObservation(cam, rgb, mask, None, human), landed > 0
 
 
 def rest_ties(source) -> np.ndarray:

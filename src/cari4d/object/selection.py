@@ -34,7 +34,7 @@ import numpy as np
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.mend import mend_before_gap, mend_flip
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
-from cari4d.object.rest import mark_flipped, object_unmoved, rest_run_length
+from cari4d.object.rest import mark_flipped, object_unmoved, rest_run_length, seen_from
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -57,9 +57,11 @@ class SelectionResult:
 
 
 class _Selector:
-    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None, hands=None):
+    def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None, hands=None,
+                 motion=None):
         self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
         self.hands = hands
+        self.motion = motion if motion is not None and motion.moving else None
         self.start_pose = None if start_pose is None else np.asarray(start_pose, np.float64)
         self.human_masks = human_masks
         self.progress = progress
@@ -190,6 +192,10 @@ class _Selector:
         if self.progress is not None:
             self.progress(int(self.done.sum()), self.T)
 
+    def still(self, pose: np.ndarray, a: int, t: int) -> np.ndarray:
+        """Frame a's ``pose`` of an object that stays still in the world, in frame t's camera."""
+        return pose if self.motion is None else self.motion.between(a, t) @ pose
+
     # ---- steps
     def at_rest(self, t: int, prev: int) -> int | None:
         """The anchor frame whose pose frame t may keep because the object has not moved since, or
@@ -202,7 +208,10 @@ class _Selector:
         if anchor is None or anchor[0] > prev:
             anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
         obs, _, _ = self._frame(t)
-        if not object_unmoved(anchor[1], obs, cfg):
+        before, coloured = anchor[1], None
+        if self.motion is not None:  # compare with the anchor's image as this frame's camera sees it
+            before, coloured = seen_from(before, self.motion.between(anchor[0], t))
+        if not object_unmoved(before, obs, cfg, coloured):
             self._rest_anchor = (t, obs)
             return None
         self._rest_anchor = anchor
@@ -263,7 +272,8 @@ class _Selector:
         if start is not None and j is None:  # the predicted start explains nothing: track from the previous pose
             h, iou, vis, j = self._track_from(t, self.poses[prev], gate)
         if anchor is not None:
-            held = PoseHypotheses(self.poses[anchor][None], np.zeros(1), np.array(["rest"], dtype=object))
+            held = PoseHypotheses(self.still(self.poses[anchor], anchor, t)[None], np.zeros(1),
+                                  np.array(["rest"], dtype=object))
             hi, hv = self.evaluate(t, held)
             # held: it explains this frame's mask as well as it did the anchor's, and no tracked pose
             # explains it clearly better
@@ -273,7 +283,8 @@ class _Selector:
                 return True
             if j is not None and as_good:
                 # unchanged image, better pose: the whole rest run so far takes it (it did not move)
-                self.poses[anchor:t] = h.poses[j]
+                for s in range(anchor, t):
+                    self.poses[s] = self.still(h.poses[j], t, s)
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
                 return True
             self._rest_anchor = (t, obs)  # the masks say it moved after all
@@ -333,9 +344,10 @@ class _Selector:
         if j is not None and prev == t - 1 and rest_run_length(self.source, prev) >= cfg.register_interval > 0:
             # the end of a long rest (the hands reach it): the held pose unless the registration
             # explains the frame better (synth-bench 16: a registration 1.7-2.7 deg off, then held)
-            hi, hv = self.evaluate(t, PoseHypotheses(self.poses[prev][None], np.zeros(1)))
+            held = self.still(self.poses[prev], prev, t)
+            hi, hv = self.evaluate(t, PoseHypotheses(held[None], np.zeros(1)))
             if hi[0] >= iou[j] - cfg.rest_iou_margin:
-                self.record(t, self.poses[prev], hi[0], hv[0], True, -1, "rest")
+                self.record(t, held, hi[0], hv[0], True, -1, "rest")
                 return True
         if j is not None:
             self.record(t, hyps.poses[j], iou[j], vis[j], True, j, "register")
@@ -472,7 +484,7 @@ class _Selector:
 
 def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator, cfg: SelectionConfig | None = None,
                         human_masks=None, progress: Callable[[int, int], None] | None = None,
-                        start_pose: np.ndarray | None = None, hands=None) -> SelectionResult:
+                        start_pose: np.ndarray | None = None, hands=None, motion=None) -> SelectionResult:
     """Per-frame object poses by hypothesis selection with forward jumps and backward tracking.
 
     frames: T frames (``object_mask`` required where the object is visible, ``depth`` optional);
@@ -480,7 +492,9 @@ def select_object_track(frames: Sequence[Frame], camera: Camera, mesh, generator
     :class:`~cari4d.perception.object_pose.PoseHypothesisGenerator`; human_masks: (T, H, W) bool or
     None (then ``frame.human_mask``); progress(done, total) is called after each frame is decided;
     start_pose: (4, 4) the pose frame 0 is tracked from (a long video's previous window), or None;
-    hands: the person's `~cari4d.object.hand_cue.HandLandmarks` (the hand-turn cue), or None.
+    hands: the person's `~cari4d.object.hand_cue.HandLandmarks` (the hand-turn cue), or None;
+    motion: the camera's `~cari4d.perception.camera_motion.CameraMotion`, or None (a still camera):
+    a resting object is held still in the world.
     """
     return _Selector(frames, camera, mesh, generator, cfg or SelectionConfig(), human_masks, progress,
-                     start_pose, hands).run()
+                     start_pose, hands, motion).run()

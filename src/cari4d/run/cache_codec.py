@@ -40,6 +40,7 @@ CACHEABLE_DATACLASSES = (
     "cari4d.run.stages:RefineOutput",
     "cari4d.run.stages:JointOutput",
     "cari4d.run.object_masks:ObjectMasks",
+    "cari4d.perception.camera_motion:CameraMotion",
 )
 _SCALAR_KINDS = "biufU"  # numpy scalar kinds whose .item() is a JSON value
 # Plain float lists this long (the joint optimisation's loss log: one value per step) travel as

@@ -18,6 +18,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from cari4d.coconet.refine import RefineConfig, resolve_checkpoint
 from cari4d.core.errors import BackendUnavailable, InputError
 from cari4d.eval.metrics import EvalConfig
+from cari4d.perception.camera_motion import CameraMotionConfig
 from cari4d.perception.depth import DepthConfig
 from cari4d.perception.mediapipe_pose import MediapipeConfig
 from cari4d.perception.builtin_pose import BuiltinPoseConfig
@@ -78,6 +79,7 @@ class RunConfig:
     object_shape: ObjectShapeConfig = field(default_factory=ObjectShapeConfig)
     scale: ScaleSearchConfig = field(default_factory=ScaleSearchConfig)
     pose: BuiltinPoseConfig = field(default_factory=BuiltinPoseConfig)
+    camera_motion: CameraMotionConfig = field(default_factory=CameraMotionConfig)  # the camera's own motion
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     human_fit: HumanFitConfig = field(default_factory=HumanFitConfig)
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)

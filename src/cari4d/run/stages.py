@@ -218,6 +218,16 @@ def scale(ctx) -> ScaleOutput:
     return ScaleOutput(mesh.scaled(res.scale), float(res.scale), list(res.curve), True)
 
 
+def camera_motion(ctx):
+    """The camera's motion from the background (`cari4d.perception.camera_motion`): only a sensor's
+    or a monocular network's depth covers the background (the ``body`` source's covers the person)."""
+    from cari4d.perception.camera_motion import CameraMotion, estimate_camera_motion
+
+    if ctx.outputs["depth"].backend == "body":
+        return CameraMotion.still(len(ctx.reader), "none", {"reason": "no background depth"})
+    return estimate_camera_motion(_frames(ctx), ctx.camera, ctx.cfg.camera_motion, ctx.progress)
+
+
 def object_track(ctx):
     from cari4d.object.selection import select_object_track
 
@@ -229,7 +239,7 @@ def object_track(ctx):
     hands = None if obs.hands3d is None else HandLandmarks(obs.hands2d, obs.hands3d, obs.hands_conf)
     return select_object_track(_frames(ctx), ctx.camera, mesh, _generator(ctx), ctx.cfg.selection,
                                human_masks=object_occluders(ctx), progress=ctx.progress, start_pose=start,
-                               hands=hands)
+                               hands=hands, motion=ctx.outputs["camera_motion"])
 
 
 @dataclass
@@ -387,11 +397,12 @@ def joint_opt(ctx) -> JointOutput:
     if ctx.cfg.joint_opt.n_steps <= 0 or not body_in_view(ctx):
         return JointOutput(ref.params, ref.object_pose, {}, {}, 0)
     obj_masks = [object_mask_at(ctx, t) for t in range(len(ctx.reader))]
+    tied = resting_ties(ctx)
     res = optimize_joint(ctx.body.params_from_numpy(ref.params), ctx.body, _object_track(ctx, ref.object_pose),
                          ctx.outputs["contacts"], ctx.camera, obs2d=ctx.outputs["human_observe"],
                          object_masks=obj_masks, human_masks=object_occluders(ctx, obj_masks),
                          cfg=textured_rotation_prior(ctx.cfg.joint_opt, getattr(ctx.outputs["object_track"], "source", None)),
-                         progress=ctx.progress, tied=resting_ties(ctx))
+                         progress=ctx.progress, tied=tied, tie_motion=ties_motion(ctx, tied))
     return JointOutput(ctx.body.params_to_numpy(res.params.detach()), res.object.pose, res.loss_log,
                        res.timings, res.steps_run)
 
@@ -416,6 +427,15 @@ def resting_ties(ctx) -> np.ndarray | None:
 
     source = getattr(ctx.outputs["object_track"], "source", None)
     return None if source is None else rest_ties(source)
+
+
+def ties_motion(ctx, tied) -> np.ndarray | None:
+    """(T, 4, 4) the camera's motion from each frame's tie frame to it, or None (no ties, or a
+    still camera)."""
+    motion = ctx.outputs["camera_motion"]
+    if tied is None or not motion.moving:
+        return None
+    return np.stack([motion.between(int(a), t) for t, a in enumerate(tied)])
 
 
 # --------------------------------------------------------------------------------------- result
