@@ -525,6 +525,29 @@ def test_tied_frames_share_one_object_pose(body):
     assert np.abs(free[1:6, :3, 3] - free[0, :3, 3]).max() > 1e-4  # untied, its neighbours pull the rest apart
 
 
+def test_tied_frames_under_a_moving_camera_share_one_pose_in_the_world(body):
+    """With the camera's motion from each tie frame, a resting run ends still in the world: each
+    tied frame's pose is that motion applied to the anchor's."""
+    from cari4d.perception.object_pose import rotvec_to_matrix
+
+    T = 12
+    p = _standing(body, T)
+    M = np.tile(np.eye(4), (T, 1, 1))
+    for t in range(6):  # 1 cm sideways and 0.3 deg of pan a frame
+        M[t, :3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(0.3 * t), 0.0]))
+        M[t, :3, 3] = [-0.01 * t, 0.0, 0.0]
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, 3] = [0.8, 0.0, 3.0]
+    pose = M @ pose
+    box = trimesh.creation.box((0.1, 0.2, 0.1))
+    obj = ObjectTrack(np.asarray(box.vertices), np.asarray(box.faces), pose)
+    tied = np.r_[np.zeros(6, int), np.arange(6, T)]
+    cfg = JointOptConfig(n_steps=60, w_pen=0.0)
+    out = optimize_joint(p, body, obj, np.zeros((T, 2)), CAM, cfg=cfg, tied=tied, tie_motion=M).object.pose
+    assert np.abs(out[1:6] - M[1:6] @ out[0]).max() < 1e-5
+    assert np.abs(out[1:6, :3, 3] - out[0, :3, 3]).max() > 0.02  # in the camera it moved with the camera
+
+
 def _silhouette(cam, pose, verts):
     """(H, W) bool silhouette of a convex object: the convex hull of its projected vertices."""
     from scipy.spatial import Delaunay
