@@ -20,9 +20,9 @@ from cari4d.core.types import Camera
 @dataclass(frozen=True)
 class CameraMotionConfig:
     enabled: bool = True
-    max_corners: int = 400
+    max_corners: int = 600
     corner_quality: float = 0.01
-    corner_distance: int = 8  # px between corners
+    corner_distance: int = 6  # px between corners
     mask_margin: int = 15  # px: the person's and the object's masks grow by this before corners are taken
     min_points: int = 30  # fewer inliers than this: the frame keeps the previous frame's camera
     rekey_fraction: float = 0.5  # fewer than this share of a keyframe's corners left: a new keyframe
@@ -125,7 +125,12 @@ def _place(X, uv, camera: Camera, guess: np.ndarray, cfg: CameraMotionConfig):
     if not ok or inl is None or len(inl) < cfg.min_points:
         return None
     inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl].astype(np.float64), K, None, rvec, tvec)
+    for _ in range(2):  # the inliers of the refined pose, not of RANSAC's sample: steadier frame to frame
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl].astype(np.float64), K, None, rvec, tvec)
+        proj = cv2.projectPoints(X, rvec, tvec, K, None)[0].reshape(-1, 2)
+        inl = np.nonzero(np.linalg.norm(proj - uv, axis=1) <= cfg.ransac_px)[0]
+        if len(inl) < cfg.min_points:
+            return None
     E = np.eye(4)
     E[:3, :3] = cv2.Rodrigues(rvec)[0]
     E[:3, 3] = tvec.ravel()
