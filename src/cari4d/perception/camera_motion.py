@@ -29,8 +29,8 @@ class CameraMotionConfig:
     flow_check_px: float = 1.0  # forward-backward flow disagreement above this drops a corner
     ransac_px: float = 2.0
     blur: float = 1.5  # px, Gaussian sigma before corners and flow
-    # the background's median image motion since frame 0 never above this: a still camera (exactly
-    # the identity, so a static shot keeps its held poses bit for bit)
+    # the estimated motion never moves frame 0's background by more than this (median): a still
+    # camera (exactly the identity, so a static shot keeps its held poses bit for bit)
     static_px: float = 0.5
 
 
@@ -137,6 +137,18 @@ def _place(X, uv, camera: Camera, guess: np.ndarray, cfg: CameraMotionConfig):
     return E
 
 
+def _image_motion(E: np.ndarray, X: np.ndarray, camera: Camera) -> float:
+    """Median pixel distance that frame 0's background points ``X`` (N, 3) move under ``E``: the
+    estimated motion's own effect on the image (a person crossing the view moves corners but not
+    the fitted camera)."""
+    if len(X) == 0:
+        return 0.0
+    Y = X @ E[:3, :3].T + E[:3, 3]
+    f = np.array([camera.fx, camera.fy])
+    d = Y[:, :2] / Y[:, 2:] * f - X[:, :2] / X[:, 2:] * f
+    return float(np.median(np.linalg.norm(d, axis=1)))
+
+
 def estimate_camera_motion(frames, camera: Camera, cfg: CameraMotionConfig = CameraMotionConfig(),
                            progress=None) -> CameraMotion:
     """The camera of every frame relative to frame 0's (`CameraMotion`). ``frames``: a sequence of
@@ -151,16 +163,14 @@ def estimate_camera_motion(frames, camera: Camera, cfg: CameraMotionConfig = Cam
     valid = np.zeros(T, bool)
     valid[0] = True
     key, (uv_key, X) = 0, _corners(first, camera, cfg)
-    n_key, uv = len(uv_key), uv_key.copy()
-    g_key, shift, rekeys = _gray(first.rgb, cfg.blur), 0.0, 0
+    X0, n_key, uv = X, len(uv_key), uv_key.copy()
+    g_key, rekeys = _gray(first.rgb, cfg.blur), 0
     alive = np.ones(len(uv), bool)
     for t in range(1, T):
         f = frames[t]
         g = _gray(f.rgb, cfg.blur)
         uv, ok = _flow(g_key, g, uv_key, uv, cfg)
         alive &= ok
-        if key == 0 and alive.any():
-            shift = max(shift, float(np.median(np.linalg.norm(uv[alive] - uv_key[alive], axis=1))))
         rel = _place(X[alive], uv[alive], camera, E[t - 1] @ np.linalg.inv(E[key]), cfg)
         if rel is not None:
             E[t], valid[t] = rel @ E[key], True
@@ -170,9 +180,9 @@ def estimate_camera_motion(frames, camera: Camera, cfg: CameraMotionConfig = Cam
             key, (uv_key, X) = t, _corners(f, camera, cfg)
             n_key, uv, alive, rekeys = len(uv_key), uv_key.copy(), np.ones(len(uv_key), bool), rekeys + 1
             g_key = g
-            shift = max(shift, cfg.static_px + 1.0)  # the view changed enough to lose corners: moving
         if progress is not None:
             progress(t + 1, T)
+    shift = max(_image_motion(E[t], X0, camera) for t in range(T))
     info = {"keyframes": rekeys + 1, "estimated": int(valid.sum()), "max_shift_px": round(shift, 3)}
     if shift <= cfg.static_px:
         return CameraMotion.still(T, "static", info)
