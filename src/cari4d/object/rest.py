@@ -41,12 +41,11 @@ def seen_from(obs: PoseObservation, motion: np.ndarray) -> tuple[PoseObservation
 
     cam = obs.camera
     H, W = obs.mask.shape
-    v, u = np.nonzero(obs.mask)
-    z = obs.depth[v, u].astype(np.float64)
-    known = z > 0
-    if not known.any():
+    z_map = _inner_depth(obs.mask, obs.depth)
+    if z_map is None:
         return obs, None
-    z[~known] = np.median(z[known])  # a depth hole inside the object: its median depth, not a gap
+    v, u = np.nonzero(obs.mask)
+    z = z_map[v, u].astype(np.float64)
     X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1) @ motion[:3, :3].T + motion[:3, 3]
     front = X[:, 2] > 1e-6
     u2 = np.round(X[front, 0] / X[front, 2] * cam.fx + cam.cx).astype(int)
@@ -64,6 +63,27 @@ def seen_from(obs: PoseObservation, motion: np.ndarray) -> tuple[PoseObservation
         shift = np.float32([[1, 0, du], [0, 1, dv]])
         human = cv2.warpAffine(obs.human_mask.astype(np.uint8), shift, (W, H), flags=cv2.INTER_NEAREST) > 0
     return PoseObservation(cam, rgb, mask, None, human), landed > 0
+
+
+def _inner_depth(mask: np.ndarray, depth: np.ndarray, band_px: int = 3) -> np.ndarray | None:
+    """(H, W) depth of the object's pixels: each pixel within ``band_px`` of the outline, or
+    without depth, takes the depth of the nearest inner pixel that has one. Along the outline a
+    depth estimate mixes in the background's depth (and a mask a pixel or two wide of the object
+    sees the background itself): carried by those depths the outline slid against the object
+    (synth-flip 00: the warped mask's centre 2 px off, the rest test failed at 30 frames). None
+    without any depth on the object."""
+    import cv2
+    from scipy.ndimage import distance_transform_edt
+
+    k = 2 * band_px + 1
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    inner &= depth > 0
+    if not inner.any():
+        inner = mask & (depth > 0)
+        if not inner.any():
+            return None
+    iv, iu = distance_transform_edt(~inner, return_distances=False, return_indices=True)
+    return depth[iv, iu]
 
 
 def rest_ties(source) -> np.ndarray:
