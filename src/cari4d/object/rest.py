@@ -31,13 +31,17 @@ def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=
     return bool(diff <= cfg.rest_rgb_diff)
 
 
-def seen_from(obs: PoseObservation, motion: np.ndarray) -> tuple[PoseObservation, np.ndarray]:
+def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tuple[PoseObservation, np.ndarray | None]:
     """``obs`` as a camera moved by ``motion`` (4, 4: this frame's camera frame -> the other's)
-    would see it, were the scene still: each object pixel carried to where it lands
-    (the mask closed over the gaps that the splat leaves), and (H, W) bool where a pixel landed
-    (the only places with colour; None and ``obs`` itself without object depth). The rest test
-    under a moving camera compares this with the later frame."""
+    would see it, were the scene still, and (H, W) bool where that image has the object's colour.
+    Each object pixel is carried by its depth to where it lands (the mask closed over the splat's
+    gaps); each pixel of the new mask then takes its colour from where it came from, sampled
+    bilinearly (a nearest-pixel splat of a fine texture differed by 8 colour levels after 15 frames
+    of a dolly, synth-bench 15, and ended the rest), from ``obs``'s image blurred by ``blur`` px.
+    ``obs`` itself and None without object depth. The rest test under a moving camera compares this
+    with the later frame."""
     import cv2
+    from scipy.ndimage import distance_transform_edt
 
     cam = obs.camera
     H, W = obs.mask.shape
@@ -45,24 +49,46 @@ def seen_from(obs: PoseObservation, motion: np.ndarray) -> tuple[PoseObservation
     if z_map is None:
         return obs, None
     v, u = np.nonzero(obs.mask)
-    z = z_map[v, u].astype(np.float64)
-    X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1) @ motion[:3, :3].T + motion[:3, 3]
-    front = X[:, 2] > 1e-6
-    u2 = np.round(X[front, 0] / X[front, 2] * cam.fx + cam.cx).astype(int)
-    v2 = np.round(X[front, 1] / X[front, 2] * cam.fy + cam.cy).astype(int)
+    Y = _lift(cam, u, v, z_map[v, u]) @ motion[:3, :3].T + motion[:3, 3]
+    Y = Y[Y[:, 2] > 1e-6]
+    u2 = np.round(Y[:, 0] / Y[:, 2] * cam.fx + cam.cx).astype(int)
+    v2 = np.round(Y[:, 1] / Y[:, 2] * cam.fy + cam.cy).astype(int)
     inside = (u2 >= 0) & (u2 < W) & (v2 >= 0) & (v2 < H)
-    landed = np.zeros((H, W), np.uint8)
-    landed[v2[inside], u2[inside]] = 1
+    if not inside.any():
+        return PoseObservation(cam, np.zeros_like(obs.rgb), np.zeros((H, W), bool), None, None), None
+    z_new = np.zeros((H, W))
+    z_new[v2[inside], u2[inside]] = Y[inside, 2]
+    landed = z_new > 0
+    mask = cv2.morphologyEx(landed.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+    iv, iu = distance_transform_edt(~landed, return_distances=False, return_indices=True)
+    mv, mu = np.nonzero(mask)
+    back = _lift(cam, mu, mv, z_new[iv[mv, mu], iu[mv, mu]]) - motion[:3, 3]
+    back = back @ motion[:3, :3]  # R^T (y - t), row-wise
+    ua = (back[:, 0] / back[:, 2] * cam.fx + cam.cx).astype(np.float32)
+    va = (back[:, 1] / back[:, 2] * cam.fy + cam.cy).astype(np.float32)
     rgb = np.zeros_like(obs.rgb)
-    rgb[v2[inside], u2[inside]] = obs.rgb[v[front][inside], u[front][inside]]
-    mask = cv2.morphologyEx(landed, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+    sampled = cv2.remap(blurred(obs.rgb, blur), ua[None], va[None], cv2.INTER_LINEAR)
+    rgb[mv, mu] = sampled.reshape(rgb[mv, mu].shape)
+    ri, ci = np.clip(np.round(va).astype(int), 0, H - 1), np.clip(np.round(ua).astype(int), 0, W - 1)
+    coloured = np.zeros((H, W), bool)
+    coloured[mv, mu] = obs.mask[ri, ci]  # sampled from the object, not beside it
     human = None
-    if obs.human_mask is not None and inside.any():  # moved as the object's image moved
-        du = float(np.mean(u2[inside] - u[front][inside]))
-        dv = float(np.mean(v2[inside] - v[front][inside]))
-        shift = np.float32([[1, 0, du], [0, 1, dv]])
+    if obs.human_mask is not None:  # moved as the object's image moved
+        shift = np.float32([[1, 0, np.mean(u2[inside]) - np.mean(u)], [0, 1, np.mean(v2[inside]) - np.mean(v)]])
         human = cv2.warpAffine(obs.human_mask.astype(np.uint8), shift, (W, H), flags=cv2.INTER_NEAREST) > 0
-    return PoseObservation(cam, rgb, mask, None, human), landed > 0
+    return PoseObservation(cam, rgb, mask, None, human), coloured
+
+
+def blurred(rgb: np.ndarray, sigma: float) -> np.ndarray:
+    import cv2
+
+    return cv2.GaussianBlur(rgb, (0, 0), sigma).reshape(rgb.shape) if sigma > 0 else rgb
+
+
+def _lift(cam, u, v, z) -> np.ndarray:
+    """(N, 3) camera-frame points of pixels (u, v) at depths z."""
+    z = np.asarray(z, np.float64)
+    return np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1)
 
 
 def _inner_depth(mask: np.ndarray, depth: np.ndarray, band_px: int = 3) -> np.ndarray | None:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import warnings
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -34,7 +34,7 @@ import numpy as np
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.mend import mend_before_gap, mend_flip
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
-from cari4d.object.rest import mark_flipped, object_unmoved, rest_run_length, seen_from
+from cari4d.object.rest import blurred, mark_flipped, object_unmoved, rest_run_length, seen_from
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -60,11 +60,9 @@ class _Selector:
     def __init__(self, frames, camera, mesh, generator, cfg, human_masks, progress, start_pose=None, hands=None,
                  motion=None):
         self.frames, self.camera, self.mesh, self.gen, self.cfg = frames, camera, mesh, generator, cfg
-        self.hands = hands
+        self.hands, self.human_masks, self.progress = hands, human_masks, progress
         self.motion = motion if motion is not None and motion.moving else None
         self.start_pose = None if start_pose is None else np.asarray(start_pose, np.float64)
-        self.human_masks = human_masks
-        self.progress = progress
         T = len(frames)
         self.T = T
         self.poses = np.tile(np.eye(4), (T, 1, 1))
@@ -208,10 +206,11 @@ class _Selector:
         if anchor is None or anchor[0] > prev:
             anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
         obs, _, _ = self._frame(t)
-        before, coloured = anchor[1], None
+        before, now, coloured = anchor[1], obs, None
         if self.motion is not None:  # compare with the anchor's image as this frame's camera sees it
-            before, coloured = seen_from(before, self.motion.between(anchor[0], t))
-        if not object_unmoved(before, obs, cfg, coloured):
+            before, coloured = seen_from(before, self.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
+            now = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px))
+        if not object_unmoved(before, now, cfg, coloured):
             self._rest_anchor = (t, obs)
             return None
         self._rest_anchor = anchor

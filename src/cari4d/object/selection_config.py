@@ -64,6 +64,9 @@ class SelectionConfig:
     rest_rgb_diff: float = 8.0
     rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below the anchor's / a tracked pose's
     rest_min_pixels: int = 50  # fewer unoccluded object pixels than this: no judgement, track instead
+    # under a moving camera both images are blurred by this before their colours are compared: the
+    # depth's few-percent error misplaces a fine texture by a pixel after a few cm of camera travel
+    rest_motion_blur_px: float = 1.5
     # Texture flow (ours, issue "Object rotation"): tracking starts from the previous pose moved by
     # the object's feature tracks (`cari4d.object.flow`), then from the previous pose if that fails.
     flow: FlowConfig = field(default_factory=FlowConfig)
