@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from variant_runs import run_all, variant_arguments
+from variant_runs import run_all, seeded_split_arguments, split_of
 
 
 class _Frame:
@@ -94,13 +94,10 @@ def summarise(rows: dict) -> dict:
 
 
 def main() -> None:
-    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_camera", "estimate")
-    ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose masks are used")
-    ap.add_argument("--split", default="synth-bench", help="the named split DATA holds (synth-bench, synth-flip)")
+    ap = seeded_split_arguments(__doc__.split("\n")[0], "out/bench_camera", "estimate",
+                                "earlier runs SEQ_on whose masks are used")
     args = ap.parse_args()
-    from cari4d.apps.benchmark import split_sequences
-
-    seqs = split_sequences(args.split, args.data.parent, only=args.only.split(","))
+    seqs = split_of(args)
 
     def show(name, variant, row):
         print(name, {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from variant_runs import metric_means, run_all, run_variant, stage_seconds, variant_arguments
+from variant_runs import metric_means, run_all, run_variant, seeded_split_arguments, split_of, stage_seconds
 
 VARIANTS = {"rest_on": {}, "rest_off": {"selection": {"rest_mask_iou": 0.0}}}
 
@@ -103,13 +103,9 @@ def summarise(rows: dict) -> dict:
 
 
 def main() -> None:
-    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_rest", "rest_on,rest_off")
-    ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
-    ap.add_argument("--split", default="synth-bench", help="the named split DATA holds (synth-bench, synth-flip)")
+    ap = seeded_split_arguments(__doc__.split("\n")[0], "out/bench_rest", "rest_on,rest_off")
     args = ap.parse_args()
-    from cari4d.apps.benchmark import split_sequences
-
-    seqs = split_sequences(args.split, args.data.parent, only=args.only.split(","))
+    seqs = split_of(args)
 
     def show(name, variant, row):
         print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rest"].items()},

@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from bench_object_rest import rest_drift, rest_summary
-from variant_runs import metric_means, run_all, run_variant, sequence_view, stage_seconds, variant_arguments
+from variant_runs import (metric_means, run_all, run_variant, seeded_split_arguments, sequence_view, split_of,
+                          stage_seconds)
 
 _OFF = {"texture": {"flow": {"enabled": False}}, "hand": {"hand": {"enabled": False}},
         "cues": {"flow": {"enabled": False}, "hand": {"enabled": False}}}
@@ -139,13 +140,9 @@ def summarise(rows: dict) -> dict:
 
 
 def main() -> None:
-    ap = variant_arguments(__doc__.split("\n")[0], "out/bench_rotation", ",".join(VARIANTS))
-    ap.add_argument("--seed-runs", type=Path, default=None, help="earlier runs SEQ_on whose caches are reused")
-    ap.add_argument("--split", default="synth-bench", help="the named split DATA holds (synth-bench, synth-flip)")
+    ap = seeded_split_arguments(__doc__.split("\n")[0], "out/bench_rotation", ",".join(VARIANTS))
     args = ap.parse_args()
-    from cari4d.apps.benchmark import split_sequences
-
-    seqs = split_sequences(args.split, args.data.parent, only=args.only.split(","))
+    seqs = split_of(args)
 
     def show(name, variant, row):
         print(name, variant, {k: round(v, 2) if isinstance(v, float) else v for k, v in row["rotation"].items()},

@@ -69,6 +69,22 @@ def variant_arguments(description: str, out: str, variants: str) -> argparse.Arg
     return ap
 
 
+def seeded_split_arguments(description: str, out: str, variants: str,
+                           seed_help: str = "earlier runs SEQ_on whose caches are reused") -> argparse.ArgumentParser:
+    """`variant_arguments` plus ``--seed-runs`` and ``--split`` (the named split DATA holds)."""
+    ap = variant_arguments(description, out, variants)
+    ap.add_argument("--seed-runs", type=Path, default=None, help=seed_help)
+    ap.add_argument("--split", default="synth-bench", help="the named split DATA holds (synth-bench, synth-flip)")
+    return ap
+
+
+def split_of(args) -> list[Path]:
+    """The sequences of ``args.split`` under DATA's parent that ``args.only`` names."""
+    from cari4d.apps.benchmark import split_sequences
+
+    return split_sequences(args.split, args.data.parent, only=args.only.split(","))
+
+
 def metric_means(got: list[dict], keys) -> dict:
     """Per key the mean over the rows' paper-protocol means (None when no row has it), and the
     object track's seconds per frame."""
