@@ -40,33 +40,48 @@ def first_move(P: np.ndarray, tol_deg: float = 0.05, tol_m: float = 0.0005) -> i
     return int(np.argmax(moved)) if moved.any() else len(P)
 
 
-def rest_drift(result: Path, gt: Path) -> dict:
+def rest_drift(result: Path, gt: Path, scale: float = 1.0) -> dict:
     """The estimate's largest pose change over the frames where the true object rests untouched
-    (before it first moves and before the first contact), in the world frame when the
-    ground truth has the camera's motion (``camera_extrinsics_world``: under a moving camera a
-    resting object moves in the camera frame; the estimate is taken to the world by the true
-    camera, since the pipeline does not estimate the camera's motion), else in the camera frame."""
+    (before it first moves and before the first contact), in the world frame when the ground
+    truth has the camera's motion (``camera_extrinsics_world``: under a moving camera a resting
+    object moves in the camera frame; the estimate is taken to the world by the true camera), else
+    in the camera frame. ``scale``: the result's metric against the truth's (the depth estimate's
+    ``depth_scale`` when the run used the sequence's depth): the true camera's travel is taken at
+    that scale, so that a result uniformly 1.1x too large but still in its own world measures
+    still; ``translation_change_max_mm_unscaled`` is the same against the unscaled travel."""
     from cari4d.eval.measures import rotation_error_deg
 
     r, g = np.load(result), np.load(gt)
     G, E = np.asarray(g["object_pose"], np.float64), np.asarray(r["object_pose"], np.float64)
-    frame = "camera"
+    frame, worlds = "camera", {"": E, "_unscaled": E}
     if "camera_extrinsics_world" in g.files:
-        to_world = np.linalg.inv(np.asarray(g["camera_extrinsics_world"], np.float64))
-        G, E, frame = to_world @ G, to_world[:len(E)] @ E, "world"
+        ext = np.asarray(g["camera_extrinsics_world"], np.float64)
+        at_scale = ext.copy()
+        at_scale[:, :3, 3] *= scale
+        G, frame = np.linalg.inv(ext) @ G, "world"
+        worlds = {"": np.linalg.inv(at_scale[:len(E)]) @ E, "_unscaled": np.linalg.inv(ext[:len(E)]) @ E}
     n = first_move(G)
     if "contacts" in g.files and np.asarray(g["contacts"]).any():  # untouched: before the first contact
         n = min(n, int(np.argmax(np.asarray(g["contacts"]).any(-1))))
     if n < 2:
         return {"rest_frames": n, "frame": frame}
-    E = E[:n]
+    E = worlds[""][:n]
     sym = str(g["object_symmetry"]) if "object_symmetry" in g.files else "none"
     # the estimate's own frame is the template's here (the sequence's mesh), so its symmetry holds
     ang = rotation_error_deg(E[:, :3, :3], np.repeat(E[:1, :3, :3], n, 0), sym)
-    d = np.linalg.norm(E[:, :3, 3] - E[0, :3, 3], axis=-1) * 1000
+    d = {k: np.linalg.norm(W[:n, :3, 3] - W[0, :3, 3], axis=-1) * 1000 for k, W in worlds.items()}
     return {"rest_frames": n, "rotation_change_max_deg": float(ang.max()), "rotation_change_mean_deg": float(ang.mean()),
-            "translation_change_max_mm": float(d.max()), "translation_change_mean_mm": float(d.mean()),
+            "translation_change_max_mm": float(d[""].max()), "translation_change_mean_mm": float(d[""].mean()),
+            "translation_change_max_mm_unscaled": float(d["_unscaled"].max()), "scale": float(scale),
             "symmetry": sym, "frame": frame}
+
+
+def run_scale(info: dict, gt: Path) -> float:
+    """The result's metric against the truth's for `rest_drift`: the depth estimate's scale when the
+    run (run.json ``info``) used the sequence's depth, else 1."""
+    g = np.load(gt)
+    sensor = info.get("backends", {}).get("depth") == "sensor"
+    return float(g["depth_scale"]) if sensor and "depth_scale" in g.files else 1.0
 
 
 def rest_summary(rests: list[dict]) -> dict:
@@ -86,7 +101,8 @@ def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) 
     secs = stage_seconds(info)
     frames = int(info["frames"])
     return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
-            "frames": frames, "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz"),
+            "frames": frames,
+            "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz", run_scale(info, seq / "gt" / "gt.npz")),
             "object_track_seconds_per_frame": float(secs["object_track"]) / frames}
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_object_rest import rest_drift, rest_summary
+from bench_object_rest import rest_drift, rest_summary, run_scale
 from variant_runs import (metric_means, run_all, run_variant, seeded_split_arguments, sequence_view, split_of,
                           stage_seconds)
 
@@ -115,7 +115,7 @@ def row_of(seq: Path, work: Path, seeds: Path | None, variant: str, fast: bool) 
     return {"means": info["metrics"]["summary"], "camera_frame": info["metrics"].get("camera_frame"),
             "frames": frames, "rotation": rotation_errors(rot["R_est"], rot["R_gt"], rot["sym"]),
             "flips": flip_shares(rot["R_est"], rot["R_gt"], rot["vertices"], rot["sym"], rot["ambiguous"]),
-            "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz"),
+            "rest": rest_drift(out / "result.npz", seq / "gt" / "gt.npz", run_scale(info, seq / "gt" / "gt.npz")),
             "object_track_seconds_per_frame": float(stage_seconds(info)["object_track"]) / frames,
             "object_track_cpu_seconds_per_frame": float(stage_seconds(info, cpu=True)["object_track"]) / frames}
 

@@ -38,6 +38,15 @@ def test_rest_is_measured_in_the_world_under_a_moving_camera(tmp_path):
     # the wobble turns the object's position about the world origin too: |R p + d - p|
     p = world[4, :3, 3]
     assert abs(got["translation_change_max_mm"] - 1000 * np.linalg.norm(_about_z(2.0) @ p + [0.003, 0, 0] - p)) < 1e-6
+    # a result 1.1x too large, still in its own world: still at its own scale, not at the truth's
+    big = truth.copy()
+    big[:, :3, 3] *= 1.1
+    np.savez(tmp_path / "big.npz", object_pose=big)
+    got = bench.rest_drift(tmp_path / "big.npz", tmp_path / "gt.npz", scale=1.1)
+    assert got["rotation_change_max_deg"] < 1e-6 and got["translation_change_max_mm"] < 1e-6
+    centre = np.linalg.inv(ext)[:10, :3, 3]  # the camera's centre in the world, frames 0-9
+    travel = np.linalg.norm(centre - centre[0], axis=1).max()
+    assert abs(got["translation_change_max_mm_unscaled"] - 100 * travel) < 1e-6  # 0.1 x the travel, in mm
     # a hand touching it from frame 8 on ends the untouched rest there
     contacts = np.zeros((T, 2), bool)
     contacts[8:, 1] = True
