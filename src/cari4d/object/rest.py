@@ -8,11 +8,12 @@ import numpy as np
 from cari4d.perception.object_pose import PoseObservation
 
 
-def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=None) -> bool:
+def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=None, tolerance_px: int = 0) -> bool:
     """True when the object's image in ``now`` is that of ``before``: where no person covers it
     in either frame, its masks overlap with IoU >= ``rest_mask_iou`` and its colour inside both
     (and inside ``coloured``, (H, W) bool, when given) differs by at most ``rest_rgb_diff`` levels
-    on average (``cfg``: a `SelectionConfig`)."""
+    on average (``cfg``: a `SelectionConfig`). With ``tolerance_px`` a pixel of either mask counts
+    as shared when the other mask is within that distance (`tolerant_iou`)."""
     free = np.ones(now.mask.shape, bool)
     for o in (before, now):
         if o.human_mask is not None:
@@ -21,7 +22,8 @@ def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=
     both = a & b
     if both.sum() < cfg.rest_min_pixels:
         return False
-    if both.sum() / max((a | b).sum(), 1) < cfg.rest_mask_iou:
+    iou = both.sum() / max((a | b).sum(), 1) if tolerance_px <= 0 else tolerant_iou(a, b, tolerance_px)
+    if iou < cfg.rest_mask_iou:
         return False
     if coloured is not None:
         both = both & coloured
@@ -29,6 +31,18 @@ def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=
             return False
     diff = np.abs(now.rgb[both].astype(np.float32) - before.rgb[both].astype(np.float32)).mean()
     return bool(diff <= cfg.rest_rgb_diff)
+
+
+def tolerant_iou(a: np.ndarray, b: np.ndarray, px: int) -> float:
+    """The share of the two masks' pixels that lie within ``px`` of the other mask: 1 for equal
+    masks, like IoU for shifts much larger than ``px``. Under a moving camera an object's image
+    moves by fractions of a pixel that a binary mask cannot show: a stool's 7 px legs seen 0.8 px
+    further right lost 10 % of their IoU (synth-bench 04)."""
+    import cv2
+
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    near_a, near_b = (cv2.dilate(m.astype(np.uint8), k) > 0 for m in (a, b))
+    return float(((a & near_b).sum() + (b & near_a).sum()) / max(a.sum() + b.sum(), 1))
 
 
 def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tuple[PoseObservation, np.ndarray | None]:

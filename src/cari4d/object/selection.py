@@ -206,11 +206,11 @@ class _Selector:
         if anchor is None or anchor[0] > prev:
             anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
         obs, _, _ = self._frame(t)
-        before, now, coloured = anchor[1], obs, None
+        before, now, coloured, tol = anchor[1], obs, None, 0
         if self.motion is not None:  # compare with the anchor's image as this frame's camera sees it
             before, coloured = seen_from(before, self.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
-            now = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px))
-        if not object_unmoved(before, now, cfg, coloured):
+            now, tol = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px)), cfg.rest_motion_tolerance_px
+        if not object_unmoved(before, now, cfg, coloured, tol):
             self._rest_anchor = (t, obs)
             return None
         self._rest_anchor = anchor

@@ -67,6 +67,8 @@ class SelectionConfig:
     # under a moving camera both images are blurred by this before their colours are compared: the
     # depth's few-percent error misplaces a fine texture by a pixel after a few cm of camera travel
     rest_motion_blur_px: float = 1.5
+    # ... and their masks compared with this tolerance (`rest.tolerant_iou`): sub-pixel image motion
+    rest_motion_tolerance_px: int = 1
     # Texture flow (ours, issue "Object rotation"): tracking starts from the previous pose moved by
     # the object's feature tracks (`cari4d.object.flow`), then from the previous pose if that fails.
     flow: FlowConfig = field(default_factory=FlowConfig)
