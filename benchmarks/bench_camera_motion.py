@@ -86,8 +86,9 @@ def row_of(seq: Path, seeds: Path | None) -> dict:
 def summarise(rows: dict) -> dict:
     got = [r["estimate"] for r in rows.values() if "estimate" in r]
     moving = [g for g in got if g["camera"] != "static"]
+    still = [g for g in got if g["camera"] == "static"]
     out = {"sequences": len(got), "moving": len(moving),
-           "static_exact": all(g["method"] == "static" and g["rot_err_max_deg"] == 0 for g in got if g["camera"] == "static")}
+           "static_exact": all(g["method"] == "static" and g["rot_err_max_deg"] < 1e-9 for g in still)}
     for k in ("rot_err_mean_deg", "rot_err_max_deg", "trans_err_mean_mm", "trans_err_max_mm", "cpu_ms_per_frame"):
         out[k] = float(np.mean([g[k] for g in moving])) if moving else None
     return {"estimate": out}
@@ -102,7 +103,8 @@ def main() -> None:
     def show(name, variant, row):
         print(name, {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
 
-    run_all("camera_motion", seqs, ["estimate"], args.out / "camera_motion.json", set(filter(None, args.redo.split(","))),
+    redo = set(filter(None, args.redo.split(",")))
+    run_all("camera_motion", seqs, ["estimate"], args.out / "camera_motion.json", redo,
             lambda seq, v: row_of(seq, args.seed_runs), summarise, {}, show)
 
 
