@@ -54,6 +54,7 @@ def test_run_writes_a_valid_result_and_run_json(first_run, seq):
     camera = info["metrics"]["camera_frame"]  # the same metrics without the first-frame alignment
     assert camera["cd_c"] > 0 and camera["cd_h"] != info["metrics"]["summary"]["cd_h"]
     assert info["config"]["joint_opt"]["n_steps"] == 10
+    assert info["camera_motion"]["method"] in ("static", "background")  # the sequence has depth: estimated
     # the object is where the ground truth is, to within the tiny run's accuracy
     gt = load_result(seq / "gt" / "gt.npz")
     err = np.linalg.norm(track.object.pose[:, :3, 3] - gt.object.pose[:, :3, 3], axis=-1)
@@ -247,6 +248,7 @@ def test_a_sequence_without_depth_runs_with_the_body_as_the_ruler(tmp_path_facto
     assert ("kept" in metric.info) == (metric.factor == 1.0) and metric.info["hand_frames"] >= 0
     assert np.allclose(np.ptp(res.object.vertices, 0), metric.factor * np.ptp(sc.mesh.vertices, 0))
     assert info["object_metric"]["ruler"] == "body" and info["config"]["human_fit"]["w_root_depth"] > 0
+    assert info["camera_motion"] == {"method": "none", "reason": "no background depth"}
 
 
 def test_a_bare_video_with_a_mask_and_a_mesh_runs_from_the_command_line(seq, tmp_path):

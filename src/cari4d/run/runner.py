@@ -214,6 +214,8 @@ def finish_run(ctx: RunContext, records: dict, display: ProgressDisplay, outputs
     metrics = final_outputs.evaluate_if_gt(ctx, track)
     run_info = _run_info(ctx.reader, ctx.cfg, records, time.perf_counter() - t_start, metrics)
     run_info["object_metric"] = stages.object_metric_info(ctx)
+    motion = ctx.outputs["camera_motion"]
+    run_info["camera_motion"] = {"method": motion.method, **motion.info}
     write_run_info(out, run_info)
     if outputs:
         ctx.progress = display.stage("outputs")
