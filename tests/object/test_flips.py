@@ -134,3 +134,43 @@ def test_a_run_of_frames_without_a_half_turn_between_them_is_turned_together_or_
                                      np.zeros(3), FlipConfig(min_run=1))
     assert not flipped.any() and ambiguous.tolist() == [False, True, False, False, True, False]
     assert np.array_equal(poses, np.stack([true_pose] * 6))
+
+
+def test_a_twin_the_silhouette_rejects_is_tracked_to_the_frame_before_it_is_judged():
+    """The tracked pose is the half-turned truth and 15 deg off (a round board after a lost turn):
+    its twin is 15 deg from the truth, explains the mask worse (IoU 0.6 against the pose's 0.9), so
+    it is no rival and the flip stays. Tracked to the frame first (the stand-in tracker converges
+    within 30 deg) on every 4th frame, the twin becomes the truth, a rival with the better texture,
+    and the run turns, each frame to its own tracked twin."""
+    from cari4d.geometry.rotations import geodesic_angle as angle
+
+    truth = np.eye(4)
+    truth[:3, :3] = rotvec_to_matrix(np.array([0.4, 0.1, -0.2]))
+    truth[:3, 3] = [0.0, 0.0, 1.0]
+    M = half_turns(np.zeros(3))
+    err = np.eye(4)
+    err[:3, :3] = rotvec_to_matrix(np.radians([15.0, 0.0, 0.0]))
+    pose = truth @ M[1] @ err
+
+    def deg(P, Q):
+        return np.degrees(angle(P[:, :3, :3], np.broadcast_to(Q[:3, :3], P[:, :3, :3].shape)))
+
+    def iou_of(t, poses):
+        return np.where(deg(poses, truth) < 1.0, 0.95, np.where(deg(poses, pose) < 1.0, 0.9, 0.6))
+
+    def agree_of(t, poses):
+        return np.where(deg(poses, truth) < 1.0, 0.5, 0.1)
+
+    def refine_of(t, poses):
+        out = np.where((deg(poses, truth) < 30.0)[:, None, None], truth[None], poses)
+        return out, iou_of(t, out)
+
+    n = 12  # every 4th frame's twins are tracked: 3 votes, the run's minimum
+    poses = np.repeat(pose[None], n, 0)
+    flipped, _ = check_flips(poses, iou_of(0, poses), np.ones(n), np.ones(n, bool), iou_of, agree_of,
+                             np.zeros(3), FlipConfig())
+    assert not flipped.any()  # no rival without the refinement
+    flipped, ambiguous = check_flips(poses, iou_of(0, poses), np.ones(n), np.ones(n, bool), iou_of, agree_of,
+                                     np.zeros(3), FlipConfig(), refine_of=refine_of)
+    assert flipped.all() and not ambiguous.any()
+    assert deg(poses, truth).max() < 1e-6  # the frames between the votes are tracked to the truth too

@@ -11,7 +11,11 @@ most of its judged frames prefer one twin, by ``margin``, and at least ``min_run
 replaces the pose on all of it (the flip is resolved); frames that prefer a twin their run does
 not take, and frames where neither side wins by that much, are marked ambiguous (``object_pose_ambiguous`` in
 result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
-well marks the frame ambiguous and nothing is replaced.
+well marks the frame ambiguous and nothing is replaced. A twin the silhouette rejects, but not by
+much, is first tracked to the frame (``refine_twins``, every ``refine_every``-th frame; the frames
+of a run that turns are all tracked then): the half-turned twin of a pose a few degrees off is off
+by more in the image, and a round board's twin, 6-17 deg off in tilt, was never a rival (synth-flip
+02: resolved on 0 % of its turned frames without, 100 % with).
 
 Across a gap (`segment_flip`): the frames tracked back from a forward jump's target start from
 that registration, which may have taken the twin (the temporal gate's allowance grows with the
@@ -37,6 +41,12 @@ class FlipConfig:
     # most of its judged frames do): a lone winner is noise (it turned one frame of synth-bench 15's crate
     # upside down)
     min_run: int = 3
+    # a twin the silhouette rejects (IoU below the pose's by more than iou_slack) but not by much
+    # (>= refine_min_iou) is tracked to the frame first: the half-turned twin of a pose a few degrees
+    # off is off by more in the image (a round board's: IoU 0.60, refined 0.97)
+    refine_twins: bool = True
+    refine_min_iou: float = 0.5
+    refine_every: int = 4  # ... on every n-th frame (the runs vote); a run that turns has the rest tracked then
 
 
 def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +94,7 @@ def continuous_runs(poses: np.ndarray, max_step_deg: float = 90.0) -> np.ndarray
 def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judged: np.ndarray,
                 iou_of: Callable[[int, np.ndarray], np.ndarray],
                 agree_of: Callable[[int, np.ndarray], np.ndarray] | None, centre: np.ndarray,
-                cfg: FlipConfig, axes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                cfg: FlipConfig, axes: np.ndarray | None = None, refine_of=None) -> tuple[np.ndarray, np.ndarray]:
     """(flipped (T,) bool, ambiguous (T,) bool); ``poses`` is updated in place where a twin wins.
 
     ``iou_of(t, poses (K, 4, 4)) -> (K,)`` and ``agree_of(t, poses) -> (K,)`` score frame t's
@@ -97,9 +107,17 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     runs = continuous_runs(poses)
     vote, ambiguous = np.full(T, -1), np.zeros(T, bool)  # vote: -1 none, -2 the pose, k the twin k
     M = half_turns(centre, axes)
+    refine = refine_of if cfg.refine_twins else None
+    offset = np.tile(M[None], (T, 1, 1, 1))  # (T, 3, 4, 4): the twin of frame t is poses[t] @ offset[t, k]
+    refined = np.zeros((T, 3), bool)
     for t in np.flatnonzero(judged & (visibility >= cfg.min_visibility)):
         tw = poses[t][None] @ M
-        rival = np.flatnonzero(iou_of(t, tw) >= iou[t] - cfg.iou_slack)
+        tw_iou = iou_of(t, tw)
+        redo = np.flatnonzero((tw_iou < iou[t] - cfg.iou_slack) & (tw_iou >= cfg.refine_min_iou))
+        if refine is not None and t % cfg.refine_every == 0 and len(redo):
+            tw[redo], tw_iou[redo] = refine(t, tw[redo])
+            offset[t, redo], refined[t, redo] = np.linalg.inv(poses[t])[None] @ tw[redo], True
+        rival = np.flatnonzero(tw_iou >= iou[t] - cfg.iou_slack)
         if not len(rival):
             continue
         agree = None if agree_of is None else agree_of(t, np.concatenate([poses[t][None], tw[rival]]))
@@ -121,7 +139,11 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
             continue
         k = int(np.argmax(counts))
         if counts[k] >= cfg.min_run and 2 * counts[k] > np.sum(vote[frames] != -1):
-            poses[frames] = poses[frames] @ M[twins[k]]
+            k = twins[k]
+            if refine is not None and refined[frames, k].any():  # the run's other frames: their twin tracked too
+                for t in frames[~refined[frames, k]]:
+                    offset[t, k] = np.linalg.inv(poses[t]) @ refine(t, poses[t][None] @ M[k][None])[0][0]
+            poses[frames] = poses[frames] @ offset[frames, k]
             flipped[frames] = True
         else:  # some frames prefer a twin, their run does not: say so where they do
             ambiguous[frames[vote[frames] >= 0]] = True

@@ -9,6 +9,8 @@ wrong there, and both are mended from the verified target's side:
   made the jump: RGB alone lost synth-bench 14's turning box 46-79 deg off for 26 frames before
   the gap, then held that pose at rest). The backward tracking continues past the gap while its
   pose explains each frame at least as well as the one there and disagrees with it.
+
+`tracked_in` tracks given poses in a frame, for the flip check's twins (`flips.check_flips`).
 """
 
 from __future__ import annotations
@@ -68,3 +70,15 @@ def mend_before_gap(sel, stop: int) -> int:
         sel.record(i, h.poses[j], iou[j], vis[j], True, -1, "backward")
         replaced += 1
     return replaced
+
+
+def tracked_in(sel, t: int, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each of ``poses`` (K, 4, 4) tracked in frame t by the selector's generator: (K, 4, 4) the best
+    of it and its tracked candidates by the frame's IoU, and (K,) that IoU (the flip check's twins)."""
+    best, best_iou = [], []
+    for p in poses:
+        cand = np.concatenate([p[None], sel.gen.track(sel._frame(t)[0], sel.mesh, p).poses])
+        i = sel.iou_of(t, cand)
+        best.append(cand[int(np.argmax(i))])
+        best_iou.append(float(i.max()))
+    return np.stack(best), np.array(best_iou)

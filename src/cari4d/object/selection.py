@@ -32,7 +32,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cari4d.object.hidden import interpolate_runs
-from cari4d.object.mend import mend_before_gap, mend_flip
+from cari4d.object.mend import mend_before_gap, mend_flip, tracked_in
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
 from cari4d.object.rest import blurred, mark_flipped, object_unmoved, rest_run_length, seen_from
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
@@ -476,7 +476,7 @@ class _Selector:
         textured = getattr(self.mesh, "vertex_colors", None) is not None
         flipped, ambiguous = check_flips(self.poses, self.iou, self.vis, self.done & (self.source != "interpolated"),
                                          self.iou_of, agree_of if textured else None, self._principal[0],
-                                         self.cfg.flips, self._principal[1])
+                                         self.cfg.flips, self._principal[1], lambda t, p: tracked_in(self, t, p))
         mark_flipped(self.source, flipped)
         return ambiguous
 
