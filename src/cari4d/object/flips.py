@@ -134,11 +134,14 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
     flipped = np.zeros(T, bool)
     for s in np.unique(runs):
         frames = np.flatnonzero(runs == s)
-        twins, counts = np.unique(vote[frames][vote[frames] >= 0], return_counts=True)
+        # a frame whose twins were tracked speaks for the refine_every frames it samples
+        weight = np.where(refined[frames].any(1), cfg.refine_every, 1)
+        twins = np.unique(vote[frames][vote[frames] >= 0])
         if not len(twins):
             continue
+        counts = np.array([weight[vote[frames] == k].sum() for k in twins])
         k = int(np.argmax(counts))
-        if counts[k] >= cfg.min_run and 2 * counts[k] > np.sum(vote[frames] != -1):
+        if counts[k] >= cfg.min_run and 2 * counts[k] > weight[vote[frames] != -1].sum():
             k = twins[k]
             if refine is not None and refined[frames, k].any():  # the run's other frames: their twin tracked too
                 for t in frames[~refined[frames, k]]:
