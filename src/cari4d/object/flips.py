@@ -46,7 +46,8 @@ class FlipConfig:
     # off is off by more in the image (a round board's: IoU 0.60, refined 0.97)
     refine_twins: bool = True
     refine_min_iou: float = 0.5
-    refine_every: int = 4  # ... on every n-th frame (the runs vote); a run that turns has the rest tracked then
+    # ... on every n-th frame, whose vote counts n times; a run that turns has its other frames tracked then
+    refine_every: int = 4
 
 
 def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
