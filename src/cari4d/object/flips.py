@@ -48,6 +48,9 @@ class FlipConfig:
     refine_min_iou: float = 0.5
     # ... on every n-th frame, whose vote counts n times; a run that turns has its other frames tracked then
     refine_every: int = 4
+    # ... and only where the texture could decide and the pose's own agreement is below this (a
+    # pose whose texture agrees well needs no rival: a crate's 0.9, the lost board's 0.03-0.10)
+    refine_below_agreement: float = 0.5
 
 
 def principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +118,8 @@ def check_flips(poses: np.ndarray, iou: np.ndarray, visibility: np.ndarray, judg
         tw = poses[t][None] @ M
         tw_iou = iou_of(t, tw)
         redo = np.flatnonzero((tw_iou < iou[t] - cfg.iou_slack) & (tw_iou >= cfg.refine_min_iou))
-        if refine is not None and t % cfg.refine_every == 0 and len(redo):
+        if (refine is not None and agree_of is not None and t % cfg.refine_every == 0 and len(redo)
+                and agree_of(t, poses[t][None])[0] < cfg.refine_below_agreement):
             tw[redo], tw_iou[redo] = refine(t, tw[redo])
             offset[t, redo], refined[t, redo] = np.linalg.inv(poses[t])[None] @ tw[redo], True
         rival = np.flatnonzero(tw_iou >= iou[t] - cfg.iou_slack)
