@@ -12,8 +12,8 @@ replaces the pose on all of it (the flip is resolved); frames that prefer a twin
 not take, and frames where neither side wins by that much, are marked ambiguous (``object_pose_ambiguous`` in
 result.npz). A mesh without colours has no texture to compare: a twin that explains the mask as
 well marks the frame ambiguous and nothing is replaced. A twin the silhouette rejects, but not by
-much, is first tracked to the frame (``refine_twins``, every ``refine_every``-th frame; the frames
-of a run that turns are all tracked then): the half-turned twin of a pose a few degrees off is off
+much, is first tracked to the frame (``refine_twins``, every ``refine_every``-th frame, where the
+pose's own texture agreement is low; the frames of a run that turns are all tracked then): the half-turned twin of a pose a few degrees off is off
 by more in the image, and a round board's twin, 6-17 deg off in tilt, was never a rival (synth-flip
 02: resolved on 0 % of its turned frames without, 100 % with).
 
