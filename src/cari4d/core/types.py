@@ -60,6 +60,10 @@ class Camera:
         v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         return np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
 
+    def lift(self, u, v, z) -> np.ndarray:
+        """(N, 3) camera-frame points of pixels (u, v) (N,) at depths z (N,) (the inverse of `project`)."""
+        return np.stack([(u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z], -1)
+
     def backproject(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) depth in metres (z, 0 = invalid) -> (H, W, 3) camera-frame points (0 where invalid)."""
         return (self.pixel_rays() * depth[..., None]).astype(np.float32)

@@ -65,8 +65,7 @@ def surface_points(camera: Camera, pose: np.ndarray, uv: np.ndarray, depth: np.n
     """(N, 3) object-frame points seen at pixels ``uv`` (N, 2) of a render of depth ``depth`` (H, W)."""
     z = depth[np.clip(np.round(uv[:, 1]).astype(int), 0, depth.shape[0] - 1),
               np.clip(np.round(uv[:, 0]).astype(int), 0, depth.shape[1] - 1)]
-    cam = np.stack([(uv[:, 0] - camera.cx) / camera.fx * z, (uv[:, 1] - camera.cy) / camera.fy * z, z], -1)
-    return (cam - pose[:3, 3]) @ pose[:3, :3]  # R^T (x - t), row-wise
+    return (camera.lift(uv[:, 0], uv[:, 1], z) - pose[:3, 3]) @ pose[:3, :3]  # R^T (x - t), row-wise
 
 
 def _seen_surface(camera: Camera, mesh, pose: np.ndarray, observed: np.ndarray | None,

@@ -63,10 +63,9 @@ def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tu
     if z_map is None:
         return obs, None
     v, u = np.nonzero(obs.mask)
-    Y = _lift(cam, u, v, z_map[v, u]) @ motion[:3, :3].T + motion[:3, 3]
+    Y = cam.lift(u, v, z_map[v, u]) @ motion[:3, :3].T + motion[:3, 3]
     Y = Y[Y[:, 2] > 1e-6]
-    u2 = np.round(Y[:, 0] / Y[:, 2] * cam.fx + cam.cx).astype(int)
-    v2 = np.round(Y[:, 1] / Y[:, 2] * cam.fy + cam.cy).astype(int)
+    u2, v2 = np.round(cam.project(Y)).astype(int).T
     inside = (u2 >= 0) & (u2 < W) & (v2 >= 0) & (v2 < H)
     if not inside.any():
         return PoseObservation(cam, np.zeros_like(obs.rgb), np.zeros((H, W), bool), None, None), None
@@ -76,10 +75,8 @@ def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tu
     mask = cv2.morphologyEx(landed.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
     iv, iu = distance_transform_edt(~landed, return_distances=False, return_indices=True)
     mv, mu = np.nonzero(mask)
-    back = _lift(cam, mu, mv, z_new[iv[mv, mu], iu[mv, mu]]) - motion[:3, 3]
-    back = back @ motion[:3, :3]  # R^T (y - t), row-wise
-    ua = (back[:, 0] / back[:, 2] * cam.fx + cam.cx).astype(np.float32)
-    va = (back[:, 1] / back[:, 2] * cam.fy + cam.cy).astype(np.float32)
+    back = (cam.lift(mu, mv, z_new[iv[mv, mu], iu[mv, mu]]) - motion[:3, 3]) @ motion[:3, :3]  # R^T (y - t)
+    ua, va = cam.project(back).astype(np.float32).T
     rgb = np.zeros_like(obs.rgb)
     sampled = cv2.remap(blurred(obs.rgb, blur), ua[None], va[None], cv2.INTER_LINEAR)
     rgb[mv, mu] = sampled.reshape(rgb[mv, mu].shape)
@@ -97,12 +94,6 @@ def blurred(rgb: np.ndarray, sigma: float) -> np.ndarray:
     import cv2
 
     return cv2.GaussianBlur(rgb, (0, 0), sigma).reshape(rgb.shape) if sigma > 0 else rgb
-
-
-def _lift(cam, u, v, z) -> np.ndarray:
-    """(N, 3) camera-frame points of pixels (u, v) at depths z."""
-    z = np.asarray(z, np.float64)
-    return np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], 1)
 
 
 def _inner_depth(mask: np.ndarray, depth: np.ndarray, band_px: int = 3) -> np.ndarray | None:

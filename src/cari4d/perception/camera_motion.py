@@ -91,8 +91,7 @@ def _corners(frame, camera: Camera, cfg: CameraMotionConfig):
         return np.zeros((0, 2), np.float32), np.zeros((0, 3))
     uv = pts.reshape(-1, 2).astype(np.float32)
     z = frame.depth[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)].astype(np.float64)
-    X = np.stack([(uv[:, 0] - camera.cx) / camera.fx * z, (uv[:, 1] - camera.cy) / camera.fy * z, z], 1)
-    return uv, X
+    return uv, camera.lift(uv[:, 0], uv[:, 1], z)
 
 
 def _flow(g_key, g, uv_key, uv_guess, cfg: CameraMotionConfig):
@@ -143,9 +142,7 @@ def _image_motion(E: np.ndarray, X: np.ndarray, camera: Camera) -> float:
     the fitted camera)."""
     if len(X) == 0:
         return 0.0
-    Y = X @ E[:3, :3].T + E[:3, 3]
-    f = np.array([camera.fx, camera.fy])
-    d = Y[:, :2] / Y[:, 2:] * f - X[:, :2] / X[:, 2:] * f
+    d = camera.project(X @ E[:3, :3].T + E[:3, 3]) - camera.project(X)
     return float(np.median(np.linalg.norm(d, axis=1)))
 
 
