@@ -274,19 +274,20 @@ class _Selector:
             held = PoseHypotheses(self.still(self.poses[anchor], anchor, t)[None], np.zeros(1),
                                   np.array(["rest"], dtype=object))
             hi, hv = self.evaluate(t, held)
-            # held: it explains this frame's mask as well as it did the anchor's, and no tracked pose
-            # explains it clearly better
-            as_good = hi[0] >= self.iou[anchor] - cfg.rest_iou_margin
-            if as_good and (j is None or hi[0] >= iou[j] - cfg.rest_iou_margin):
+            # The image is unchanged, so the object did not move: the held pose stays unless a tracked
+            # pose explains this frame clearly better, and then the whole rest run takes that pose.
+            # Two frames' IoUs are not compared: a chair's thin legs under a moving camera moved the
+            # held pose's IoU by 0.08 between frames of one unchanged image (synth-bench 05).
+            if j is None and hi[0] >= self.iou[anchor] - cfg.rest_iou_margin or \
+                    j is not None and hi[0] >= iou[j] - cfg.rest_iou_margin:
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
                 return True
-            if j is not None and as_good:
-                # unchanged image, better pose: the whole rest run so far takes it (it did not move)
+            if j is not None:
                 for s in range(anchor, t):
                     self.poses[s] = self.still(h.poses[j], t, s)
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
                 return True
-            self._rest_anchor = (t, obs)  # the masks say it moved after all
+            self._rest_anchor = (t, obs)  # nothing tracked, and the held pose explains the mask worse
         if j is None:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
