@@ -206,6 +206,9 @@ class _Selector:
         if anchor is None or anchor[0] > prev:
             anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
         obs, _, _ = self._frame(t)
+        if anchor[0] == prev and self._turning(prev):  # an object turning at a few deg per frame can
+            self._rest_anchor = (t, obs)  # pass one frame's image test (synth-bench 14 mid-turn)
+            return None
         before, now, coloured, tol = anchor[1], obs, None, 0
         if self.motion is not None:  # compare with the anchor's image as this frame's camera sees it
             before, coloured = seen_from(before, self.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
@@ -215,6 +218,15 @@ class _Selector:
             return None
         self._rest_anchor = anchor
         return anchor[0]
+
+    def _turning(self, t: int) -> bool:
+        """True when frame t's pose turned by more than ``rest_start_deg`` since frame t - 1's."""
+        if t < 1 or not self.done[t - 1]:
+            return False
+        from cari4d.geometry.rotations import geodesic_angle
+
+        before = self.still(self.poses[t - 1], t - 1, t)
+        return bool(np.degrees(geodesic_angle(self.poses[t][:3, :3], before[:3, :3])) > self.cfg.rest_start_deg)
 
     def _track_from(self, t: int, pose: np.ndarray, gate: bool, flow: bool = False):
         """(candidates, iou, visibility, index of the first that passes the tracking filters or None)
@@ -229,7 +241,14 @@ class _Selector:
         if flow:
             h = PoseHypotheses.concat([PoseHypotheses(pose[None], [np.inf], ["flow"]), h])
         iou, vis = self.evaluate(t, h)
-        ok = self.passing(h, iou, vis, max(cfg.iou_threshold, cfg.track_iou_threshold), pose[:3, :3] if gate else None, 1)
+        thr = max(cfg.iou_threshold, cfg.track_iou_threshold)
+        ok = self.passing(h, iou, vis, thr, pose[:3, :3] if gate else None, 1)
+        if gate and ok.any() and cfg.gate_escape_iou > 0:
+            # a start gone astray (the texture's flow lagging a fast turn) must not gate out a
+            # candidate that explains the mask far better: synth-bench 14, 0.81 IoU kept over 0.98
+            wide = self.passing(h, iou, vis, thr, pose[:3, :3], cfg.gate_escape_frames)
+            if iou[wide].max() > iou[ok].max() + cfg.gate_escape_iou:
+                ok = wide & (iou > iou[ok].max() + cfg.gate_escape_iou)
         if not ok.any():
             return h, iou, vis, None
         if not flow:

@@ -43,6 +43,10 @@ class SelectionConfig:
     # ``register_interval`` frames (0: never) registration runs anyway as a safety net.
     register_every_frame: bool = False
     track_iou_threshold: float = 0.6
+    # Ours: a tracked candidate outside the rotation gate but within the gate of this many frames
+    # passes when it explains the mask better by gate_escape_iou than every gated one (0: off).
+    gate_escape_iou: float = 0.1
+    gate_escape_frames: int = 7
     # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
     # by more than this fraction (median over the pixels where both see the object, the human's
     # excluded) gets IoU 0. Mask IoU alone accepted a box 2.4x too far away on a 300-frame sequence,
@@ -57,12 +61,13 @@ class SelectionConfig:
     # overlaps that frame's with IoU >= rest_mask_iou, and its colour differs by at most
     # rest_rgb_diff levels on average), the pose of that frame is kept. Tracking re-ran the ICP on
     # every frame's noisy depth and let a resting box wander by 16-18 mm (synth-bench 00, 05).
-    # The held pose must explain the frame's mask as well as it explained the anchor's, and no
-    # tracked candidate may beat it by rest_iou_margin (slow motion the image test cannot see).
-    # rest_mask_iou = 0 disables it.
+    # No tracked candidate may explain the frame better by rest_iou_margin (then the whole rest run
+    # takes it), and a rest does not start on a frame whose pose turned by more than rest_start_deg
+    # since the frame before. rest_mask_iou = 0 disables it.
     rest_mask_iou: float = 0.95
     rest_rgb_diff: float = 8.0
-    rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below the anchor's / a tracked pose's
+    rest_iou_margin: float = 0.01  # the held pose's IoU may fall this far below a tracked pose's
+    rest_start_deg: float = 2.0
     rest_min_pixels: int = 50  # fewer unoccluded object pixels than this: no judgement, track instead
     # under a moving camera both images are blurred by this before their colours are compared: the
     # depth's few-percent error misplaces a fine texture by a pixel after a few cm of camera travel
