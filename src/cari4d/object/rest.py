@@ -3,9 +3,47 @@ unchanged, and which frames then share one pose."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from cari4d.perception.object_pose import PoseObservation
+
+
+def at_rest(sel, t: int, prev: int) -> int | None:
+    """The anchor frame whose pose frame t may keep because the object has not moved since, or
+    None (the hold is off, the object moved, or too little of it is seen: frame t becomes the new
+    anchor). ``sel``: the object track's selector, whose ``rest_anchor`` (frame, observation) this
+    keeps up to date."""
+    cfg = sel.cfg
+    if cfg.rest_mask_iou <= 0:
+        return None
+    anchor = sel.rest_anchor
+    if anchor is None or anchor[0] > prev:
+        anchor = (prev, sel._frame(prev)[0])  # a rest starts at the last decided frame
+    obs = sel._frame(t)[0]
+    if anchor[0] == prev and _turned(sel, prev):  # an object turning a few deg per frame can pass
+        sel.rest_anchor = (t, obs)  # one frame's image test (synth-bench 14 mid-turn)
+        return None
+    before, now, coloured, tol = anchor[1], obs, None, 0
+    if sel.motion is not None:  # compare with the anchor's image as this frame's camera sees it
+        before, coloured = seen_from(before, sel.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
+        now, tol = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px)), cfg.rest_motion_tolerance_px
+    if not object_unmoved(before, now, cfg, coloured, tol):
+        sel.rest_anchor = (t, obs)
+        return None
+    sel.rest_anchor = anchor
+    return anchor[0]
+
+
+def _turned(sel, t: int) -> bool:
+    """True when frame t's pose turned by more than ``rest_start_deg`` since frame t - 1's."""
+    if t < 1 or not sel.done[t - 1]:
+        return False
+    from cari4d.geometry.rotations import geodesic_angle
+
+    before = sel.still(sel.poses[t - 1], t - 1, t)
+    return bool(np.degrees(geodesic_angle(sel.poses[t][:3, :3], before[:3, :3])) > sel.cfg.rest_start_deg)
 
 
 def object_unmoved(before: PoseObservation, now: PoseObservation, cfg, coloured=None, tolerance_px: int = 0) -> bool:

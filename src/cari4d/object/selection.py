@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import warnings
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
@@ -34,7 +34,7 @@ import numpy as np
 from cari4d.object.hidden import interpolate_runs
 from cari4d.object.mend import mend_before_gap, mend_flip, tracked_in
 from cari4d.object.overlap import _downsample_mask, occlusion_aware_iou, visibility_of  # noqa: F401
-from cari4d.object.rest import blurred, mark_flipped, object_unmoved, rest_run_length, seen_from
+from cari4d.object.rest import at_rest, mark_flipped, rest_run_length
 from cari4d.object.selection_config import SelectionConfig  # noqa: F401  (re-exported: users import it from here)
 from cari4d.perception.object_pose import PoseHypotheses, PoseObservation, cluster_poses
 from cari4d.core.types import Camera, Frame
@@ -79,7 +79,7 @@ class _Selector:
         self.f, self.h, self.w = f, camera.height // f, camera.width // f
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
         self._frame_cache: dict[int, tuple] = {}
-        self._rest_anchor: tuple | None = None  # (frame, observation) whose pose a resting object keeps
+        self.rest_anchor: tuple | None = None  # (frame, observation) whose pose a resting object keeps
 
     # ---- observations
     def _frame(self, t: int):
@@ -195,39 +195,6 @@ class _Selector:
         return pose if self.motion is None else self.motion.between(a, t) @ pose
 
     # ---- steps
-    def at_rest(self, t: int, prev: int) -> int | None:
-        """The anchor frame whose pose frame t may keep because the object has not moved since, or
-        None (the hold is off, the object moved, or too little of it is seen: frame t becomes the
-        new anchor)."""
-        cfg = self.cfg
-        if cfg.rest_mask_iou <= 0:
-            return None
-        anchor = self._rest_anchor
-        if anchor is None or anchor[0] > prev:
-            anchor = (prev, self._frame(prev)[0])  # a rest starts at the last decided frame
-        obs, _, _ = self._frame(t)
-        if anchor[0] == prev and self._turning(prev):  # an object turning at a few deg per frame can
-            self._rest_anchor = (t, obs)  # pass one frame's image test (synth-bench 14 mid-turn)
-            return None
-        before, now, coloured, tol = anchor[1], obs, None, 0
-        if self.motion is not None:  # compare with the anchor's image as this frame's camera sees it
-            before, coloured = seen_from(before, self.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
-            now, tol = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px)), cfg.rest_motion_tolerance_px
-        if not object_unmoved(before, now, cfg, coloured, tol):
-            self._rest_anchor = (t, obs)
-            return None
-        self._rest_anchor = anchor
-        return anchor[0]
-
-    def _turning(self, t: int) -> bool:
-        """True when frame t's pose turned by more than ``rest_start_deg`` since frame t - 1's."""
-        if t < 1 or not self.done[t - 1]:
-            return False
-        from cari4d.geometry.rotations import geodesic_angle
-
-        before = self.still(self.poses[t - 1], t - 1, t)
-        return bool(np.degrees(geodesic_angle(self.poses[t][:3, :3], before[:3, :3])) > self.cfg.rest_start_deg)
-
     def _track_from(self, t: int, pose: np.ndarray, gate: bool, flow: bool = False):
         """(candidates, iou, visibility, index of the first that passes the tracking filters or None)
         of frame t tracked from ``pose``; ``gate``: the rotation must stay near ``pose``'s. ``flow``
@@ -267,7 +234,7 @@ class _Selector:
         (slow real motion stays tracked)."""
         cfg = self.cfg
         if cfg.register_every_frame or prev is None or prev != t - 1 or not self.reliable[prev]:
-            self._rest_anchor = None
+            self.rest_anchor = None
             return False
         start, source = self._predicted_start(t, prev)
         if source == "hand":  # a hand reaching for a resting object turns too: not where the mask says no
@@ -275,10 +242,10 @@ class _Selector:
             if both[0] < both[1] - cfg.hand.iou_slack:
                 start, source = None, ""
         if source == "hand":  # the hand turns it: not at rest, however alike its images (a plain spin)
-            self._rest_anchor = (t, self._frame(t)[0])
+            self.rest_anchor = (t, self._frame(t)[0])
             anchor = None
         else:
-            anchor = self.at_rest(t, prev)
+            anchor = at_rest(self, t, prev)
         # the safety-net registration catches tracking drift, which a held pose does not have
         if anchor is None and cfg.register_interval > 0 and t - self.last_registered >= cfg.register_interval:
             return False
@@ -306,7 +273,7 @@ class _Selector:
                     self.poses[s] = self.still(h.poses[j], t, s)
                 self.record(t, h.poses[j], iou[j], vis[j], True, -1, "rest")
                 return True
-            self._rest_anchor = (t, obs)  # nothing tracked, and the held pose explains the mask worse
+            self.rest_anchor = (t, obs)  # nothing tracked, and the held pose explains the mask worse
         if j is None:
             return False
         self.record(t, h.poses[j], iou[j], vis[j], True, -1, source)
