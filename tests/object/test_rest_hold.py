@@ -25,12 +25,13 @@ class LaggingTracker(WanderingTracker):
         return PoseHypotheses(np.stack([previous, self.gt[self.frame_of[id(obs.rgb)]]]), np.ones(2))
 
 
-def frames_of(cam, masks):
+def frames_of(cam, masks, depth=None):
     frames, frame_of = [], {}
     for t, m in enumerate(masks):
         rgb = np.where(m[..., None], 180, 40).astype(np.uint8)
         frame_of[id(rgb)] = t
-        frames.append(Frame(t, rgb, None, m, np.zeros(m.shape, bool)))
+        d = None if depth is None else np.where(m, depth[t], 0).astype(np.float32)
+        frames.append(Frame(t, rgb, d, m, np.zeros(m.shape, bool)))
     return frames, frame_of
 
 
@@ -90,17 +91,22 @@ def test_a_candidate_outside_the_gate_passes_when_it_explains_the_mask_far_bette
     """The box turns 20 deg a frame about the line of sight, beyond the one-frame rotation gate
     (15.5 deg), and the tracker offers the previous pose before the true one. The true pose
     explains the mask more than 0.1 IoU better than the stuck one, so it passes: every frame
-    exact. Without the escape the stuck pose is kept while its IoU passes the tracking threshold."""
+    exact. Without the escape the stuck pose is kept while its IoU passes the tracking threshold;
+    so it is without depth, where a silhouette alone is too weak a cue to leave the gate for."""
     n = 6
     cam = Camera.from_fov(320, 240, 60)
     gt = poses_turning(n, 20.0, [0, 0, 1], 1.0)
     mesh = box_mesh()
-    masks = render_object_poses(cam, mesh.vertices, mesh.faces, gt).instance >= 0
-    frames, frame_of = frames_of(cam, masks)
+    out = render_object_poses(cam, mesh.vertices, mesh.faces, gt, maps=("instance", "depth"))
+    masks = out.instance >= 0
+    frames, frame_of = frames_of(cam, masks, out.depth)
     cfg = SelectionConfig(register_interval=0, rest_mask_iou=0)
     res = select_object_track(frames, cam, mesh, LaggingTracker(gt, frame_of), cfg)
     assert rot_err(res.poses, gt).max() < 1e-6
     assert set(res.source[1:]) == {"track"}
+    no_depth, frame_of_rgb = frames_of(cam, masks)
+    rgb_alone = select_object_track(no_depth, cam, mesh, LaggingTracker(gt, frame_of_rgb), cfg)
+    assert rot_err(rgb_alone.poses, gt).max() > 15.0
     cfg.gate_escape_iou = 0.0
     stuck = select_object_track(frames, cam, mesh, LaggingTracker(gt, frame_of), cfg)
     assert rot_err(stuck.poses, gt).max() > 15.0

@@ -210,9 +210,10 @@ class _Selector:
         iou, vis = self.evaluate(t, h)
         thr = max(cfg.iou_threshold, cfg.track_iou_threshold)
         ok = self.passing(h, iou, vis, thr, pose[:3, :3] if gate else None, 1)
-        if gate and ok.any() and cfg.gate_escape_iou > 0:
+        if gate and ok.any() and cfg.gate_escape_iou > 0 and obs.depth is not None:
             # a start gone astray (the texture's flow lagging a fast turn) must not gate out a
-            # candidate that explains the mask far better: synth-bench 14, 0.81 IoU kept over 0.98
+            # candidate that explains the mask far better: synth-bench 14, 0.81 IoU kept over 0.98.
+            # Not without depth: a box's silhouette alone fits 68 deg off at 0.97 (RGB alone)
             wide = self.passing(h, iou, vis, thr, pose[:3, :3], cfg.gate_escape_frames)
             if iou[wide].max() > iou[ok].max() + cfg.gate_escape_iou:
                 ok = wide & (iou > iou[ok].max() + cfg.gate_escape_iou)
