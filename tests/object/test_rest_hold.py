@@ -91,8 +91,9 @@ def test_a_candidate_outside_the_gate_passes_when_it_explains_the_mask_far_bette
     """The box turns 20 deg a frame about the line of sight, beyond the one-frame rotation gate
     (15.5 deg), and the tracker offers the previous pose before the true one. The true pose
     explains the mask more than 0.1 IoU better than the stuck one, so it passes: every frame
-    exact. Without the escape the stuck pose is kept while its IoU passes the tracking threshold;
-    so it is without depth, where a silhouette alone is too weak a cue to leave the gate for."""
+    exact. Without the escape the stuck pose is kept while its IoU passes the tracking threshold.
+    Without depth, where a silhouette alone is too weak a cue to leave the gate for, the track
+    counts as lost instead and the paper's procedure takes over (registration, jumps)."""
     n = 6
     cam = Camera.from_fov(320, 240, 60)
     gt = poses_turning(n, 20.0, [0, 0, 1], 1.0)
@@ -106,7 +107,7 @@ def test_a_candidate_outside_the_gate_passes_when_it_explains_the_mask_far_bette
     assert set(res.source[1:]) == {"track"}
     no_depth, frame_of_rgb = frames_of(cam, masks)
     rgb_alone = select_object_track(no_depth, cam, mesh, LaggingTracker(gt, frame_of_rgb), cfg)
-    assert rot_err(rgb_alone.poses, gt).max() > 15.0
+    assert "track" not in set(rgb_alone.source[1:])
     cfg.gate_escape_iou = 0.0
     stuck = select_object_track(frames, cam, mesh, LaggingTracker(gt, frame_of), cfg)
     assert rot_err(stuck.poses, gt).max() > 15.0

@@ -210,12 +210,13 @@ class _Selector:
         iou, vis = self.evaluate(t, h)
         thr = max(cfg.iou_threshold, cfg.track_iou_threshold)
         ok = self.passing(h, iou, vis, thr, pose[:3, :3] if gate else None, 1)
-        if gate and ok.any() and cfg.gate_escape_iou > 0 and obs.depth is not None:
+        if gate and ok.any() and cfg.gate_escape_iou > 0:
             # a start gone astray (the texture's flow lagging a fast turn) must not gate out a
-            # candidate that explains the mask far better: synth-bench 14, 0.81 IoU kept over 0.98.
-            # Not without depth: a box's silhouette alone fits 68 deg off at 0.97 (RGB alone)
+            # candidate that explains the mask far better: synth-bench 14, 0.81 IoU kept over 0.98
             wide = self.passing(h, iou, vis, thr, pose[:3, :3], cfg.gate_escape_frames)
             if iou[wide].max() > iou[ok].max() + cfg.gate_escape_iou:
+                if obs.depth is None:  # a box's silhouette alone fitted 68 deg off at 0.97: not
+                    return h, iou, vis, None  # to be taken, but the track is lost: register
                 ok = wide & (iou > iou[ok].max() + cfg.gate_escape_iou)
         if not ok.any():
             return h, iou, vis, None

@@ -44,8 +44,8 @@ class SelectionConfig:
     register_every_frame: bool = False
     track_iou_threshold: float = 0.6
     # Ours: a tracked candidate outside the rotation gate but within the gate of this many frames
-    # passes when it explains the mask better by gate_escape_iou than every gated one, with depth
-    # only (0: off).
+    # passes when it explains the mask better by gate_escape_iou than every gated one; without
+    # depth the track counts as lost there instead (the frame is registered). 0: off.
     gate_escape_iou: float = 0.1
     gate_escape_frames: int = 7
     # Depth gate (ours): with depth, a candidate whose rendered depth differs from the observed depth
