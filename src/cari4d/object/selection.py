@@ -266,8 +266,8 @@ class _Selector:
             # pose explains this frame clearly better, and then the whole rest run takes that pose.
             # Two frames' IoUs are not compared: a chair's thin legs under a moving camera moved the
             # held pose's IoU by 0.08 between frames of one unchanged image (synth-bench 05).
-            if j is None and hi[0] >= self.iou[anchor] - cfg.rest_iou_margin or \
-                    j is not None and hi[0] >= iou[j] - cfg.rest_iou_margin:
+            if (hi[0] >= self.iou[anchor] - cfg.rest_iou_margin if j is None
+                    else hi[0] >= iou[j] - cfg.rest_iou_margin):
                 self.record(t, held.poses[0], hi[0], hv[0], True, -1, "rest")
                 return True
             if j is not None:
