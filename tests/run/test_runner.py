@@ -55,6 +55,8 @@ def test_run_writes_a_valid_result_and_run_json(first_run, seq):
     assert camera["cd_c"] > 0 and camera["cd_h"] != info["metrics"]["summary"]["cd_h"]
     assert info["config"]["joint_opt"]["n_steps"] == 10
     assert info["camera_motion"]["method"] in ("static", "background")  # the sequence has depth: estimated
+    world = track.extras["camera_extrinsics_world"]  # frame 0's camera is the world
+    assert world.shape == (6, 4, 4) and np.array_equal(world[0], np.eye(4))
     # the object is where the ground truth is, to within the tiny run's accuracy
     gt = load_result(seq / "gt" / "gt.npz")
     err = np.linalg.norm(track.object.pose[:, :3, 3] - gt.object.pose[:, :3, 3], axis=-1)
@@ -249,6 +251,7 @@ def test_a_sequence_without_depth_runs_with_the_body_as_the_ruler(tmp_path_facto
     assert np.allclose(np.ptp(res.object.vertices, 0), metric.factor * np.ptp(sc.mesh.vertices, 0))
     assert info["object_metric"]["ruler"] == "body" and info["config"]["human_fit"]["w_root_depth"] > 0
     assert info["camera_motion"] == {"method": "none", "reason": "no background depth"}
+    assert "camera_extrinsics_world" not in res.extras  # not estimated: not claimed still
 
 
 def test_a_bare_video_with_a_mask_and_a_mesh_runs_from_the_command_line(seq, tmp_path):

@@ -12,7 +12,7 @@ from cari4d.io.results import load_result, save_result, track_to_arrays
 from cari4d.perception.object_pose import rotvec_to_matrix
 from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
-from cari4d.run.stitch import blend_key
+from cari4d.run.stitch import WORLD_KEY, blend_key, world_cameras
 from cari4d.run.windows import plan_windows
 
 TINY = {"human_fit": {"steps": 20, "init_iters": 30}, "joint_opt": {"n_steps": 10}, "refine": {"enabled": False}}
@@ -46,6 +46,40 @@ def test_blend_key_interpolates_rotations_on_the_sphere_and_numbers_linearly():
                                   [True, False])
     np.testing.assert_array_equal(blend_key("human_detected", np.array([True, True]), np.array([False, False]), w),
                                   [True, False])  # flags: the window that weighs more
+
+
+def _camera_path(T):
+    """World -> camera per frame: 1 cm sideways and 0.5 deg of pan a frame."""
+    E = np.tile(np.eye(4), (T, 1, 1))
+    for t in range(T):
+        E[t, :3, :3] = rotvec_to_matrix(np.array([0.0, np.radians(0.5 * t), 0.0]))
+        E[t, :3, 3] = -E[t, :3, :3] @ np.array([0.01 * t, 0.0, 0.0])
+    return E
+
+
+def test_world_cameras_chain_each_windows_motion_from_its_first_frame(tmp_path):
+    """Three windows each see the camera move from their own first frame. Chained through the
+    frame where each starts inside the one before, they give the whole path from frame 0; where
+    the two windows disagree over an overlap (1 mm here), the path fades from one to the other."""
+    spans = [(0, 12), (8, 20), (16, 28)]
+    E = _camera_path(28)
+    folders = []
+    for k, (start, stop) in enumerate(spans):
+        own = E[start:stop] @ np.linalg.inv(E[start])  # the window's first frame is its world
+        folders.append(tmp_path / f"{k:03d}")
+        folders[-1].mkdir()
+        np.savez(folders[-1] / "result.npz", **{WORLD_KEY: own})
+    np.testing.assert_allclose(world_cameras(folders, spans), E @ np.linalg.inv(E[0]), atol=1e-12)
+    shifted = np.load(folders[1] / "result.npz")[WORLD_KEY].copy()
+    shifted[:, 0, 3] += 0.001 * (np.arange(12) > 0)  # window 1 sees its frames 1 mm further along
+    np.savez(folders[1] / "result.npz", **{WORLD_KEY: shifted})
+    out = world_cameras(folders, spans)
+    w = np.arange(1, 5) / 5.0
+    np.testing.assert_allclose(out[8:12, 0, 3] - E[8:12, 0, 3], 0.001 * w * (np.arange(4) > 0), atol=1e-12)
+    np.testing.assert_allclose(out[12:16, 0, 3] - E[12:16, 0, 3], 0.001, atol=1e-12)
+    assert world_cameras(folders, [(0, 12), (12, 24), (24, 28)]) is None  # no overlap: nothing to chain by
+    np.savez(folders[2] / "result.npz", other=np.zeros(1))
+    assert world_cameras(folders, spans) is None  # a window without camera motion
 
 
 def test_streamed_result_reads_back_like_a_saved_one(tmp_path):
@@ -127,6 +161,8 @@ def test_windowed_run_carries_the_object_and_records_the_windows(windowed):
     assert info["stages"]["object_shape"]["cpu_seconds"] >= 0 and "stitch" in info["stages"]
     later = json.loads((windowed / "windows" / "001" / "run.json").read_text())
     assert later["config"]["human_fit"]["fit_shape"] is False  # the first window's body shape is kept
+    world = load_result(windowed / "result.npz").extras[WORLD_KEY]  # chained over the windows
+    assert world.shape == (28, 4, 4) and np.array_equal(world[0], np.eye(4))
     first = load_result(windowed / "windows" / "000" / "result.npz")
     np.testing.assert_array_equal(load_result(windowed / "windows" / "002" / "result.npz").object.vertices,
                                   first.object.vertices)  # one metric mesh for the whole video

@@ -270,7 +270,7 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
         keys = stitch.frame_keys(folders, plan)
         blends = [stitch.overlap_blend(folders[k], folders[k + 1], plan[k], plan[k + 1], body, keys)
                   for k in range(len(plan) - 1)]
-        stitch.stream_result(out / "result.npz", folders, plan, blends, keys)
+        stitch.stream_result(out / "result.npz", folders, plan, blends, keys, stitch.world_cameras(folders, plan))
     display.finish()
     metrics, note = stitch.evaluate_stitched(reader, out, cfg)
     stages = {**stitch.combined_stages(folders), "stitch": stitch_record}

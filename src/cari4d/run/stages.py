@@ -466,6 +466,11 @@ def object_metric_info(ctx) -> dict:
 
 def camera_keys(ctx) -> dict:
     """The camera of the result (docs/formats.md): intrinsics of the working frames, their size
-    and the frame rate, so that a result can be reprojected without the input."""
+    and the frame rate, so that a result can be reprojected without the input; and where its
+    motion was estimated from the background, frame 0's camera frame (the world) -> each frame's."""
     cam = ctx.camera
-    return {"camera_K": cam.K, "image_size": np.array([cam.width, cam.height]), "fps": np.asarray(cam.fps)}
+    out = {"camera_K": cam.K, "image_size": np.array([cam.width, cam.height]), "fps": np.asarray(cam.fps)}
+    motion = ctx.outputs.get("camera_motion")
+    if motion is not None and motion.method in ("background", "static"):  # measured, not assumed
+        out["camera_extrinsics_world"] = np.asarray(motion.extrinsics, np.float64)
+    return out

@@ -23,6 +23,8 @@ from numpy.lib import format as npy
 CONSTANT_KEYS = ("schema_version", "object_vertices", "object_faces", "object_symmetry", "object_vertex_colors",
                  "human_faces", "joint_names", "body_model", "camera_K", "image_size", "fps", "object_scale")
 ROTATION_KEYS = ("body_params_global_orient", "body_params_body_pose", "body_params_hand_pose")
+# each window's camera motion is relative to its own first frame: chained, not blended as it is
+WORLD_KEY = "camera_extrinsics_world"
 # The stitched result is evaluated against the ground truth up to this many frames (the
 # evaluation holds both whole tracks); beyond, run.json says how to evaluate it.
 EVAL_MAX_FRAMES = 3000
@@ -94,7 +96,8 @@ def frame_keys(folders: list[Path], spans) -> list[str]:
     and a ``body_params_*`` key of one row (the shape) that differs between windows."""
     n0 = spans[0][1] - spans[0][0]
     shapes = _shapes(folders[0])
-    keys = [k for k, sh in shapes.items() if k not in CONSTANT_KEYS and len(sh) >= 1 and sh[0] == n0]
+    keys = [k for k, sh in shapes.items()
+            if k not in CONSTANT_KEYS and k != WORLD_KEY and len(sh) >= 1 and sh[0] == n0]
     single = [k for k, sh in shapes.items() if k.startswith("body_params_") and sh[:1] == (1,) and n0 > 1]
     with _result(folders[0]) as z0:
         first = {k: z0[k] for k in single}
@@ -140,17 +143,47 @@ def _frames_of(z, key: str, n: int) -> np.ndarray:
     return np.repeat(v, n, axis=0) if v.shape[0] == 1 and n > 1 else v
 
 
-def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], keys: list[str]) -> None:
+def world_cameras(folders: list[Path], spans) -> np.ndarray | None:
+    """(T, 4, 4) the whole video's camera motion, frame 0's camera frame -> each frame's: each
+    window's own (from its first frame) chained through the frame where it starts inside the window
+    before, and cross-faded over the overlaps like the object's pose. None when a window has none
+    (its camera motion was not estimated) or the windows do not overlap (nothing to chain by)."""
+    parts = []
+    for folder in folders:
+        with _result(folder) as z:
+            if WORLD_KEY not in z.files:
+                return None
+            parts.append(np.asarray(z[WORLD_KEY], np.float64))
+    if any(spans[k + 1][0] >= spans[k][1] for k in range(len(spans) - 1)):
+        return None
+    world = [parts[0]]
+    for k in range(1, len(spans)):  # window k's first frame, as window k - 1 saw it
+        world.append(parts[k] @ world[k - 1][spans[k][0] - spans[k - 1][0]])
+    out = np.empty((spans[-1][1], 4, 4))
+    for k, (start, stop) in enumerate(spans):
+        lo, hi = _own_span(spans, k)
+        out[start + lo:start + hi] = world[k][lo:hi]
+        if k + 1 < len(spans):
+            n = stop - spans[k + 1][0]
+            out[spans[k + 1][0]:stop] = _blend_poses(world[k][-n:], world[k + 1][:n], np.arange(1, n + 1) / (n + 1.0))
+    return out
+
+
+def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], keys: list[str],
+                  world: np.ndarray | None = None) -> None:
     """result.npz: the constant keys from the first window, then each per-frame key through all
-    windows: window k's own frames, then its overlap with window k + 1 (``blends[k]``)."""
+    windows: window k's own frames, then its overlap with window k + 1 (``blends[k]``); and
+    ``world`` (`world_cameras`) when given."""
     from cari4d.io.result_stream import ResultStream
 
     T = spans[-1][1]
     with ResultStream(path) as out, _result(folders[0]) as z0:
         n0 = spans[0][1] - spans[0][0]
         for key in z0.files:
-            if key not in keys:
+            if key not in keys and key != WORLD_KEY:
                 out.write(key, z0[key])
+        if world is not None:
+            out.write(WORLD_KEY, world)
         for key in keys:
             first = _frames_of(z0, key, n0)
             with out.member(key, (T,) + first.shape[1:], first.dtype) as put:
@@ -173,7 +206,7 @@ def segments(folders: list[Path], spans, blends: list[dict], keys: list[str]):
     for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
         lo, hi = _own_span(spans, k)
         with _result(folder) as z:
-            const = {key: z[key] for key in z.files if key not in keys}
+            const = {key: z[key] for key in z.files if key not in keys and key != WORLD_KEY}
             own = {key: _frames_of(z, key, stop - start)[lo:hi] for key in keys}
         own["frames"] = np.arange(start + lo, start + hi)
         yield arrays_to_track({**const, **own})
