@@ -67,6 +67,26 @@ def test_depth_maps_only_when_asked(tmp_path):
     assert "/world/camera/depth:ImageBuffer" in _table(with_depth).column_names
 
 
+def test_under_a_moving_camera_the_recording_is_in_the_world_and_the_camera_moves(tmp_path):
+    """With the camera's motion in the result, the reconstruction is carried from each frame's camera
+    frame to frame 0's: an object that moves in the camera frame only because the camera moves
+    sideways stands still in the recording, and the camera's transform holds the camera's path."""
+    _rerun()
+    track = make_track(T=4)
+    E = np.tile(np.eye(4), (4, 1, 1))
+    E[:, 0, 3] = -0.1 * np.arange(4)  # the camera moves 10 cm a frame to the right (+x)
+    pose0 = track.object.pose[0].copy()
+    track.object.pose[:] = E @ pose0  # a still object seen from the moving camera
+    track.extras["camera_extrinsics_world"] = E
+    tab = _table(rerun_log.write_rerun_recording(track, make_reader(T=4), tmp_path / "world.rrd"))
+    tr = np.asarray(tab["/world/object:Translation3D"].to_pylist()).reshape(4, 3)
+    np.testing.assert_allclose(tr, np.tile(pose0[:3, 3], (4, 1)), atol=1e-6)
+    cam = np.asarray(tab["/world/camera:Translation3D"].to_pylist()).reshape(4, 3)
+    np.testing.assert_allclose(cam[:, 0], 0.1 * np.arange(4), atol=1e-6)
+    verts = np.asarray(tab["/world/human:Position3D"].to_pylist()[3], np.float32)
+    np.testing.assert_allclose(verts, track.human.vertices[3] + [0.3, 0.0, 0.0], atol=1e-5)
+
+
 def test_view_without_display_writes_recording_from_result_and_explains(tmp_path, monkeypatch, capsys):
     _rerun()
     save_result(tmp_path / "result.npz", make_track(T=3))

@@ -270,7 +270,8 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
         keys = stitch.frame_keys(folders, plan)
         blends = [stitch.overlap_blend(folders[k], folders[k + 1], plan[k], plan[k + 1], body, keys)
                   for k in range(len(plan) - 1)]
-        stitch.stream_result(out / "result.npz", folders, plan, blends, keys, stitch.world_cameras(folders, plan))
+        world = stitch.world_cameras(folders, plan)
+        stitch.stream_result(out / "result.npz", folders, plan, blends, keys, world)
     display.finish()
     metrics, note = stitch.evaluate_stitched(reader, out, cfg)
     stages = {**stitch.combined_stages(folders), "stitch": stitch_record}
@@ -281,8 +282,8 @@ def _stitch_windows(reader, out: Path, cfg: RunConfig, plan, records: list[dict]
         return
     progress = display.stage("videos")
     with measure(stages.setdefault("videos", {})):
-        final_outputs.write_frame_outputs(stitch.segments(folders, plan, blends, keys), reader, out, reader.camera,
-                                          cfg, progress)
+        final_outputs.write_frame_outputs(stitch.segments(folders, plan, blends, keys, world), reader, out,
+                                          reader.camera, cfg, progress)
     display.finish()
     run_info["total_seconds"] = round(time.perf_counter() - t_start, 3)
     write_run_info(out, run_info)

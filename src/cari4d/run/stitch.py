@@ -198,21 +198,24 @@ def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], ke
                         put(np.arange(spans[k + 1][0], stop) if key == "frames" else blends[k][key])
 
 
-def segments(folders: list[Path], spans, blends: list[dict], keys: list[str]):
+def segments(folders: list[Path], spans, blends: list[dict], keys: list[str], world: np.ndarray | None = None):
     """The stitched track in consecutive pieces (HOITrack): each window's own frames, then its
-    overlap with the next; one window's arrays in memory at a time."""
+    overlap with the next, with their rows of ``world`` (`world_cameras`) when given; one window's
+    arrays in memory at a time."""
     from cari4d.io.results import arrays_to_track
+
+    def piece(const, arrays, frames):
+        rows = {} if world is None else {WORLD_KEY: world[frames]}
+        return arrays_to_track({**const, **arrays, **rows, "frames": frames})
 
     for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
         lo, hi = _own_span(spans, k)
         with _result(folder) as z:
             const = {key: z[key] for key in z.files if key not in keys and key != WORLD_KEY}
             own = {key: _frames_of(z, key, stop - start)[lo:hi] for key in keys}
-        own["frames"] = np.arange(start + lo, start + hi)
-        yield arrays_to_track({**const, **own})
+        yield piece(const, own, np.arange(start + lo, start + hi))
         if k + 1 < len(spans):
-            zone = dict(blends[k], frames=np.arange(spans[k + 1][0], stop))
-            yield arrays_to_track({**const, **zone})
+            yield piece(const, blends[k], np.arange(spans[k + 1][0], stop))
         del own
 
 

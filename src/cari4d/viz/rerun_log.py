@@ -2,8 +2,11 @@
 
 Entities (timelines ``frame`` = input frame index and ``time`` = seconds):
 
-    world                      OpenCV axes (RDF: x right, y down, z forward), static
-    world/camera               the input camera (pinhole at the origin), static
+    world                      OpenCV axes (RDF: x right, y down, z forward), static: frame 0's
+                               camera frame when the result has the camera's motion
+                               (``camera_extrinsics_world``), else each frame's camera frame
+    world/camera               the input camera (pinhole), static at the origin, or moved per frame
+                               by the camera's motion
     world/camera/image         input colour (JPEG-compressed)
     world/camera/depth         input depth, metres (when the sequence has depth)
     world/camera/masks         input masks: 1 = object, 2 = human (when the sequence has masks)
@@ -91,27 +94,37 @@ class RerunSink:
         if self._first_frame is None:
             self._first_frame = int(track.frames[0])
             _log_static(self.rr, self._rec, track, self.camera if self.inputs else None)
-        self._piece = (track, hand_positions(track), not body_is_stand_in(track))
+        world = track.extras.get("camera_extrinsics_world")
+        to_world = None if world is None else np.linalg.inv(np.asarray(world, np.float64))
+        self._piece = (track, hand_positions(track), not body_is_stand_in(track), to_world)
 
     def frame(self, i: int, frame, shared) -> None:
         rr, rec = self.rr, self._rec
-        track, hands, body = self._piece
+        track, hands, body, to_world = self._piece
         h, o = track.human, track.object
         t = int(track.frames[i])
+        # the reconstruction is in each frame's camera frame: under a moving camera it is carried
+        # to the world, so that a resting object stays put and the camera moves instead
+        M = np.eye(4) if to_world is None else to_world[i]
+        R, tr = M[:3, :3], M[:3, 3]
         rec.set_time_sequence("frame", t)
         rec.set_time_seconds("time", (t - self._first_frame) / float(self.fps))
+        if to_world is not None:
+            rec.log("world/camera", rr.Transform3D(translation=tr, mat3x3=R))
         if frame is not None and self.inputs:
             _log_inputs(rr, rec, frame, self.jpeg_quality, self.needs_depth)
         if body:
-            rec.log("world/human", rr.Mesh3D.from_fields(vertex_positions=np.asarray(h.vertices[i], np.float32),
-                                                         vertex_normals=body_normals(shared, track, i)))
-        rec.log("world/object", rr.Transform3D(translation=o.pose[i, :3, 3], mat3x3=o.pose[i, :3, :3]))
+            rec.log("world/human", rr.Mesh3D.from_fields(
+                vertex_positions=np.asarray(h.vertices[i] @ R.T + tr, np.float32),
+                vertex_normals=np.asarray(body_normals(shared, track, i) @ R.T, np.float32)))
+        pose = M @ o.pose[i]
+        rec.log("world/object", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         for s, side in enumerate(SIDES):
             p = float(track.contacts[i, s])
             rec.log(f"contacts/{side}", rr.Scalar(p))
             if np.isfinite(hands[i, s]).all():
                 color = CONTACT_COLOR if p > 0.5 else _IDLE_HAND
-                rec.log(f"world/hands/{side}", rr.Points3D(hands[i, s][None], colors=[color], radii=0.02))
+                rec.log(f"world/hands/{side}", rr.Points3D((hands[i, s] @ R.T + tr)[None], colors=[color], radii=0.02))
         if o.visibility is not None:
             rec.log("object/visibility", rr.Scalar(float(o.visibility[i])))
 
