@@ -123,6 +123,31 @@ def test_glb_round_trip(tmp_path):
     assert len(scene.geometry["object"].vertices) == 8
 
 
+def test_glb_under_a_moving_camera_is_in_the_world_and_the_camera_moves(tmp_path):
+    """With the camera's motion in the result, the scene is frame 0's camera frame: a still object
+    seen from a camera moving 10 cm a frame to the right keeps one pose, the body's frames are
+    carried the same way, and the camera node's animation is the camera's path."""
+    track = _wobbly_track(4)
+    E = np.tile(np.eye(4), (4, 1, 1))
+    E[:, 0, 3] = -0.1 * np.arange(4)
+    pose0 = track.object.pose[0].copy()
+    track.object.pose[:] = E @ pose0
+    track.extras["camera_extrinsics_world"] = E
+    gltf, binary = read_glb(write_animated_glb(track, tmp_path / "scene.glb", fps=10.0, stride=1,
+                                               camera=make_reader().camera))
+    by_path = _animation(gltf)
+    np.testing.assert_allclose(_accessor(gltf, binary, by_path[("object", "translation")]["output"]),
+                               np.tile(pose0[:3, 3], (4, 1)), atol=1e-6)
+    cam = _accessor(gltf, binary, by_path[("camera", "translation")]["output"])
+    np.testing.assert_allclose(cam, np.stack([0.1 * np.arange(4), np.zeros(4), np.zeros(4)], 1), atol=1e-6)
+    R_cam = _quat_to_matrix(_accessor(gltf, binary, by_path[("camera", "rotation")]["output"]))
+    np.testing.assert_allclose(R_cam, np.tile(np.diag([1.0, -1.0, -1.0]), (4, 1, 1)), atol=1e-6)
+    prim = gltf["meshes"][gltf["nodes"][2]["mesh"]]["primitives"][0]
+    base = _accessor(gltf, binary, prim["attributes"]["POSITION"])
+    last = base + _accessor(gltf, binary, prim["targets"][2]["POSITION"])
+    np.testing.assert_allclose(last, track.human.vertices[3] + [0.3, 0.0, 0.0], atol=1e-5)
+
+
 def test_glb_of_one_frame_has_no_targets(tmp_path):
     gltf, binary = read_glb(write_animated_glb(make_track(T=1), tmp_path / "one.glb"))
     (prim,) = gltf["meshes"][1]["primitives"]

@@ -16,6 +16,10 @@ coordinates, so the input camera sits at the origin looking along -z of the glTF
   node when the body is the arm-only stand-in (no frame with a detected person).
 - ``camera``: the input camera (perspective, its vertical field of view).
 
+When the result has the camera's motion (``camera_extrinsics_world``), the root holds frame 0's
+camera frame instead: the object's and the body's frames are carried there, and the camera node's
+translation and rotation are animated along the camera's path (a resting object stands still).
+
 Body positions dominate the size (12 bytes per vertex per kept frame: 13 718 anny vertices make
 165 kB per frame), so frames are subsampled with a stride that keeps them under ``max_mb``
 (50 MB by default: about 300 anny frames at stride 1, i.e. at most about 300 morph targets). No
@@ -105,18 +109,24 @@ def _material(name: str, rgb) -> dict:
             "pbrMetallicRoughness": {"baseColorFactor": [r, g, b, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}}
 
 
-def _body_mesh(b: _Builder, track: HOITrack, picks: np.ndarray) -> dict:
-    """The body as one mesh: kept frame 0 as the base, one POSITION morph target per later kept frame."""
+def _body_mesh(b: _Builder, track: HOITrack, picks: np.ndarray, to_world: np.ndarray | None) -> dict:
+    """The body as one mesh: kept frame 0 as the base, one POSITION morph target per later kept
+    frame; each kept frame's vertices carried by ``to_world`` (K, 4, 4) when given."""
     h = track.human
     idx = b.accessor(np.asarray(h.faces, np.uint32).reshape(-1), "SCALAR", _UINT, _ELEMENT_ARRAY_BUFFER, bounds=False)
-    base = np.asarray(h.vertices[picks[0]], np.float32)
+
+    def vertices(k: int) -> np.ndarray:
+        v = np.asarray(h.vertices[picks[k]], np.float64)
+        return v if to_world is None else v @ to_world[k, :3, :3].T + to_world[k, :3, 3]
+
+    base = np.asarray(vertices(0), np.float32)
     prim = {"attributes": {"POSITION": b.accessor(base, "VEC3", _FLOAT, _ARRAY_BUFFER)}, "indices": idx, "material": 1}
     mesh = {"name": "body", "primitives": [prim]}
     if len(picks) > 1:
         # Deltas in float32 (12 bytes per vertex, as absolute positions would be): base + delta
         # is within one float32 rounding (about 1e-7 m) of the frame's vertices.
-        prim["targets"] = [{"POSITION": b.accessor(np.asarray(h.vertices[i], np.float32) - base, "VEC3", _FLOAT,
-                                                   _ARRAY_BUFFER)} for i in picks[1:]]
+        prim["targets"] = [{"POSITION": b.accessor(np.asarray(vertices(k), np.float32) - base, "VEC3", _FLOAT,
+                                                   _ARRAY_BUFFER)} for k in range(1, len(picks))]
         mesh["weights"] = [0.0] * (len(picks) - 1)
         # Target names: three.js's morphTargetDictionary and Blender's shape key names.
         mesh["extras"] = {"targetNames": [f"frame_{int(track.frames[i]):06d}" for i in picks[1:]]}
@@ -137,6 +147,8 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     picks = np.arange(0, track.num_frames, max(1, int(stride)))
     times = frame_times(track, fps)[picks].astype(np.float32)
     o = track.object
+    world = track.extras.get("camera_extrinsics_world")
+    to_world = None if world is None else np.linalg.inv(np.asarray(world, np.float64)[picks])
 
     # Object: one mesh, vertex colours when it has them (multiplied by a white base colour).
     o_pos = b.accessor(np.asarray(o.vertices, np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER)
@@ -150,11 +162,12 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     body = not body_is_stand_in(track)  # the arm-only stand-in body is not drawn
     if body:  # mesh 1, material 1
         materials.append(_material("body", HUMAN_COLOR))
-        meshes.append(_body_mesh(b, track, picks))
+        meshes.append(_body_mesh(b, track, picks, to_world))
 
     nodes: list[dict] = [{"name": "cari4d", "rotation": _ROOT_ROTATION, "children": []}]
-    quat = _quaternions(o.pose[picks, :3, :3]).astype(np.float32)
-    trans = np.asarray(o.pose[picks, :3, 3], np.float32)
+    pose = o.pose[picks] if to_world is None else to_world @ o.pose[picks]
+    quat = _quaternions(pose[:, :3, :3]).astype(np.float32)
+    trans = np.asarray(pose[:, :3, 3], np.float32)
     nodes.append({"name": "object", "mesh": 0, "translation": [float(x) for x in trans[0]],
                   "rotation": [float(x) for x in quat[0]]})
     if body:
@@ -173,6 +186,15 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
                (1, "rotation", b.accessor(quat, "VEC4", _FLOAT, bounds=False))]
     if body and len(picks) > 1:  # one keyframe per kept frame, one-hot weights (all zero at the base frame)
         outputs.append((2, "weights", b.accessor(_one_hot_weights(len(picks)), "SCALAR", _FLOAT, bounds=False)))
+    if cameras and to_world is not None:  # the camera's path; its glTF axes turned as above
+        cam_R = to_world[:, :3, :3] @ np.diag([1.0, -1.0, -1.0])
+        cam_node = len(nodes) - 1
+        nodes[cam_node].update(translation=[float(x) for x in to_world[0, :3, 3]],
+                               rotation=[float(x) for x in _quaternions(cam_R[:1])[0]])
+        outputs += [(cam_node, "translation", b.accessor(np.asarray(to_world[:, :3, 3], np.float32), "VEC3", _FLOAT,
+                                                         bounds=False)),
+                    (cam_node, "rotation", b.accessor(_quaternions(cam_R).astype(np.float32), "VEC4", _FLOAT,
+                                                      bounds=False))]
     samplers = [{"input": t_all, "output": out, "interpolation": "STEP"} for _, _, out in outputs]
     channels = [{"sampler": k, "target": {"node": node, "path": path}} for k, (node, path, _) in enumerate(outputs)]
 
