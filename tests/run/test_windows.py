@@ -12,7 +12,8 @@ from cari4d.io.results import load_result, save_result, track_to_arrays
 from cari4d.perception.object_pose import rotvec_to_matrix
 from cari4d.run.recipes import load_config
 from cari4d.run.runner import run_sequence
-from cari4d.run.stitch import WORLD_KEY, blend_key, world_cameras
+from cari4d.core.types import WORLD_CAMERA_KEY
+from cari4d.run.stitch import blend_key, world_cameras
 from cari4d.run.windows import plan_windows
 
 TINY = {"human_fit": {"steps": 20, "init_iters": 30}, "joint_opt": {"n_steps": 10}, "refine": {"enabled": False}}
@@ -68,11 +69,11 @@ def test_world_cameras_chain_each_windows_motion_from_its_first_frame(tmp_path):
         own = E[start:stop] @ np.linalg.inv(E[start])  # the window's first frame is its world
         folders.append(tmp_path / f"{k:03d}")
         folders[-1].mkdir()
-        np.savez(folders[-1] / "result.npz", **{WORLD_KEY: own})
+        np.savez(folders[-1] / "result.npz", **{WORLD_CAMERA_KEY: own})
     np.testing.assert_allclose(world_cameras(folders, spans), E @ np.linalg.inv(E[0]), atol=1e-12)
-    shifted = np.load(folders[1] / "result.npz")[WORLD_KEY].copy()
+    shifted = np.load(folders[1] / "result.npz")[WORLD_CAMERA_KEY].copy()
     shifted[:, 0, 3] += 0.001 * (np.arange(12) > 0)  # window 1 sees its frames 1 mm further along
-    np.savez(folders[1] / "result.npz", **{WORLD_KEY: shifted})
+    np.savez(folders[1] / "result.npz", **{WORLD_CAMERA_KEY: shifted})
     out = world_cameras(folders, spans)
     w = np.arange(1, 5) / 5.0
     np.testing.assert_allclose(out[8:12, 0, 3] - E[8:12, 0, 3], 0.001 * w * (np.arange(4) > 0), atol=1e-12)
@@ -161,7 +162,7 @@ def test_windowed_run_carries_the_object_and_records_the_windows(windowed):
     assert info["stages"]["object_shape"]["cpu_seconds"] >= 0 and "stitch" in info["stages"]
     later = json.loads((windowed / "windows" / "001" / "run.json").read_text())
     assert later["config"]["human_fit"]["fit_shape"] is False  # the first window's body shape is kept
-    world = load_result(windowed / "result.npz").extras[WORLD_KEY]  # chained over the windows
+    world = load_result(windowed / "result.npz").extras[WORLD_CAMERA_KEY]  # chained over the windows
     assert world.shape == (28, 4, 4) and np.array_equal(world[0], np.eye(4))
     first = load_result(windowed / "windows" / "000" / "result.npz")
     np.testing.assert_array_equal(load_result(windowed / "windows" / "002" / "result.npz").object.vertices,

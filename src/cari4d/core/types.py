@@ -183,6 +183,10 @@ class HumanTrack:
         return int(self.vertices.shape[0])
 
 
+# result.npz's key of the camera's motion: world (frame 0's camera frame) -> each frame's camera
+WORLD_CAMERA_KEY = "camera_extrinsics_world"
+
+
 @dataclass
 class HOITrack:
     """The result: a 4D human-object interaction track (schema in docs/formats.md)."""
@@ -196,6 +200,12 @@ class HOITrack:
     @property
     def num_frames(self) -> int:
         return int(self.frames.shape[0])
+
+    def camera_to_world(self) -> np.ndarray | None:
+        """(T, 4, 4) each frame's camera frame -> the world, where the result has the camera's
+        motion (`WORLD_CAMERA_KEY`), else None."""
+        world = self.extras.get(WORLD_CAMERA_KEY)
+        return None if world is None else np.linalg.inv(np.asarray(world, np.float64))
 
     def subset(self, idx: np.ndarray) -> "HOITrack":
         """The track restricted to frame positions ``idx``."""

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cari4d.core.errors import InputError
-from cari4d.core.types import HOITrack, ObjectTrack
+from cari4d.core.types import WORLD_CAMERA_KEY, HOITrack, ObjectTrack
 from cari4d.run.frames import DepthFrames, HumanMaskedFrames, human_masks, object_mask_at, object_occluders
 
 log = logging.getLogger(__name__)
@@ -472,5 +472,5 @@ def camera_keys(ctx) -> dict:
     out = {"camera_K": cam.K, "image_size": np.array([cam.width, cam.height]), "fps": np.asarray(cam.fps)}
     motion = ctx.outputs.get("camera_motion")
     if motion is not None and motion.method in ("background", "static"):  # measured, not assumed
-        out["camera_extrinsics_world"] = np.asarray(motion.extrinsics, np.float64)
+        out[WORLD_CAMERA_KEY] = np.asarray(motion.extrinsics, np.float64)
     return out

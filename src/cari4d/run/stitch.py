@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 from numpy.lib import format as npy
 
+from cari4d.core.types import WORLD_CAMERA_KEY
+
 # keys that are the same for the whole video: written once, from the first window
 CONSTANT_KEYS = ("schema_version", "object_vertices", "object_faces", "object_symmetry", "object_vertex_colors",
                  "human_faces", "joint_names", "body_model", "camera_K", "image_size", "fps", "object_scale")
 ROTATION_KEYS = ("body_params_global_orient", "body_params_body_pose", "body_params_hand_pose")
-# each window's camera motion is relative to its own first frame: chained, not blended as it is
-WORLD_KEY = "camera_extrinsics_world"
 # The stitched result is evaluated against the ground truth up to this many frames (the
 # evaluation holds both whole tracks); beyond, run.json says how to evaluate it.
 EVAL_MAX_FRAMES = 3000
@@ -96,8 +96,8 @@ def frame_keys(folders: list[Path], spans) -> list[str]:
     and a ``body_params_*`` key of one row (the shape) that differs between windows."""
     n0 = spans[0][1] - spans[0][0]
     shapes = _shapes(folders[0])
-    keys = [k for k, sh in shapes.items()
-            if k not in CONSTANT_KEYS and k != WORLD_KEY and len(sh) >= 1 and sh[0] == n0]
+    keys = [k for k, sh in shapes.items()  # the camera's motion is chained instead (`world_cameras`)
+            if k not in CONSTANT_KEYS and k != WORLD_CAMERA_KEY and len(sh) >= 1 and sh[0] == n0]
     single = [k for k, sh in shapes.items() if k.startswith("body_params_") and sh[:1] == (1,) and n0 > 1]
     with _result(folders[0]) as z0:
         first = {k: z0[k] for k in single}
@@ -151,9 +151,9 @@ def world_cameras(folders: list[Path], spans) -> np.ndarray | None:
     parts = []
     for folder in folders:
         with _result(folder) as z:
-            if WORLD_KEY not in z.files:
+            if WORLD_CAMERA_KEY not in z.files:
                 return None
-            parts.append(np.asarray(z[WORLD_KEY], np.float64))
+            parts.append(np.asarray(z[WORLD_CAMERA_KEY], np.float64))
     if any(spans[k + 1][0] >= spans[k][1] for k in range(len(spans) - 1)):
         return None
     world = [parts[0]]
@@ -180,10 +180,10 @@ def stream_result(path: Path, folders: list[Path], spans, blends: list[dict], ke
     with ResultStream(path) as out, _result(folders[0]) as z0:
         n0 = spans[0][1] - spans[0][0]
         for key in z0.files:
-            if key not in keys and key != WORLD_KEY:
+            if key not in keys and key != WORLD_CAMERA_KEY:
                 out.write(key, z0[key])
         if world is not None:
-            out.write(WORLD_KEY, world)
+            out.write(WORLD_CAMERA_KEY, world)
         for key in keys:
             first = _frames_of(z0, key, n0)
             with out.member(key, (T,) + first.shape[1:], first.dtype) as put:
@@ -205,13 +205,13 @@ def segments(folders: list[Path], spans, blends: list[dict], keys: list[str], wo
     from cari4d.io.results import arrays_to_track
 
     def piece(const, arrays, frames):
-        rows = {} if world is None else {WORLD_KEY: world[frames]}
+        rows = {} if world is None else {WORLD_CAMERA_KEY: world[frames]}
         return arrays_to_track({**const, **arrays, **rows, "frames": frames})
 
     for k, (folder, (start, stop)) in enumerate(zip(folders, spans)):
         lo, hi = _own_span(spans, k)
         with _result(folder) as z:
-            const = {key: z[key] for key in z.files if key not in keys and key != WORLD_KEY}
+            const = {key: z[key] for key in z.files if key not in keys and key != WORLD_CAMERA_KEY}
             own = {key: _frames_of(z, key, stop - start)[lo:hi] for key in keys}
         yield piece(const, own, np.arange(start + lo, start + hi))
         if k + 1 < len(spans):

@@ -147,8 +147,8 @@ def build_gltf(track: HOITrack, fps: float, stride: int = 1, yfov: float | None 
     picks = np.arange(0, track.num_frames, max(1, int(stride)))
     times = frame_times(track, fps)[picks].astype(np.float32)
     o = track.object
-    world = track.extras.get("camera_extrinsics_world")
-    to_world = None if world is None else np.linalg.inv(np.asarray(world, np.float64)[picks])
+    to_world = track.camera_to_world()
+    to_world = None if to_world is None else to_world[picks]
 
     # Object: one mesh, vertex colours when it has them (multiplied by a white base colour).
     o_pos = b.accessor(np.asarray(o.vertices, np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER)

@@ -94,9 +94,7 @@ class RerunSink:
         if self._first_frame is None:
             self._first_frame = int(track.frames[0])
             _log_static(self.rr, self._rec, track, self.camera if self.inputs else None)
-        world = track.extras.get("camera_extrinsics_world")
-        to_world = None if world is None else np.linalg.inv(np.asarray(world, np.float64))
-        self._piece = (track, hand_positions(track), not body_is_stand_in(track), to_world)
+        self._piece = (track, hand_positions(track), not body_is_stand_in(track), track.camera_to_world())
 
     def frame(self, i: int, frame, shared) -> None:
         rr, rec = self.rr, self._rec
