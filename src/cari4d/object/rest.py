@@ -27,7 +27,10 @@ def at_rest(sel, t: int, prev: int) -> int | None:
         return None
     before, now, coloured, tol = anchor[1], obs, None, 0
     if sel.motion is not None:  # compare with the anchor's image as this frame's camera sees it
-        before, coloured = seen_from(before, sel.motion.between(anchor[0], t), cfg.rest_motion_blur_px)
+        if sel.rest_source is None or sel.rest_source[0] != anchor[0]:  # once per anchor
+            sel.rest_source = (anchor[0], warp_source(anchor[1], cfg.rest_motion_blur_px))
+        if sel.rest_source[1] is not None:
+            before, coloured = seen_from(*sel.rest_source[1], sel.motion.between(anchor[0], t))
         now, tol = replace(obs, rgb=blurred(obs.rgb, cfg.rest_motion_blur_px)), cfg.rest_motion_tolerance_px
     if not object_unmoved(before, now, cfg, coloured, tol):
         sel.rest_anchor = (t, obs)
@@ -83,23 +86,28 @@ def tolerant_iou(a: np.ndarray, b: np.ndarray, px: int) -> float:
     return float(((a & near_b).sum() + (b & near_a).sum()) / max(a.sum() + b.sum(), 1))
 
 
-def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tuple[PoseObservation, np.ndarray | None]:
-    """``obs`` as a camera moved by ``motion`` (4, 4: this frame's camera frame -> the other's)
-    would see it, were the scene still, and (H, W) bool where that image has the object's colour.
-    Each object pixel is carried by its depth to where it lands (the mask closed over the splat's
-    gaps); each pixel of the new mask then takes its colour from where it came from, sampled
-    bilinearly (a nearest-pixel splat of a fine texture differed by 8 colour levels after 15 frames
-    of a dolly, synth-bench 15, and ended the rest), from ``obs``'s image blurred by ``blur`` px.
-    ``obs`` itself and None without object depth. The rest test under a moving camera compares this
-    with the later frame."""
+def warp_source(obs: PoseObservation, blur: float) -> tuple[PoseObservation, np.ndarray] | None:
+    """What `seen_from` carries of ``obs``, the same for every frame a rest's anchor is compared
+    with: ``obs`` with its image blurred by ``blur`` px, and the (H, W) depth of its object pixels
+    (`_inner_depth`); None without object depth."""
+    z_map = _inner_depth(obs.mask, obs.depth)
+    return None if z_map is None else (replace(obs, rgb=blurred(obs.rgb, blur)), z_map)
+
+
+def seen_from(obs: PoseObservation, z_map: np.ndarray,
+              motion: np.ndarray) -> tuple[PoseObservation, np.ndarray | None]:
+    """``obs`` (a `warp_source`: its image and object depth ``z_map``) as a camera moved by
+    ``motion`` (4, 4: this frame's camera frame -> the other's) would see it, were the scene
+    still, and (H, W) bool where that image has the object's colour. Each object pixel is carried
+    by its depth to where it lands (the mask closed over the splat's gaps); each pixel of the new
+    mask then takes its colour from where it came from, sampled bilinearly (a nearest-pixel splat of
+    a fine texture differed by 8 colour levels after 15 frames of a dolly, synth-bench 15, and ended
+    the rest). The rest test under a moving camera compares this with the later frame."""
     import cv2
     from scipy.ndimage import distance_transform_edt
 
     cam = obs.camera
     H, W = obs.mask.shape
-    z_map = _inner_depth(obs.mask, obs.depth)
-    if z_map is None:
-        return obs, None
     v, u = np.nonzero(obs.mask)
     Y = cam.lift(u, v, z_map[v, u]) @ motion[:3, :3].T + motion[:3, 3]
     Y = Y[Y[:, 2] > 1e-6]
@@ -116,7 +124,7 @@ def seen_from(obs: PoseObservation, motion: np.ndarray, blur: float = 0.0) -> tu
     back = (cam.lift(mu, mv, z_new[iv[mv, mu], iu[mv, mu]]) - motion[:3, 3]) @ motion[:3, :3]  # R^T (y - t)
     ua, va = cam.project(back).astype(np.float32).T
     rgb = np.zeros_like(obs.rgb)
-    sampled = cv2.remap(blurred(obs.rgb, blur), ua[None], va[None], cv2.INTER_LINEAR)
+    sampled = cv2.remap(obs.rgb, ua[None], va[None], cv2.INTER_LINEAR)
     rgb[mv, mu] = sampled.reshape(rgb[mv, mu].shape)
     ri, ci = np.clip(np.round(va).astype(int), 0, H - 1), np.clip(np.round(ua).astype(int), 0, W - 1)
     coloured = np.zeros((H, W), bool)

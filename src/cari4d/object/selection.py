@@ -80,6 +80,7 @@ class _Selector:
         self.small_cam = camera.crop((0.0, 0.0, float(self.w * f), float(self.h * f)), (self.h, self.w))
         self._frame_cache: dict[int, tuple] = {}
         self.rest_anchor: tuple | None = None  # (frame, observation) whose pose a resting object keeps
+        self.rest_source: tuple | None = None  # (anchor frame, its `rest.warp_source`) under a moving camera
 
     # ---- observations
     def _frame(self, t: int):
